@@ -1,0 +1,106 @@
+"""The public functions: ``load``, ``list_policies``, ``info``, ``publish``."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from .ids import parse_policy_id
+from .registry.registry import PolicyInfo, Registry, registry_for
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from .policy import Policy
+
+__all__ = ["load", "list_policies", "info", "publish"]
+
+
+def _registry(policy_id: Any, zoo: str | Path | None, revision: str | None) -> Registry:
+    rev = parse_policy_id(policy_id).revision if policy_id is not None else None
+    if rev and revision and rev != revision:
+        from .errors import InvalidPolicyId
+
+        raise InvalidPolicyId(str(policy_id), "revision",
+                              f"the id says @{rev} but revision='{revision}' was passed")
+    return registry_for(zoo, rev or revision)
+
+
+def load(policy_id: str, *, zoo: str | Path | None = None, revision: str | None = None,
+         device: str = "cpu:0") -> Policy:
+    """Load a published policy, its files verified against the manifest's sha256.
+
+    Args:
+        policy_id: ``<algorithm>/<dataset>/<selector>[@<revision>]``, e.g.
+            ``"iql/antmaze-large-play/trial-42"``; aliases (``best``, ``p95``) resolve.
+        zoo: a local folder, ``hf://org/name``, or None for the default zoo
+            (``$JUMPSTART_ZOO_HOME/zoo``).
+        revision: revision of an ``hf://`` zoo (same as ``@<revision>`` in the id).
+        device: torch device.
+
+    Returns:
+        A ready :class:`~jumpstart_zoo.policy.Policy` (``act`` is batch-first numpy → numpy).
+
+    Raises:
+        InvalidPolicyId: malformed id (names the wrong part and close matches).
+        PolicyNotFound: no such policy in the zoo.
+        IntegrityError: a file differs from its recorded sha256; nothing is loaded.
+    """
+    return _registry(policy_id, zoo, revision).load(policy_id, device=device)
+
+
+def list_policies(*, zoo: str | Path | None = None, revision: str | None = None,
+                  algorithm: str | Sequence[str] | None = None,
+                  dataset: str | Sequence[str] | None = None,
+                  collection: str | Sequence[str] | None = None,
+                  expert_source: str | Sequence[str] | None = None,
+                  min_score: float | None = None, max_score: float | None = None,
+                  sort: str | None = "score", ascending: bool = False, top: int | None = None,
+                  columns: list[str] | None = None) -> pd.DataFrame:
+    """Published policies as a pandas DataFrame, filtered, sorted and cut to ``top``.
+
+    String filters take a value, an fnmatch pattern (``"antmaze-*"``) or a list. ``sort`` is
+    ``score``, ``return``, ``created``, ``id``, ``trial``, ``seed`` or any manifest column
+    (nulls last). ``columns=None`` gives the default columns; pass a list for others (e.g.
+    ``hp.iql.expectile``).
+    """
+    reg = registry_for(zoo, revision)
+    return reg.list(algorithm=algorithm, dataset=dataset, collection=collection,
+                    expert_source=expert_source, min_score=min_score, max_score=max_score,
+                    sort=sort, ascending=ascending, top=top, columns=columns)
+
+
+def info(policy_id: str, *, zoo: str | Path | None = None, revision: str | None = None) -> PolicyInfo:
+    """Config, provenance, scores and files of a published policy (verified)."""
+    return _registry(policy_id, zoo, revision).info(policy_id)
+
+
+def publish(run_dirs: str | Path | Sequence[str | Path], *, zoo: str | Path | None = None,
+            policy_id: str | None = None, aliases: Sequence[str] = (), overwrite: bool = False,
+            verify: bool = True) -> list[str]:
+    """Publish run directories into a local zoo, atomically (all or nothing).
+
+    Args:
+        run_dirs: one run directory (model.safetensors, config.json, provenance.json) or many.
+        zoo: local zoo folder (default ``$JUMPSTART_ZOO_HOME/zoo``).
+        policy_id: explicit id (one run only); default ``<algo>/<dataset>/trial-<n>|seed-<k>``.
+        aliases: aliases (``best``, ``p95``) this policy takes over in its algorithm/dataset.
+        overwrite: replace already-published ids.
+        verify: rebuild each policy through its backend before publishing.
+
+    Returns:
+        The published ids.
+
+    Raises:
+        ArtifactError, InvalidPolicyId, PolicyExists, ManifestError: nothing is published.
+    """
+    from .registry.publish import prepare_run, publish_runs
+
+    dirs = [run_dirs] if isinstance(run_dirs, (str, Path)) else list(run_dirs)
+    if policy_id is not None and len(dirs) != 1:
+        from .errors import InvalidPolicyId
+
+        raise InvalidPolicyId(policy_id, "id", "an explicit policy_id needs exactly one run dir")
+    prepared = [prepare_run(d, policy_id=policy_id, aliases=aliases, verify=verify) for d in dirs]
+    return publish_runs(prepared, zoo, overwrite=overwrite)

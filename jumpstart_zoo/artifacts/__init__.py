@@ -1,0 +1,1 @@
+"""Artifact folders: files, provenance and model cards."""

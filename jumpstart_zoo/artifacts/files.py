@@ -1,0 +1,257 @@
+"""The artifact folder: ``model.safetensors`` + ``config.json`` + ``provenance.json`` (+ card).
+
+A *run directory* is what training writes: the first three files. Publishing adds the model
+card (``README.md``) and records every file's sha256 in the manifest. Nothing here unpickles:
+weights are safetensors, everything else JSON.
+
+``config.json`` (schema 1)::
+
+    {"schema_version": 1, "algorithm": "iql", "backend": "d3rlpy",
+     "backend_config": {...},        # what rebuilds the module (d3rlpy LearnableConfigWithShape)
+     "hyperparameters": {...},       # the study-level hyperparameters of this run
+     "observation_shape": [17],
+     "action_space": {"type": "box", "shape": [6], "low": [...], "high": [...]}
+                   | {"type": "discrete", "n": 18},
+     "preprocessing": {"recipe": "identity", "params": {}},
+     "inference": {...}}             # e.g. DT's target_return and action sampler
+
+``provenance.json`` (schema 1) records the dataset (name, Minari id, content sha256), the env
+specs (collection and eval, Gymnasium JSON), library versions, code commit, seed, trial number,
+search algorithm, gradient steps, epochs, wall time, ``created_at`` and, once evaluated,
+``evaluation`` (protocol, per-episode returns and seeds, normalized score).
+
+The safetensors header metadata carries ``config_sha256``, the sha256 of ``config.json``'s
+bytes, so weights cannot be paired with another config unnoticed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from .. import catalog, ids
+from ..errors import ArtifactError, DatasetNotFound, IntegrityError
+from ..hashing import canonical_json, sha256_bytes
+
+__all__ = [
+    "CONFIG_SCHEMA_VERSION",
+    "PROVENANCE_SCHEMA_VERSION",
+    "MODEL_FILE",
+    "CONFIG_FILE",
+    "PROVENANCE_FILE",
+    "CARD_FILE",
+    "RUN_FILES",
+    "validate_config",
+    "validate_provenance",
+    "write_run",
+    "read_json",
+    "read_run",
+    "read_tensors",
+    "safetensors_metadata",
+]
+
+CONFIG_SCHEMA_VERSION = 1
+PROVENANCE_SCHEMA_VERSION = 1
+MODEL_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+PROVENANCE_FILE = "provenance.json"
+CARD_FILE = "README.md"
+RUN_FILES = (MODEL_FILE, CONFIG_FILE, PROVENANCE_FILE)
+
+_CONFIG_KEYS = {"schema_version", "algorithm", "backend", "backend_config", "hyperparameters",
+                "observation_shape", "action_space", "preprocessing", "inference"}
+_PROVENANCE_REQUIRED = {"schema_version", "dataset", "env_spec", "libraries", "seed",
+                        "created_at"}
+
+
+def validate_config(cfg: Any, where: str) -> dict[str, Any]:
+    """Check a config.json document; return it.
+
+    Raises:
+        ArtifactError: not a dict, wrong schema version, missing/unknown keys, unknown
+            algorithm, or a malformed action space.
+    """
+    if not isinstance(cfg, dict):
+        raise ArtifactError(where, "config.json must hold a JSON object")
+    if cfg.get("schema_version") != CONFIG_SCHEMA_VERSION:
+        raise ArtifactError(where, f"config schema_version {cfg.get('schema_version')!r} is not "
+                                   f"{CONFIG_SCHEMA_VERSION}")
+    missing = _CONFIG_KEYS - set(cfg)
+    if missing:
+        raise ArtifactError(where, f"config.json lacks {sorted(missing)}")
+    unknown = set(cfg) - _CONFIG_KEYS
+    if unknown:
+        raise ArtifactError(where, f"config.json has unknown keys {sorted(unknown)}")
+    if cfg["algorithm"] not in ids.ALGORITHMS:
+        raise ArtifactError(where, f"unknown algorithm '{cfg['algorithm']}'; valid: "
+                                   + ", ".join(ids.ALGORITHMS))
+    space = cfg["action_space"]
+    if not isinstance(space, dict) or space.get("type") not in ("box", "discrete"):
+        raise ArtifactError(where, "action_space must be {'type': 'box'|'discrete', ...}")
+    if space["type"] == "box" and not {"shape", "low", "high"} <= set(space):
+        raise ArtifactError(where, "a box action_space needs shape, low and high")
+    if space["type"] == "discrete" and not isinstance(space.get("n"), int):
+        raise ArtifactError(where, "a discrete action_space needs an integer n")
+    shape = cfg["observation_shape"]
+    if not (isinstance(shape, list) and shape and all(isinstance(d, int) and d > 0 for d in shape)):
+        raise ArtifactError(where, f"observation_shape must be a list of positive ints, got {shape!r}")
+    if not isinstance(cfg["hyperparameters"], dict):
+        raise ArtifactError(where, "hyperparameters must be a JSON object")
+    prep = cfg["preprocessing"]
+    if not isinstance(prep, dict) or "recipe" not in prep:
+        raise ArtifactError(where, "preprocessing must be {'recipe': <id>, 'params': {...}}")
+    return cfg
+
+
+def validate_provenance(prov: Any, where: str) -> dict[str, Any]:
+    """Check a provenance.json document; return it.
+
+    Raises:
+        ArtifactError: not a dict, wrong schema version, missing keys, or a dataset that is not
+            in the catalog.
+    """
+    if not isinstance(prov, dict):
+        raise ArtifactError(where, "provenance.json must hold a JSON object")
+    if prov.get("schema_version") != PROVENANCE_SCHEMA_VERSION:
+        raise ArtifactError(where, f"provenance schema_version {prov.get('schema_version')!r} "
+                                   f"is not {PROVENANCE_SCHEMA_VERSION}")
+    missing = _PROVENANCE_REQUIRED - set(prov)
+    if missing:
+        raise ArtifactError(where, f"provenance.json lacks {sorted(missing)}")
+    ds = prov["dataset"]
+    if not isinstance(ds, dict) or "name" not in ds:
+        raise ArtifactError(where, "provenance dataset must be {'name': <short name>, ...}")
+    try:
+        catalog.get(ds["name"])
+    except DatasetNotFound as exc:
+        raise ArtifactError(where, str(exc)) from None
+    for key in ("trial", "seed"):
+        v = prov.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
+            raise ArtifactError(where, f"provenance {key} must be a non-negative integer, got {v!r}")
+    return prov
+
+
+def read_json(path: Path) -> Any:
+    """Parse a JSON file, raising ArtifactError (naming the file) on bad JSON."""
+    try:
+        return json.loads(path.read_bytes())
+    except FileNotFoundError:
+        raise ArtifactError(str(path), "file is missing") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ArtifactError(str(path), f"not valid JSON: {exc}") from None
+
+
+def write_run(
+    out_dir: str | Path,
+    tensors: Mapping[str, Any],
+    config: Mapping[str, Any],
+    provenance: Mapping[str, Any],
+) -> Path:
+    """Write a run directory atomically: all three files appear together or not at all.
+
+    Args:
+        out_dir: target folder; must not exist yet (or be empty).
+        tensors: flat ``{"<module>.<param>": torch.Tensor}``.
+        config: the config.json document (validated here).
+        provenance: the provenance.json document (validated here).
+
+    Returns:
+        The run directory.
+
+    Raises:
+        ArtifactError: invalid config/provenance, or ``out_dir`` exists and is not empty.
+    """
+    from safetensors.torch import save_file
+
+    out = Path(out_dir)
+    validate_config(dict(config), str(out / CONFIG_FILE))
+    validate_provenance(dict(provenance), str(out / PROVENANCE_FILE))
+    if out.exists() and any(out.iterdir()):
+        raise ArtifactError(str(out), "run directory exists and is not empty")
+    config_bytes = canonical_json(dict(config))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".incomplete", dir=out.parent))
+    try:
+        flat = {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}
+        save_file(flat, str(tmp / MODEL_FILE),
+                  metadata={"format": "jumpstart-zoo", "config_sha256": sha256_bytes(config_bytes),
+                            "backend": str(config["backend"])})
+        (tmp / CONFIG_FILE).write_bytes(config_bytes)
+        (tmp / PROVENANCE_FILE).write_bytes(canonical_json(dict(provenance)))
+        if out.exists():
+            out.rmdir()
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def read_run(folder: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Read and validate ``config.json`` and ``provenance.json`` of a run/artifact folder.
+
+    Raises:
+        ArtifactError: a file is missing or malformed.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ArtifactError(str(folder), "not a directory")
+    for name in RUN_FILES:
+        if not (folder / name).is_file():
+            raise ArtifactError(str(folder), f"missing {name} (a run directory holds "
+                                             + ", ".join(RUN_FILES) + ")")
+    config = validate_config(read_json(folder / CONFIG_FILE), str(folder / CONFIG_FILE))
+    provenance = validate_provenance(read_json(folder / PROVENANCE_FILE),
+                                     str(folder / PROVENANCE_FILE))
+    return config, provenance
+
+
+def safetensors_metadata(data: bytes, where: str) -> dict[str, str]:
+    """The ``__metadata__`` of a safetensors file held in memory.
+
+    Raises:
+        ArtifactError: the bytes are not a safetensors file.
+    """
+    if len(data) < 8:
+        raise ArtifactError(where, "not a safetensors file (too short)")
+    n = int.from_bytes(data[:8], "little")
+    if n <= 0 or 8 + n > len(data):
+        raise ArtifactError(where, "not a safetensors file (bad header length)")
+    try:
+        header = json.loads(data[8:8 + n])
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise ArtifactError(where, "not a safetensors file (header is not JSON)") from None
+    meta = header.get("__metadata__") or {}
+    return {str(k): str(v) for k, v in meta.items()}
+
+
+def read_tensors(model_bytes: bytes, config_bytes: bytes, where: str) -> dict[str, Any]:
+    """Load safetensors weights from verified bytes and check they belong to this config.
+
+    The bytes are the ones whose sha256 was checked, so nothing can swap the file between
+    verification and use.
+
+    Raises:
+        IntegrityError: the header's ``config_sha256`` is not the sha256 of ``config_bytes``.
+        ArtifactError: the bytes are not a safetensors file.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load
+
+    meta = safetensors_metadata(model_bytes, where)
+    expected = meta.get("config_sha256", "")
+    actual = sha256_bytes(config_bytes)
+    if expected != actual:
+        raise IntegrityError(where, expected, actual,
+                             detail=f"its header records config sha256 {expected or '(none)'} "
+                                    f"but config.json hashes to {actual}")
+    try:
+        return load(model_bytes)
+    except (SafetensorError, ValueError) as exc:
+        raise ArtifactError(where, f"not a readable safetensors file: {exc}") from None

@@ -1,0 +1,171 @@
+"""Policies over d3rlpy algorithms: Q-learning-style ones and the batched stateful DT."""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import numpy as np
+
+from ..policy import Policy
+
+__all__ = ["D3rlpyPolicy", "DecisionTransformerPolicy"]
+
+
+def _as_input(obs: np.ndarray) -> np.ndarray:
+    """d3rlpy input dtype: images stay uint8 (the encoder scales them), the rest float32."""
+    return obs if obs.dtype == np.uint8 else obs.astype(np.float32, copy=False)
+
+
+class D3rlpyPolicy(Policy):
+    """A stateless d3rlpy policy: ``predict`` (greedy) or ``sample_action`` (stochastic)."""
+
+    def __init__(self, algo: Any, config: dict[str, Any], *, policy_id: str | None = None,
+                 files: dict[str, str] | None = None):
+        super().__init__(config, policy_id=policy_id, files=files)
+        self._algo = algo
+
+    def _act(self, obs: np.ndarray, rewards: np.ndarray | None, deterministic: bool) -> np.ndarray:
+        x = _as_input(obs)
+        out = self._algo.predict(x) if deterministic else self._algo.sample_action(x)
+        return out.astype(np.int64) if self.is_discrete else out.astype(np.float32, copy=False)
+
+    def to_d3rlpy(self) -> Any:
+        """The d3rlpy algorithm itself (same object: fine-tuning changes this policy too)."""
+        return self._algo
+
+
+class _History:
+    """One row's context, exactly as d3rlpy's ``StatefulTransformerWrapper`` keeps it."""
+
+    def __init__(self, context_size: int, target_return: float, pad_action: Any):
+        self.pad_action = pad_action
+        self.target_return = target_return
+        self.observations: deque[np.ndarray] = deque(maxlen=context_size)
+        self.actions: deque[Any] = deque([pad_action], maxlen=context_size)
+        self.rewards: deque[float] = deque(maxlen=context_size)
+        self.returns_to_go: deque[float] = deque(maxlen=context_size)
+        self.timesteps: deque[int] = deque(maxlen=context_size)
+        self.timestep = 1
+        self.return_rest = target_return
+
+    def reset(self) -> None:
+        self.observations.clear()
+        self.actions.clear()
+        self.rewards.clear()
+        self.returns_to_go.clear()
+        self.timesteps.clear()
+        self.actions.append(self.pad_action)
+        self.timestep = 1
+        self.return_rest = self.target_return
+
+
+class DecisionTransformerPolicy(Policy):
+    """Decision Transformer over a batch of episodes, each row with its own context.
+
+    Each row reproduces d3rlpy's ``StatefulTransformerWrapper`` (same context update, same
+    returns-to-go bookkeeping, same padding), but all rows go through the transformer in one
+    forward pass. The target return comes from ``config["inference"]["target_return"]``.
+    Pass ``rewards`` (the reward received on arriving at each observation; 0 after a reset)
+    to every ``act`` call.
+    """
+
+    stateful = True
+
+    def __init__(self, algo: Any, config: dict[str, Any], *, policy_id: str | None = None,
+                 files: dict[str, str] | None = None):
+        super().__init__(config, policy_id=policy_id, files=files)
+        self._algo = algo
+        inference = config["inference"]
+        self.target_return = float(inference["target_return"])
+        self.action_sampler = str(inference.get("action_sampler", "identity"))
+        self._context = int(algo.config.context_size)
+        self._max_timestep = int(algo.config.max_timestep)
+        self._pad: Any = 0 if self.is_discrete else np.zeros(algo.impl.action_size, dtype=np.float32)
+        self._rows: list[_History] = []
+        self._rng = np.random.default_rng(0)
+
+    def seed(self, seed: int) -> None:
+        """Seed the softmax sampler used by ``deterministic=False`` on discrete actions."""
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, mask: Any = None) -> None:
+        """Clear the context of all rows, or of the rows where ``mask`` is True."""
+        if mask is None:
+            self._rows = []
+            return
+        for i, flag in enumerate(np.asarray(mask, dtype=bool).reshape(-1)):
+            if flag and i < len(self._rows):
+                self._rows[i].reset()
+
+    def _ensure_rows(self, batch: int) -> None:
+        if len(self._rows) not in (0, batch):
+            from ..errors import SpaceMismatchError
+
+            raise SpaceMismatchError(len(self._rows), batch,
+                                     "batch size changed mid-episode; call reset() first")
+        if not self._rows:
+            self._rows = [_History(self._context, self.target_return, self._pad)
+                          for _ in range(batch)]
+
+    def _act(self, obs: np.ndarray, rewards: np.ndarray | None, deterministic: bool) -> np.ndarray:
+        import torch
+        from d3rlpy.algos.transformer.inputs import TorchTransformerInput, TransformerInput
+
+        batch = obs.shape[0]
+        self._ensure_rows(batch)
+        r = np.zeros(batch) if rewards is None else rewards
+        cfg = self._algo.config
+        device = self._algo.impl.device
+        inputs = []
+        for i, row in enumerate(self._rows):
+            reward = float(r[i])
+            row.observations.append(_as_input(obs[i]))
+            row.rewards.append(reward)
+            row.returns_to_go.append(row.return_rest - reward)
+            row.timesteps.append(row.timestep)
+            inpt = TransformerInput(
+                observations=np.array(row.observations),
+                actions=np.array(row.actions),
+                rewards=np.array(row.rewards).reshape((-1, 1)),
+                returns_to_go=np.array(row.returns_to_go).reshape((-1, 1)),
+                timesteps=np.array(row.timesteps),
+            )
+            inputs.append(TorchTransformerInput.from_numpy(
+                inpt=inpt, context_size=self._context, device=device,
+                observation_scaler=cfg.observation_scaler, action_scaler=cfg.action_scaler,
+                reward_scaler=cfg.reward_scaler))
+        impl = self._algo.impl
+        impl.modules.set_eval()
+        with torch.no_grad():
+            out = impl.modules.transformer(
+                torch.cat([x.observations for x in inputs]),
+                torch.cat([x.actions for x in inputs]),
+                torch.cat([x.returns_to_go for x in inputs]),
+                torch.cat([x.timesteps for x in inputs]),
+                1 - torch.cat([x.masks for x in inputs]),
+            )
+            if self.is_discrete:
+                logits = out[1][:, -1].cpu().numpy()
+                if deterministic:
+                    actions: np.ndarray = logits.argmax(axis=1).astype(np.int64)
+                else:
+                    z = logits - logits.max(axis=1, keepdims=True)
+                    p = np.exp(z) / np.exp(z).sum(axis=1, keepdims=True)
+                    actions = np.array([self._rng.choice(p.shape[1], p=pi) for pi in p],
+                                       dtype=np.int64)
+            else:
+                a = out[:, -1]
+                if cfg.action_scaler:
+                    a = cfg.action_scaler.reverse_transform(a)
+                actions = a.cpu().numpy().astype(np.float32)
+        for i, row in enumerate(self._rows):
+            row.actions[-1] = int(actions[i]) if self.is_discrete else actions[i]
+            row.actions.append(row.pad_action)
+            row.timestep = min(row.timestep + 1, self._max_timestep)
+            row.return_rest -= float(r[i])
+        return actions
+
+    def to_d3rlpy(self) -> Any:
+        """The d3rlpy Decision Transformer itself."""
+        return self._algo

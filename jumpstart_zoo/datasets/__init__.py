@@ -1,0 +1,1 @@
+"""Datasets: Minari access, the offline demo suite, conversion to d3rlpy, BCP's filter."""

@@ -1,0 +1,172 @@
+"""The offline demo suite: Minari datasets this project generates itself, seeded.
+
+Every dataset is recorded with Minari's ``DataCollector`` on a real Gymnasium env and written
+with ``create_dataset`` and full metadata (env spec, eval env spec, reference scores, algorithm
+name, code permalink, requirements, author), in the ``jumpstart-demo`` namespace so it is never
+mistaken for the study's data. The catalog lists them as collection ``Demo``.
+
+- ``demo-invertedpendulum-expert``: InvertedPendulum-v5, a hand-tuned linear stabilizing
+  controller with small Gaussian action noise;
+- ``demo-invertedpendulum-medium``: the same controller with large noise and 25% random actions;
+- ``demo-cartpole-scripted``: CartPole-v1, a linear bang-bang controller with 5% random actions
+  (discrete actions, for the discrete algorithm variants).
+
+Same arguments and seed → same content hash (:func:`~jumpstart_zoo.datasets.minari_io.content_sha256`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .. import catalog
+from ..errors import DatasetNotFound
+from ..versions import code_commit, package_version
+from .minari_io import content_sha256, minari_home
+
+__all__ = ["DemoSpec", "DEMO_SPECS", "generate", "generate_all"]
+
+Controller = Callable[[np.ndarray, np.random.Generator], Any]
+
+
+def _pendulum(noise: float, random_prob: float) -> Controller:
+    def act(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        x, theta, xdot, thetadot = obs
+        if rng.random() < random_prob:
+            return rng.uniform(-3.0, 3.0, size=1).astype(np.float32)
+        a = 1.0 * x + 10.0 * theta + 0.5 * xdot + 2.0 * thetadot + rng.normal(0.0, noise)
+        return np.clip(np.array([a], dtype=np.float32), -3.0, 3.0)
+
+    return act
+
+
+def _cartpole(random_prob: float) -> Controller:
+    def act(obs: np.ndarray, rng: np.random.Generator) -> int:
+        if rng.random() < random_prob:
+            return int(rng.integers(2))
+        x, xdot, theta, thetadot = obs
+        return int(theta + 0.5 * thetadot + 0.05 * x + 0.1 * xdot > 0)
+
+    return act
+
+
+@dataclass(frozen=True)
+class DemoSpec:
+    """How one demo dataset is generated.
+
+    Attributes:
+        dataset: catalog short name.
+        env_id: Gymnasium env id.
+        controller: ``(obs, rng) -> action``.
+        algorithm_name: recorded in Minari metadata.
+        n_episodes: default episode count.
+        description: recorded in Minari metadata.
+    """
+
+    dataset: str
+    env_id: str
+    controller: Controller
+    algorithm_name: str
+    n_episodes: int
+    description: str
+
+
+DEMO_SPECS: dict[str, DemoSpec] = {
+    s.dataset: s
+    for s in (
+        DemoSpec("demo-invertedpendulum-expert", "InvertedPendulum-v5", _pendulum(0.05, 0.0),
+                 "scripted-linear-controller", 20,
+                 "InvertedPendulum-v5 balanced by a linear state-feedback controller "
+                 "(gains 1, 10, 0.5, 2 on x, theta, xdot, thetadot), Gaussian noise 0.05."),
+        DemoSpec("demo-invertedpendulum-medium", "InvertedPendulum-v5", _pendulum(1.0, 0.25),
+                 "scripted-linear-controller-noisy", 20,
+                 "The expert controller with noise 1.0 and 25% uniformly random actions."),
+        DemoSpec("demo-cartpole-scripted", "CartPole-v1", _cartpole(0.05),
+                 "scripted-bang-bang-controller", 20,
+                 "CartPole-v1 driven by the sign of a linear function of the state, 5% random "
+                 "actions."),
+    )
+}
+
+
+def _requirements() -> list[str]:
+    out = []
+    for pkg in ("gymnasium", "mujoco", "minari"):
+        v = package_version(pkg)
+        if v:
+            out.append(f"{pkg}=={v}")
+    return out
+
+
+def generate(name: str, *, n_episodes: int | None = None, seed: int = 0,
+             max_episode_steps: int | None = None, overwrite: bool = False) -> Any:
+    """Generate one demo dataset (or open it if it already exists with the same content).
+
+    Args:
+        name: a ``Demo`` catalog short name (see :data:`DEMO_SPECS`).
+        n_episodes: episodes to record (default: the spec's).
+        seed: episode ``i`` resets with ``seed + i``; actions draw from ``default_rng(seed)``.
+        max_episode_steps: override the env's time limit (tiny test datasets); recorded in the
+            dataset's env spec.
+        overwrite: replace an existing dataset of that id.
+
+    Returns:
+        The ``minari.MinariDataset``.
+
+    Raises:
+        DatasetNotFound: ``name`` is not a demo dataset.
+    """
+    import gymnasium as gym
+    import minari
+    from minari import DataCollector
+
+    if name not in DEMO_SPECS:
+        raise DatasetNotFound(name, list(DEMO_SPECS))
+    spec = DEMO_SPECS[name]
+    entry = catalog.get(name)
+    episodes = spec.n_episodes if n_episodes is None else int(n_episodes)
+    if episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {episodes}")
+    with minari_home():
+        if entry.minari_id in minari.list_local_datasets():
+            if not overwrite:
+                return minari.load_dataset(entry.minari_id)
+            minari.delete_dataset(entry.minari_id)
+        kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
+        env = DataCollector(gym.make(spec.env_id, **kwargs), record_infos=False)
+        rng = np.random.default_rng(seed)
+        try:
+            for ep in range(episodes):
+                obs, _ = env.reset(seed=seed + ep)
+                done = False
+                while not done:
+                    obs, _, terminated, truncated, _ = env.step(spec.controller(obs, rng))
+                    done = terminated or truncated
+            # Both envs pay 1 per step, so the best possible return is the time limit: an exact
+            # ref_max_score. ref_min_score is left to Minari's seeded random-policy estimate.
+            limit = env.spec.max_episode_steps if env.spec else None
+            dataset = env.create_dataset(
+                dataset_id=entry.minari_id,
+                eval_env=gym.make(spec.env_id, **kwargs).spec,
+                algorithm_name=spec.algorithm_name,
+                author="JumpStart Zoo",
+                author_email="maintainers@jumpstart-zoo.invalid",
+                code_permalink=f"jumpstart-zoo:jumpstart_zoo/datasets/demo.py@{code_commit() or 'unknown'}",
+                ref_max_score=float(limit) if limit else None,
+                ref_min_score=None,
+                num_episodes_average_score=100,
+                description=f"{spec.description} Seed {seed}, {episodes} episodes.",
+                requirements=_requirements(),
+            )
+        finally:
+            env.close()
+    return dataset
+
+
+def generate_all(*, seed: int = 0, n_episodes: int | None = None) -> dict[str, str]:
+    """Generate every demo dataset; returns ``{name: content sha256}``."""
+    return {name: content_sha256(generate(name, seed=seed, n_episodes=n_episodes))
+            for name in DEMO_SPECS}

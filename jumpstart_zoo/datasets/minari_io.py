@@ -1,0 +1,98 @@
+"""Loading Minari datasets by catalog name, and their content hash.
+
+Real Minari access (``minari.load_dataset(id, download=True)``) is the path for the study's
+datasets; machines without internet use the locally generated demo suite through the very same
+call. The datasets root is ``MINARI_DATASETS_PATH`` when set, else ``$JUMPSTART_ZOO_HOME/minari``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import catalog
+from ..paths import zoo_home
+
+__all__ = ["minari_root", "minari_home", "load_dataset", "content_sha256", "episode_returns"]
+
+
+def minari_root() -> Path:
+    """Folder Minari datasets are read from and written to."""
+    env = os.environ.get("MINARI_DATASETS_PATH")
+    return Path(env) if env else zoo_home() / "minari"
+
+
+@contextlib.contextmanager
+def minari_home() -> Iterator[Path]:
+    """Point Minari at :func:`minari_root` for the duration (Minari reads the env var)."""
+    root = minari_root()
+    root.mkdir(parents=True, exist_ok=True)
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        yield root
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def load_dataset(name: str, *, download: bool = False) -> Any:
+    """Open a catalog dataset (short name or Minari id) with Minari.
+
+    Args:
+        name: catalog short name (``hopper-expert``) or Minari id.
+        download: fetch it from Minari's remote when it is not local (needs internet).
+
+    Raises:
+        DatasetNotFound: not in the catalog.
+        FileNotFoundError: not available locally and ``download`` is False; the message says how
+            to get it (``download=True``, or generate the demo suite).
+    """
+    import minari
+
+    entry = catalog.get(name)
+    with minari_home() as root:
+        local = entry.minari_id in minari.list_local_datasets()
+        if not local and not download:
+            how = ("run `jumpstart-zoo demo` (or jumpstart_zoo.datasets.demo.generate_all()) to "
+                   "generate it" if entry.collection == "Demo" else "pass download=True")
+            raise FileNotFoundError(f"dataset {entry.minari_id} is not in {root}; {how}")
+        return minari.load_dataset(entry.minari_id, download=download)
+
+
+def _update_array(h: Any, arr: Any) -> None:
+    if isinstance(arr, dict):
+        for key in sorted(arr):
+            h.update(key.encode())
+            _update_array(h, arr[key])
+        return
+    a = np.ascontiguousarray(np.asarray(arr))
+    h.update(f"{a.dtype.str}{a.shape}".encode())
+    h.update(a.tobytes())
+
+
+def content_sha256(dataset: Any) -> str:
+    """sha256 over every episode's arrays (observations, actions, rewards, terminations,
+    truncations), in episode order, with dtypes and shapes.
+
+    Independent of file format and timestamps: the same data gives the same hash.
+    """
+    h = hashlib.sha256()
+    for ep in dataset.iterate_episodes():
+        for field in ("observations", "actions", "rewards", "terminations", "truncations"):
+            h.update(field.encode())
+            _update_array(h, getattr(ep, field))
+    return h.hexdigest()
+
+
+def episode_returns(dataset: Any) -> np.ndarray:
+    """``(n_episodes,)`` float64 undiscounted return of each episode."""
+    return np.array([float(np.sum(ep.rewards)) for ep in dataset.iterate_episodes()])

@@ -1,0 +1,1 @@
+"""The Parquet manifest: schema, storage, queries."""

@@ -1,0 +1,1 @@
+"""Zoo roots, the registry, and publishing."""

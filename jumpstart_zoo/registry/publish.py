@@ -1,0 +1,292 @@
+"""Atomic publishing of run directories into a local zoo.
+
+1. Every run is validated (config, provenance, ids, dataset/action-space agreement) and, by
+   default, rebuilt through its backend so broken weights are refused — all before any write.
+2. Files are copied into ``<zoo>/.staging/<unique>/``, the model card is rendered, and each
+   file's sha256 and size are computed.
+3. Under the zoo lock (``<zoo>/.zoo.lock``): the manifest is re-read, conflicts are checked, the
+   staged folders are renamed into ``policies/...`` and the manifest is replaced in one
+   ``os.replace``. Any failure undoes the renames, so the zoo is left as it was.
+
+Two publishers at once serialize on the lock; neither loses a row.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import shutil
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from .. import catalog
+from ..artifacts.files import CARD_FILE, RUN_FILES, read_run, read_tensors
+from ..artifacts.model_card import render_card
+from ..errors import ArtifactError, InvalidPolicyId, PolicyExists, ZooNotFound
+from ..hashing import sha256_file
+from ..ids import PolicyId, format_policy_id, parse_policy_id
+from ..manifest.schema import ARTIFACT_FILES, rows_to_table, version_column
+from ..manifest.store import MANIFEST_RELPATH, read_manifest, write_manifest_atomic
+from ..versions import TRACKED_PACKAGES
+from .roots import LocalRoot, ZooRoot, open_root
+
+__all__ = ["LOCK_NAME", "STAGING_DIR", "PreparedRun", "prepare_run", "publish_runs"]
+
+LOCK_NAME = ".zoo.lock"
+STAGING_DIR = ".staging"
+LOCK_TIMEOUT_S = 600.0
+
+
+@dataclass
+class PreparedRun:
+    """A validated run ready to stage.
+
+    Attributes:
+        source: the run directory.
+        policy_id: the id it will be published under.
+        config: config.json.
+        provenance: provenance.json.
+        aliases: aliases this row will carry (moved off other rows of its algorithm/dataset).
+    """
+
+    source: Path
+    policy_id: PolicyId
+    config: dict[str, Any]
+    provenance: dict[str, Any]
+    aliases: list[str]
+
+
+def _default_selector(provenance: Mapping[str, Any]) -> str:
+    if provenance.get("trial") is not None:
+        return f"trial-{provenance['trial']}"
+    return f"seed-{provenance['seed']}"
+
+
+def prepare_run(run_dir: str | Path, *, policy_id: str | None = None,
+                aliases: Sequence[str] = (), verify: bool = True) -> PreparedRun:
+    """Validate one run directory for publishing (no writes).
+
+    The id defaults to ``<algorithm>/<dataset>/trial-<n>`` (or ``seed-<k>`` when the run has no
+    trial number).
+
+    Raises:
+        ArtifactError: missing/malformed files, weights that do not load, an action space that
+            does not match the dataset's.
+        InvalidPolicyId: an explicit id that is malformed or disagrees with the run's
+            algorithm/dataset, or an alias given as a selector.
+    """
+    src = Path(run_dir)
+    config, provenance = read_run(src)
+    entry = catalog.get(provenance["dataset"]["name"])
+    if policy_id is None:
+        text = format_policy_id(config["algorithm"], entry.dataset, _default_selector(provenance))
+    else:
+        text = policy_id
+    pid = parse_policy_id(text)
+    if pid.revision:
+        raise InvalidPolicyId(text, "revision", "a published id carries no revision")
+    if pid.kind == "alias":
+        raise InvalidPolicyId(text, "selector", "publish under trial-<n> or seed-<k>; pass the "
+                                                "alias through aliases=[...]", ["trial-0", "seed-0"])
+    if pid.algorithm != config["algorithm"] or pid.dataset != entry.dataset:
+        raise InvalidPolicyId(text, "id", f"the run is {config['algorithm']} on {entry.dataset}")
+    kind = "discrete" if config["action_space"]["type"] == "discrete" else "continuous"
+    if kind != entry.action_space:
+        raise ArtifactError(str(src), f"a {kind}-action policy cannot be published for "
+                                      f"{entry.dataset}, whose actions are {entry.action_space}")
+    for alias in aliases:
+        if parse_policy_id(format_policy_id(pid.algorithm, pid.dataset, alias)).kind != "alias":
+            raise InvalidPolicyId(alias, "selector", f"'{alias}' is not an alias")
+    if verify:
+        from ..backends import get_backend
+
+        config_bytes = (src / "config.json").read_bytes()
+        tensors = read_tensors((src / "model.safetensors").read_bytes(), config_bytes,
+                               str(src / "model.safetensors"))
+        get_backend(config["backend"]).build(config, tensors)
+    return PreparedRun(source=src, policy_id=pid, config=config, provenance=provenance,
+                       aliases=list(dict.fromkeys(aliases)))
+
+
+def _artifact_path(pid: PolicyId) -> str:
+    return f"policies/{pid.algorithm}/{pid.dataset}/{pid.selector}"
+
+
+def _row(run: PreparedRun, folder: Path) -> dict[str, Any]:
+    """Manifest row of a staged run."""
+    entry = catalog.get(run.provenance["dataset"]["name"])
+    prov = run.provenance
+    ev = prov.get("evaluation") or {}
+    row: dict[str, Any] = {
+        "policy_id": run.policy_id.base,
+        "algorithm": run.policy_id.algorithm,
+        "dataset": entry.dataset,
+        "minari_id": entry.minari_id,
+        "collection": entry.collection,
+        "expert_source": entry.expert_source,
+        "action_space": entry.action_space,
+        "selector": run.policy_id.selector,
+        "selector_kind": run.policy_id.kind,
+        "trial": prov.get("trial"),
+        "seed": prov.get("seed"),
+        "aliases": list(run.aliases),
+        "status": "published",
+        "backend": run.config["backend"],
+        "hyperparameters": run.config["hyperparameters"],
+        "search": prov.get("search"),
+        "gradient_steps": prov.get("gradient_steps"),
+        "epochs": prov.get("epochs"),
+        "wall_time_s": prov.get("wall_time_s"),
+        "dataset_sha256": prov["dataset"].get("sha256"),
+        "normalized_score": ev.get("normalized_score"),
+        "return_mean": ev.get("return_mean"),
+        "return_std": ev.get("return_std"),
+        "n_episodes": len(ev["returns"]) if ev.get("returns") is not None else ev.get("n_episodes"),
+        "protocol_id": ev.get("protocol_id"),
+        "artifact_path": _artifact_path(run.policy_id),
+        "code_commit": prov.get("code_commit"),
+        "created_at": _dt.datetime.fromisoformat(prov["created_at"]),
+    }
+    libs = prov.get("libraries", {})
+    for package in TRACKED_PACKAGES:
+        row[version_column(package)] = libs.get(package)
+    for short, name in ARTIFACT_FILES.items():
+        path = folder / name
+        row[f"{short}_sha256"] = sha256_file(path)
+        row[f"{short}_size"] = path.stat().st_size
+    return row
+
+
+def _stage(run: PreparedRun, staging: Path) -> tuple[Path, dict[str, Any]]:
+    folder = staging / uuid.uuid4().hex
+    folder.mkdir(parents=True)
+    for name in RUN_FILES:
+        shutil.copyfile(run.source / name, folder / name)
+    card = render_card(run.policy_id.base, run.config, run.provenance)
+    (folder / CARD_FILE).write_text(card, encoding="utf-8")
+    return folder, _row(run, folder)
+
+
+def _remove_staging(staging: Path) -> None:
+    try:
+        staging.rmdir()  # only when empty: another publisher may be staging too
+    except OSError:
+        pass
+
+
+def _move_aliases(table: pa.Table, runs: Sequence[PreparedRun]) -> pa.Table:
+    """Take each new run's aliases off the other rows of its algorithm/dataset."""
+    moving = {(r.policy_id.algorithm, r.policy_id.dataset): set(r.aliases) for r in runs if r.aliases}
+    if not moving or table.num_rows == 0:
+        return table
+    algos = table.column("algorithm").to_pylist()
+    dsets = table.column("dataset").to_pylist()
+    aliases = table.column("aliases").to_pylist()
+    new = [
+        [a for a in (al or []) if a not in moving.get((alg, ds), set())]
+        for alg, ds, al in zip(algos, dsets, aliases, strict=True)
+    ]
+    idx = table.column_names.index("aliases")
+    return table.set_column(idx, "aliases", pa.array(new, type=pa.list_(pa.string())))
+
+
+def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None = None, *,
+                 overwrite: bool = False) -> list[str]:
+    """Publish prepared runs into a local zoo in one manifest commit.
+
+    Args:
+        runs: from :func:`prepare_run`.
+        zoo: the local zoo (created if missing; default ``$JUMPSTART_ZOO_HOME/zoo``).
+        overwrite: replace policies whose ids are already published.
+
+    Returns:
+        The published policy ids.
+
+    Raises:
+        ZooNotFound: the zoo is not a local folder (``hf://`` zoos are read-only here).
+        PolicyExists: an id is already published and ``overwrite`` is False.
+        InvalidPolicyId: two runs share an id.
+    """
+    from filelock import FileLock
+
+    root = open_root(zoo)
+    if not isinstance(root, LocalRoot):
+        raise ZooNotFound(root.url, "hf:// zoos are read-only from this library: publish to a "
+                                    "local zoo, then upload that folder to the Hub")
+    ids = [r.policy_id.base for r in runs]
+    dupes = sorted({i for i in ids if ids.count(i) > 1})
+    if dupes:
+        raise InvalidPolicyId(dupes[0], "id", "the same id is published twice in one call")
+    if not runs:
+        return []
+    manifest_path = root.path / MANIFEST_RELPATH
+
+    def conflicts(table: pa.Table) -> list[str]:
+        present = pc.is_in(table.column("policy_id"), value_set=pa.array(ids, type=pa.string()))
+        return table.filter(present).column("policy_id").to_pylist()
+
+    if not overwrite and manifest_path.exists():
+        existing = conflicts(read_manifest(manifest_path))
+        if existing:
+            raise PolicyExists(existing[0], root.url)
+
+    root.path.mkdir(parents=True, exist_ok=True)
+    staging = root.path / STAGING_DIR
+    staged: list[tuple[PreparedRun, Path, dict[str, Any]]] = []
+    try:
+        for run in runs:
+            folder, row = _stage(run, staging)
+            staged.append((run, folder, row))
+        new_rows = rows_to_table([row for _, _, row in staged])  # validates before the lock
+        with FileLock(str(root.path / LOCK_NAME), timeout=LOCK_TIMEOUT_S):
+            table = read_manifest(manifest_path)
+            existing = conflicts(table)
+            if existing and not overwrite:
+                raise PolicyExists(existing[0], root.url)
+            _commit(root.path, table, new_rows, staged, staging, manifest_path)
+    finally:
+        for _, folder, _ in staged:
+            shutil.rmtree(folder, ignore_errors=True)
+        _remove_staging(staging)
+    return ids
+
+
+def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
+            staged: Sequence[tuple[PreparedRun, Path, dict[str, Any]]],
+            staging: Path, manifest_path: Path) -> None:
+    """Under the lock: rename staged folders into place, then replace the manifest."""
+    referenced = set(table.column("artifact_path").to_pylist())
+    moved: list[tuple[Path, Path]] = []     # (final, staged) for rollback
+    displaced: list[tuple[Path, Path]] = []  # (final, aside) old folders moved aside
+    try:
+        for run, folder, row in staged:
+            final = zoo / row["artifact_path"]
+            if final.exists():
+                aside = staging / f"old-{uuid.uuid4().hex}"
+                os.replace(final, aside)
+                if row["artifact_path"] in referenced:
+                    displaced.append((final, aside))
+                else:  # an orphan left by a publisher that crashed before its commit
+                    shutil.rmtree(aside, ignore_errors=True)
+            final.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(folder, final)
+            moved.append((final, folder))
+        keep = pc.invert(pc.is_in(table.column("policy_id"),
+                                  value_set=pa.array([r["policy_id"] for _, _, r in staged])))
+        old = _move_aliases(table.filter(keep), [r for r, _, _ in staged])
+        write_manifest_atomic(pa.concat_tables([old, new_rows]), manifest_path)
+    except BaseException:
+        for final, folder in reversed(moved):
+            if final.exists():
+                os.replace(final, folder)
+        for final, aside in displaced:
+            os.replace(aside, final)
+        raise
+    for _, aside in displaced:
+        shutil.rmtree(aside, ignore_errors=True)

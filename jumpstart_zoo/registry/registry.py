@@ -1,0 +1,231 @@
+"""The :class:`Registry`: a zoo's manifest, id resolution, verified loading and info."""
+
+from __future__ import annotations
+
+import json
+import threading
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from ..artifacts.files import (
+    CARD_FILE,
+    CONFIG_FILE,
+    MODEL_FILE,
+    PROVENANCE_FILE,
+    read_tensors,
+    validate_config,
+    validate_provenance,
+)
+from ..errors import ArtifactError, IntegrityError, PolicyNotFound, close_matches
+from ..hashing import sha256_bytes
+from ..ids import PolicyId, parse_policy_id
+from ..manifest.query import LIST_COLUMNS, filter_table, to_frame
+from ..manifest.schema import ARTIFACT_FILES
+from ..manifest.store import read_manifest
+from .roots import ZooRoot, open_root
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from ..policy import Policy
+
+__all__ = ["Registry", "PolicyInfo", "registry_for"]
+
+
+@dataclass
+class PolicyInfo:
+    """Everything the zoo knows about one policy.
+
+    Attributes:
+        policy_id: the concrete id (an alias resolved).
+        requested: the id as asked for.
+        zoo: the zoo url.
+        row: the manifest row (column → value).
+        config: config.json (verified).
+        provenance: provenance.json (verified).
+        files: ``[{"name", "path", "sha256", "size"}]`` of the artifact files.
+    """
+
+    policy_id: str
+    requested: str
+    zoo: str
+    row: dict[str, Any]
+    config: dict[str, Any]
+    provenance: dict[str, Any]
+    files: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able dict (timestamps as ISO strings)."""
+        d = asdict(self)
+        d["row"] = {k: (v.isoformat() if hasattr(v, "isoformat") else v)
+                    for k, v in self.row.items()}
+        return d
+
+
+class Registry:
+    """A zoo: its manifest (cached, re-read when the file changes) and its artifacts.
+
+    Args:
+        zoo: None (the default local zoo under ``JUMPSTART_ZOO_HOME``), a folder, or
+            ``hf://org/name``.
+        revision: revision of an ``hf://`` zoo (branch, tag or commit).
+    """
+
+    def __init__(self, zoo: str | Path | ZooRoot | None = None, revision: str | None = None):
+        self.root = open_root(zoo, revision)
+        self._table: pa.Table | None = None
+        self._key: tuple[int, int] | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def url(self) -> str:
+        """The zoo's location (folder path or ``hf://org/name``)."""
+        return self.root.url
+
+    def manifest(self) -> pa.Table:
+        """The manifest table (cached; re-read when the file's mtime or size changes)."""
+        with self._lock:
+            key = self.root.stat_key()
+            if self._table is None or key != self._key:
+                self._table = read_manifest(self.root.manifest_path())
+                self._key = key
+            return self._table
+
+    def list(self, *, columns: list[str] | None = None, **filters: Any) -> pd.DataFrame:
+        """Policies matching ``filters`` (see :func:`~jumpstart_zoo.manifest.query.filter_table`)."""
+        table = filter_table(self.manifest(), **filters)
+        return to_frame(table, columns if columns is not None else LIST_COLUMNS)
+
+    def _row(self, table: pa.Table, index: int) -> dict[str, Any]:
+        return {name: table.column(name)[index].as_py() for name in table.column_names}
+
+    def resolve(self, policy_id: str | PolicyId) -> dict[str, Any]:
+        """The manifest row a policy id (or alias) refers to.
+
+        Aliases: a row whose ``aliases`` lists it; ``best`` without an explicit alias is the
+        published row of that algorithm and dataset with the highest normalized score.
+
+        Raises:
+            InvalidPolicyId: malformed id.
+            PolicyNotFound: no such row; the error names the closest ids in the zoo.
+        """
+        pid = parse_policy_id(policy_id)
+        table = self.manifest()
+        if pid.kind == "alias":
+            return self._resolve_alias(pid, table)
+        idx = pc.index(table.column("policy_id"), pid.base).as_py()
+        if idx < 0:
+            raise PolicyNotFound(str(pid), self.url, self._suggest(pid, table))
+        row = self._row(table, idx)
+        if row["status"] != "published":
+            raise PolicyNotFound(str(pid), self.url, reason=f"its status is '{row['status']}': "
+                                                            "the run failed and has no artifact")
+        return row
+
+    def _resolve_alias(self, pid: PolicyId, table: pa.Table) -> dict[str, Any]:
+        sub = filter_table(table, algorithm=pid.algorithm, dataset=pid.dataset)
+        if sub.num_rows:
+            flags = [pid.selector in (a or []) for a in sub.column("aliases").to_pylist()]
+            tagged = sub.filter(pa.array(flags, type=pa.bool_()))
+            if tagged.num_rows:
+                return self._row(tagged, 0)
+            if pid.selector == "best":
+                scored = filter_table(sub, sort="score", top=1)
+                if scored.num_rows and scored.column("normalized_score")[0].is_valid:
+                    return self._row(scored, 0)
+        reason = (f"no policy of {pid.algorithm}/{pid.dataset} carries alias '{pid.selector}'"
+                  + (" and none has a normalized score" if pid.selector == "best" else ""))
+        raise PolicyNotFound(str(pid), self.url, self._suggest(pid, table), reason=reason)
+
+    def _suggest(self, pid: PolicyId, table: pa.Table) -> list[str]:
+        same = filter_table(table, algorithm=pid.algorithm, dataset=pid.dataset, status=None)
+        pool = same if same.num_rows else filter_table(table, algorithm=pid.algorithm, status=None)
+        if not pool.num_rows:
+            pool = table
+        ids = pool.column("policy_id").to_pylist()[:20000]
+        return close_matches(pid.base, ids)
+
+    def _read_verified(self, folder: Path, row: dict[str, Any], names: tuple[str, ...]) -> dict[str, bytes]:
+        """Read files once and check each against the manifest's sha256 and size."""
+        out: dict[str, bytes] = {}
+        lookup = {v: k for k, v in ARTIFACT_FILES.items()}
+        for name in names:
+            short = lookup[name]
+            path = folder / name
+            try:
+                data = path.read_bytes()
+            except FileNotFoundError:
+                raise ArtifactError(str(path), "file listed in the manifest is missing") from None
+            expected = row[f"{short}_sha256"]
+            actual = sha256_bytes(data)
+            if actual != expected:
+                raise IntegrityError(str(path), expected, actual)
+            if len(data) != row[f"{short}_size"]:
+                raise IntegrityError(str(path), str(row[f"{short}_size"]), str(len(data)),
+                                     detail=f"size is {len(data)} bytes, the manifest records "
+                                            f"{row[f'{short}_size']}")
+            out[name] = data
+        return out
+
+    def load(self, policy_id: str | PolicyId, *, device: str = "cpu:0") -> Policy:
+        """Load a policy by id, every file verified against the manifest first.
+
+        Raises:
+            InvalidPolicyId, PolicyNotFound: bad or unknown id.
+            IntegrityError: a file's bytes differ from the manifest's sha256 (or the weights
+                were written for another config); nothing is loaded.
+            ArtifactError: a file is missing or malformed.
+        """
+        from ..backends import get_backend
+
+        row = self.resolve(policy_id)
+        folder = self.root.fetch(row["artifact_path"])
+        data = self._read_verified(folder, row, (CONFIG_FILE, MODEL_FILE))
+        config = validate_config(json.loads(data[CONFIG_FILE]), str(folder / CONFIG_FILE))
+        tensors = read_tensors(data[MODEL_FILE], data[CONFIG_FILE], str(folder / MODEL_FILE))
+        backend = get_backend(config["backend"])
+        module = backend.build(config, tensors, device=device)
+        files = {CONFIG_FILE: row["config_sha256"], MODEL_FILE: row["model_sha256"]}
+        return backend.policy(module, config, policy_id=row["policy_id"], files=files)
+
+    def info(self, policy_id: str | PolicyId) -> PolicyInfo:
+        """Manifest row, verified config and provenance, and the file list of a policy.
+
+        Raises:
+            InvalidPolicyId, PolicyNotFound, IntegrityError, ArtifactError: as :meth:`load`.
+        """
+        row = self.resolve(policy_id)
+        folder = self.root.fetch(row["artifact_path"])
+        data = self._read_verified(folder, row, (CONFIG_FILE, PROVENANCE_FILE))
+        config = validate_config(json.loads(data[CONFIG_FILE]), str(folder / CONFIG_FILE))
+        provenance = validate_provenance(json.loads(data[PROVENANCE_FILE]),
+                                         str(folder / PROVENANCE_FILE))
+        files = [{"name": name, "path": str(folder / name), "sha256": row[f"{short}_sha256"],
+                  "size": row[f"{short}_size"]} for short, name in ARTIFACT_FILES.items()]
+        return PolicyInfo(policy_id=row["policy_id"], requested=str(policy_id), zoo=self.url,
+                          row=row, config=config, provenance=provenance, files=files)
+
+    def card(self, policy_id: str | PolicyId) -> str:
+        """The verified model card (README.md) text."""
+        row = self.resolve(policy_id)
+        folder = self.root.fetch(row["artifact_path"])
+        return self._read_verified(folder, row, (CARD_FILE,))[CARD_FILE].decode("utf-8")
+
+
+_REGISTRIES: dict[tuple[str, str | None], Registry] = {}
+_REG_LOCK = threading.Lock()
+
+
+def registry_for(zoo: str | Path | None = None, revision: str | None = None) -> Registry:
+    """A shared :class:`Registry` per (zoo, revision), so repeated ``load`` calls reuse the
+    parsed manifest."""
+    root = open_root(zoo, revision)
+    key = (root.url, root.revision)
+    with _REG_LOCK:
+        if key not in _REGISTRIES:
+            _REGISTRIES[key] = Registry(root)
+        return _REGISTRIES[key]

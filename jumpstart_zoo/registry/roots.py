@@ -1,0 +1,141 @@
+"""Zoo roots: a local folder, or a Hugging Face repo read through ``huggingface_hub``.
+
+A zoo root holds ``manifests/policies.parquet`` and one folder per policy under
+``policies/<algorithm>/<dataset>/<selector>/``. A Hugging Face zoo is a model repo with that
+layout; files come through ``hf_hub_download`` / ``snapshot_download`` with the requested
+``revision``, so the HF cache (``HF_HOME`` / ``HF_HUB_CACHE``) and ``HF_HUB_OFFLINE=1`` are
+honoured exactly as huggingface_hub implements them.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from pathlib import Path
+
+from ..errors import RevisionNotFound, ZooNotFound
+from ..manifest.store import MANIFEST_RELPATH
+from ..paths import default_zoo
+
+__all__ = ["ZooRoot", "LocalRoot", "HfRoot", "open_root", "HF_PREFIX"]
+
+HF_PREFIX = "hf://"
+
+
+class ZooRoot(ABC):
+    """Where a zoo's manifest and artifact folders are read from."""
+
+    url: str
+    revision: str | None
+    writable: bool
+
+    @abstractmethod
+    def manifest_path(self) -> Path:
+        """Local path of the manifest file (a local zoo's may not exist yet: no policies)."""
+
+    @abstractmethod
+    def fetch(self, artifact_path: str) -> Path:
+        """Local folder holding the artifact files at ``artifact_path`` (relative to the root)."""
+
+    def stat_key(self) -> tuple[int, int] | None:
+        """A cheap fingerprint of the manifest (mtime_ns, size) for cache invalidation."""
+        path = self.manifest_path()
+        if not path.exists():
+            return None
+        st = path.stat()
+        return (st.st_mtime_ns, st.st_size)
+
+
+class LocalRoot(ZooRoot):
+    """A zoo in a local folder (created on first publish)."""
+
+    writable = True
+
+    def __init__(self, path: str | Path, revision: str | None = None):
+        self.path = Path(path).expanduser().resolve()
+        self.url = str(self.path)
+        if revision is not None:
+            raise RevisionNotFound(revision, self.url, "a local zoo has no revisions; use an "
+                                                       "hf:// zoo or drop the '@revision'")
+        self.revision = None
+
+    def manifest_path(self) -> Path:
+        """``<root>/manifests/policies.parquet`` (it may not exist yet)."""
+        return self.path / MANIFEST_RELPATH
+
+    def fetch(self, artifact_path: str) -> Path:
+        """``<root>/<artifact_path>``."""
+        return self.path / artifact_path
+
+
+class HfRoot(ZooRoot):
+    """A zoo in a Hugging Face model repo, read through huggingface_hub (and its cache)."""
+
+    writable = False
+
+    def __init__(self, repo_id: str, revision: str | None = None):
+        if repo_id.count("/") != 1 or not all(repo_id.split("/")):
+            raise ZooNotFound(f"{HF_PREFIX}{repo_id}", "an hf:// zoo is 'hf://<org>/<name>'")
+        self.repo_id = repo_id
+        self.revision = revision
+        self.url = f"{HF_PREFIX}{repo_id}"
+        self._manifest: Path | None = None
+
+    def _translate(self, exc: Exception, what: str) -> Exception:
+        from huggingface_hub.errors import (
+            EntryNotFoundError,
+            LocalEntryNotFoundError,
+            RepositoryNotFoundError,
+        )
+        from huggingface_hub.errors import RevisionNotFoundError as HfRevisionNotFound
+
+        if isinstance(exc, HfRevisionNotFound):
+            return RevisionNotFound(self.revision or "main", self.url, "no such revision on the Hub")
+        if isinstance(exc, RepositoryNotFoundError):
+            return ZooNotFound(self.url, "no such repository on the Hub (or it is private)")
+        if isinstance(exc, LocalEntryNotFoundError):
+            rev = self.revision or "main"
+            return ZooNotFound(self.url, f"{what} of revision '{rev}' is not in the local Hugging "
+                                         "Face cache and the Hub cannot be reached (HF_HUB_OFFLINE "
+                                         "or no network)")
+        if isinstance(exc, EntryNotFoundError):
+            return ZooNotFound(self.url, f"{what} is not in the repository")
+        return exc
+
+    def manifest_path(self) -> Path:
+        """The manifest file, downloaded (or found in the HF cache) once per root object."""
+        if self._manifest is None:
+            from huggingface_hub import hf_hub_download
+
+            try:
+                self._manifest = Path(hf_hub_download(self.repo_id, MANIFEST_RELPATH,
+                                                      revision=self.revision))
+            except Exception as exc:
+                raise self._translate(exc, MANIFEST_RELPATH) from None
+        return self._manifest
+
+    def fetch(self, artifact_path: str) -> Path:
+        """The artifact folder inside the repo snapshot (downloaded or from the cache)."""
+        from huggingface_hub import snapshot_download
+
+        try:
+            snap = snapshot_download(self.repo_id, revision=self.revision,
+                                     allow_patterns=[f"{artifact_path}/*"])
+        except Exception as exc:
+            raise self._translate(exc, artifact_path) from None
+        folder = Path(snap) / artifact_path
+        if not folder.is_dir():
+            raise ZooNotFound(self.url, f"{artifact_path} is listed in the manifest but not in "
+                                        f"the snapshot of revision '{self.revision or 'main'}'")
+        return folder
+
+
+def open_root(zoo: str | Path | ZooRoot | None = None, revision: str | None = None) -> ZooRoot:
+    """A zoo root from a spec: None (the default local zoo), a path, or ``hf://org/name``."""
+    if isinstance(zoo, ZooRoot):
+        return zoo
+    if zoo is None:
+        return LocalRoot(default_zoo(), revision)
+    text = str(zoo)
+    if text.startswith(HF_PREFIX):
+        return HfRoot(text[len(HF_PREFIX):], revision)
+    return LocalRoot(text, revision)

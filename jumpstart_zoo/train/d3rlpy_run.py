@@ -1,0 +1,175 @@
+"""Train a d3rlpy algorithm on a catalog dataset and write its run directory.
+
+This is the small, direct training path (used by the demo and the tests): explicit d3rlpy
+config keyword arguments and a gradient-step budget. BCP is BC on the episodes at or above
+the ``train_percentile``-th return percentile, a real filter on the dataset.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import catalog
+from ..artifacts.files import write_run
+from ..artifacts.provenance import make_config, make_provenance
+from ..backends import backend_for
+from ..backends.d3rlpy_backend import d3rlpy_config_type
+from ..datasets.convert import ConvertedDataset, to_mdp_dataset, top_percentile_episodes
+from ..datasets.minari_io import content_sha256, load_dataset
+
+__all__ = ["TrainedRun", "quiet_d3rlpy", "make_d3rlpy_config", "train", "export_run"]
+
+
+@dataclass
+class TrainedRun:
+    """A trained algorithm and the facts its artifact records.
+
+    Attributes:
+        algorithm: study algorithm name.
+        dataset: catalog short name.
+        algo: the trained d3rlpy algorithm.
+        data: the converted (and, for BCP, filtered) training data.
+        hyperparameters: study-level hyperparameters of the run.
+        seed: training seed.
+        gradient_steps: gradient steps run.
+        wall_time_s: training wall time (s).
+        dataset_sha256: content hash of the full Minari dataset.
+        env_spec: the dataset's collection env spec JSON.
+        eval_env_spec: the dataset's eval env spec JSON.
+        inference: inference settings (DT's target return).
+        extra: further provenance facts.
+    """
+
+    algorithm: str
+    dataset: str
+    algo: Any
+    data: ConvertedDataset
+    hyperparameters: dict[str, Any]
+    seed: int
+    gradient_steps: int
+    wall_time_s: float
+    dataset_sha256: str
+    env_spec: str | None
+    eval_env_spec: str | None
+    inference: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def quiet_d3rlpy() -> None:
+    """Silence d3rlpy's per-step structlog output (warnings still show)."""
+    import structlog
+
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+
+
+def make_d3rlpy_config(algorithm: str, action_kind: str, kwargs: dict[str, Any] | None = None) -> Any:
+    """The d3rlpy config object implementing a study algorithm, from config keyword arguments.
+
+    Raises:
+        UnknownAlgorithm: no d3rlpy variant for (algorithm, action kind).
+        TypeError: a keyword is not a field of that d3rlpy config.
+    """
+    import d3rlpy
+
+    ctype = d3rlpy_config_type(algorithm, action_kind)
+    classes = {
+        "bc": d3rlpy.algos.BCConfig, "bcq": d3rlpy.algos.BCQConfig, "cql": d3rlpy.algos.CQLConfig,
+        "decision_transformer": d3rlpy.algos.DecisionTransformerConfig,
+        "iql": d3rlpy.algos.IQLConfig, "rebrac": d3rlpy.algos.ReBRACConfig,
+        "discrete_bc": d3rlpy.algos.DiscreteBCConfig, "discrete_bcq": d3rlpy.algos.DiscreteBCQConfig,
+        "discrete_cql": d3rlpy.algos.DiscreteCQLConfig,
+        "discrete_decision_transformer": d3rlpy.algos.DiscreteDecisionTransformerConfig,
+    }
+    return classes[ctype](**(kwargs or {}))
+
+
+def train(
+    algorithm: str,
+    dataset: str,
+    *,
+    n_steps: int,
+    seed: int = 0,
+    d3rlpy_kwargs: dict[str, Any] | None = None,
+    train_percentile: float | None = None,
+    target_return: float | None = None,
+    show_progress: bool = False,
+) -> TrainedRun:
+    """Train one d3rlpy algorithm on a catalog dataset (which must be available locally).
+
+    Args:
+        algorithm: study algorithm (``bc``, ``bcp``, ``bcq``, ``cql``, ``dt``, ``iql``, ``rebrac``).
+        dataset: catalog short name or Minari id.
+        n_steps: gradient steps.
+        seed: seeds Python, NumPy and torch through ``d3rlpy.seed``.
+        d3rlpy_kwargs: keyword arguments of the d3rlpy config.
+        train_percentile: BCP only: keep episodes at or above this return percentile
+            (default 0 = all).
+        target_return: DT only: the return to condition on (default: best dataset return).
+        show_progress: d3rlpy's tqdm bar.
+
+    Raises:
+        UnknownAlgorithm: the algorithm has no d3rlpy variant for the dataset's action space.
+        ValueError: ``n_steps`` < 1, or ``train_percentile`` given for another algorithm.
+    """
+    import d3rlpy
+
+    if n_steps < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    entry = catalog.get(dataset)
+    backend_for(algorithm)
+    config = make_d3rlpy_config(algorithm, entry.action_space, d3rlpy_kwargs)
+    if train_percentile is not None and algorithm != "bcp":
+        raise ValueError(f"train_percentile is a BCP hyperparameter, not {algorithm}'s")
+    quiet_d3rlpy()
+    minari_ds = load_dataset(entry.dataset)
+    returns = np.array([float(np.sum(ep.rewards)) for ep in minari_ds.iterate_episodes()])
+    hyperparameters = dict(d3rlpy_kwargs or {})
+    extra: dict[str, Any] = {}
+    indices = None
+    if algorithm == "bcp":
+        pct = 0.0 if train_percentile is None else float(train_percentile)
+        indices = top_percentile_episodes(returns, pct)
+        hyperparameters["train_percentile"] = pct
+        extra["bcp_kept_episodes"] = len(indices)
+        extra["bcp_total_episodes"] = int(returns.size)
+    data = to_mdp_dataset(minari_ds, indices)
+    inference: dict[str, Any] = {}
+    if algorithm == "dt":
+        inference["target_return"] = float(returns.max() if target_return is None else target_return)
+    d3rlpy.seed(seed)
+    algo = config.create(device="cpu:0")
+    t0 = time.perf_counter()
+    algo.fit(data.mdp, n_steps=n_steps, n_steps_per_epoch=n_steps, show_progress=show_progress,
+             save_interval=n_steps + 1, logger_adapter=d3rlpy.logging.NoopAdapterFactory())
+    wall = time.perf_counter() - t0
+    meta = minari_ds.storage.metadata
+    return TrainedRun(algorithm=algorithm, dataset=entry.dataset, algo=algo, data=data,
+                      hyperparameters=hyperparameters, seed=seed, gradient_steps=n_steps,
+                      wall_time_s=wall, dataset_sha256=content_sha256(minari_ds),
+                      env_spec=meta.get("env_spec"), eval_env_spec=meta.get("eval_env_spec"),
+                      inference=inference, extra=extra)
+
+
+def export_run(run: TrainedRun, out_dir: str | Path, *, trial: int | None = None,
+               search: str | None = None, evaluation: dict[str, Any] | None = None) -> Path:
+    """Write a trained run as a run directory (model.safetensors, config.json, provenance.json).
+
+    Raises:
+        ArtifactError: the folder exists and is not empty.
+    """
+    backend = backend_for(run.algorithm)
+    exported = backend.export(run.algo, algorithm=run.algorithm, action_space=run.data.action_space,
+                              inference=run.inference)
+    config = make_config(run.algorithm, backend.name, exported, run.hyperparameters)
+    provenance = make_provenance(
+        run.dataset, dataset_sha256=run.dataset_sha256, env_spec=run.env_spec,
+        eval_env_spec=run.eval_env_spec, seed=run.seed, trial=trial, search=search,
+        gradient_steps=run.gradient_steps, wall_time_s=run.wall_time_s, evaluation=evaluation,
+        extra=run.extra or None)
+    return write_run(out_dir, exported.tensors, config, provenance)
