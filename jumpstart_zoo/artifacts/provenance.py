@@ -40,7 +40,7 @@ def make_provenance(
     dataset_sha256: str | None,
     env_spec: str | None,
     eval_env_spec: str | None,
-    seed: int,
+    seed: int | None,
     trial: int | None = None,
     search: str | None = None,
     gradient_steps: int | None = None,
@@ -56,7 +56,7 @@ def make_provenance(
         dataset_sha256: content hash of the data actually trained on (before filters).
         env_spec: the dataset's collection env spec (Gymnasium JSON), if known.
         eval_env_spec: the dataset's eval env spec (Gymnasium JSON), if known.
-        seed: training seed.
+        seed: training seed (None when unknown, e.g. imported from the study's release).
         trial: trial number within a sweep, if any.
         search: ``tpe``/``random``/None.
         gradient_steps: gradient steps actually run.
@@ -72,7 +72,7 @@ def make_provenance(
         "env_spec": {"collection": env_spec, "eval": eval_env_spec},
         "libraries": library_versions(),
         "code_commit": code_commit(),
-        "seed": int(seed),
+        "seed": None if seed is None else int(seed),
         "trial": None if trial is None else int(trial),
         "search": search,
         "gradient_steps": gradient_steps,

@@ -1,7 +1,7 @@
 """The d3rlpy backend: BC, BCP, BCQ, CQL, DT, IQL, ReBRAC and the discrete variants.
 
 Export walks the algorithm's checkpointable modules (``impl.modules``), keeps every
-``nn.Module`` and ``nn.Parameter`` (optimizer state is not part of a policy artifact) and flattens
+``nn.Module`` (optimizer state is not part of a policy artifact) and flattens
 them to ``"<module>.<param>"`` tensors. The rebuild config is d3rlpy's own
 ``LearnableConfigWithShape`` JSON (which also carries fitted observation/action/reward scaler
 statistics). Loading deserializes that JSON, creates the impl and loads the tensors strictly:
@@ -90,10 +90,10 @@ class D3rlpyBackend(Backend):
             raise UnknownAlgorithm(actual, [expected],
                                    reason=f"study algorithm '{algorithm}' is d3rlpy '{expected}', not")
         tensors: dict[str, torch.Tensor] = {}
+        # d3rlpy's checkpointable objects are nn.Modules (learnable scalars such as CQL's
+        # log_temp are d3rlpy Parameter modules) and optimizer wrappers, which are skipped.
         for key, obj in trained.impl.modules.create_checkpointer("cpu:0").modules.items():
-            if isinstance(obj, torch.nn.Parameter):
-                tensors[key] = obj.detach()
-            elif isinstance(obj, torch.nn.Module):
+            if isinstance(obj, torch.nn.Module):
                 for name, t in obj.state_dict().items():
                     tensors[f"{key}.{name}"] = t.detach()
         shape_cfg = LearnableConfigWithShape(observation_shape=trained.impl.observation_shape,
@@ -145,13 +145,7 @@ class D3rlpyBackend(Backend):
         assert algo.impl is not None
         used: set[str] = set()
         for key, obj in algo.impl.modules.create_checkpointer(device).modules.items():
-            if isinstance(obj, torch.nn.Parameter):
-                if key not in tensors:
-                    raise ArtifactError(where, f"model.safetensors lacks parameter '{key}'")
-                with torch.no_grad():
-                    obj.copy_(tensors[key])
-                used.add(key)
-            elif isinstance(obj, torch.nn.Module):
+            if isinstance(obj, torch.nn.Module):
                 prefix = f"{key}."
                 state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
                 try:

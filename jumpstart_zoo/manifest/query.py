@@ -34,7 +34,9 @@ def _match(table: pa.Table, column: str, value: str | Sequence[str]) -> pa.Chunk
     masks = []
     for v in values:
         if any(ch in v for ch in "*?["):
-            masks.append(pc.match_substring_regex(col, fnmatch.translate(v)))
+            # fnmatch's regex ends in \Z, which RE2 (Arrow) spells $; anchor the start too.
+            regex = "^" + fnmatch.translate(v).removesuffix(r"\Z") + "$"
+            masks.append(pc.match_substring_regex(col, regex))
         else:
             masks.append(pc.equal(col, v))
     mask = masks[0]

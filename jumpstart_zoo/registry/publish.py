@@ -65,7 +65,10 @@ class PreparedRun:
 def _default_selector(provenance: Mapping[str, Any]) -> str:
     if provenance.get("trial") is not None:
         return f"trial-{provenance['trial']}"
-    return f"seed-{provenance['seed']}"
+    if provenance.get("seed") is not None:
+        return f"seed-{provenance['seed']}"
+    raise ArtifactError("provenance.json", "the run has neither a trial nor a seed number: "
+                                           "pass an explicit policy id")
 
 
 def prepare_run(run_dir: str | Path, *, policy_id: str | None = None,
@@ -164,13 +167,33 @@ def _row(run: PreparedRun, folder: Path) -> dict[str, Any]:
 
 
 def _stage(run: PreparedRun, staging: Path) -> tuple[Path, dict[str, Any]]:
-    folder = staging / uuid.uuid4().hex
+    folder = staging / f"{os.getpid()}-{uuid.uuid4().hex}"
     folder.mkdir(parents=True)
     for name in RUN_FILES:
         shutil.copyfile(run.source / name, folder / name)
     card = render_card(run.policy_id.base, run.config, run.provenance)
     (folder / CARD_FILE).write_text(card, encoding="utf-8")
     return folder, _row(run, folder)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _collect_stale_staging(staging: Path) -> None:
+    """Under the lock: remove staging entries left by publishers that died mid-publish."""
+    if not staging.is_dir():
+        return
+    for entry in staging.iterdir():
+        head = entry.name.split("-", 1)[0]
+        if head.isdigit() and int(head) != os.getpid() and not _pid_alive(int(head)):
+            shutil.rmtree(entry, ignore_errors=True)
 
 
 def _remove_staging(staging: Path) -> None:
@@ -245,6 +268,7 @@ def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None =
             staged.append((run, folder, row))
         new_rows = rows_to_table([row for _, _, row in staged])  # validates before the lock
         with FileLock(str(root.path / LOCK_NAME), timeout=LOCK_TIMEOUT_S):
+            _collect_stale_staging(staging)
             table = read_manifest(manifest_path)
             existing = conflicts(table)
             if existing and not overwrite:
@@ -264,17 +288,20 @@ def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
     referenced = set(table.column("artifact_path").to_pylist())
     moved: list[tuple[Path, Path]] = []     # (final, staged) for rollback
     displaced: list[tuple[Path, Path]] = []  # (final, aside) old folders moved aside
+    created: list[Path] = []                 # parent folders this commit made
     try:
         for run, folder, row in staged:
             final = zoo / row["artifact_path"]
             if final.exists():
-                aside = staging / f"old-{uuid.uuid4().hex}"
+                aside = staging / f"{os.getpid()}-old-{uuid.uuid4().hex}"
                 os.replace(final, aside)
                 if row["artifact_path"] in referenced:
                     displaced.append((final, aside))
                 else:  # an orphan left by a publisher that crashed before its commit
                     shutil.rmtree(aside, ignore_errors=True)
+            missing = [p for p in (final.parent, final.parent.parent) if not p.exists()]
             final.parent.mkdir(parents=True, exist_ok=True)
+            created.extend(reversed(missing))
             os.replace(folder, final)
             moved.append((final, folder))
         keep = pc.invert(pc.is_in(table.column("policy_id"),
@@ -287,6 +314,11 @@ def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
                 os.replace(final, folder)
         for final, aside in displaced:
             os.replace(aside, final)
+        for parent in reversed(created):
+            try:
+                parent.rmdir()
+            except OSError:
+                pass
         raise
     for _, aside in displaced:
         shutil.rmtree(aside, ignore_errors=True)

@@ -1,0 +1,215 @@
+"""``jumpstart-zoo``: a thin typer layer over the library.
+
+Examples:
+    jumpstart-zoo list --algorithm iql --dataset 'antmaze-*' --sort score --top 10
+    jumpstart-zoo info iql/antmaze-large-play/trial-42 --json
+    jumpstart-zoo publish runs/iql-0 --zoo ./zoo --alias best
+    jumpstart-zoo import-jumpstart --db all_results.db --files d3/ --zoo ./zoo
+    jumpstart-zoo demo
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from ..errors import JumpStartZooError
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(name="jumpstart-zoo", no_args_is_help=True, add_completion=False,
+                  help="Find, inspect, publish and import JumpStart Zoo policies.")
+console = Console()
+err_console = Console(stderr=True)
+
+ZooOpt = Annotated[str | None, typer.Option("--zoo", "-z", help="Zoo folder or hf://org/name "
+                                             "(default: $JUMPSTART_ZOO_HOME/zoo).")]
+RevisionOpt = Annotated[str | None, typer.Option("--revision", help="Revision of an hf:// zoo.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Machine-readable JSON on stdout.")]
+
+#: One table from exception type to exit code; the message is the exception's own.
+EXIT_CODES: list[tuple[type[BaseException], int]] = [
+    (JumpStartZooError, 2),
+    (FileNotFoundError, 2),
+]
+
+
+def _jsonable(v: Any) -> Any:
+    if hasattr(v, "isoformat"):
+        return v.isoformat()
+    if isinstance(v, float) and v != v:
+        return None
+    if hasattr(v, "tolist"):
+        return v.tolist()
+    return v
+
+
+@app.command("list")
+def list_cmd(
+    zoo: ZooOpt = None,
+    revision: RevisionOpt = None,
+    algorithm: Annotated[list[str] | None, typer.Option("--algorithm", "-a",
+                         help="Algorithm or fnmatch pattern; repeatable.")] = None,
+    dataset: Annotated[list[str] | None, typer.Option("--dataset", "-d",
+                       help="Dataset short name or pattern ('antmaze-*'); repeatable.")] = None,
+    collection: Annotated[list[str] | None, typer.Option("--collection", "-c")] = None,
+    expert_source: Annotated[list[str] | None, typer.Option("--expert-source")] = None,
+    min_score: Annotated[float | None, typer.Option("--min-score")] = None,
+    max_score: Annotated[float | None, typer.Option("--max-score")] = None,
+    sort: Annotated[str, typer.Option("--sort", help="score, return, created, id, trial, "
+                                      "seed, or a manifest column.")] = "score",
+    ascending: Annotated[bool, typer.Option("--ascending")] = False,
+    top: Annotated[int | None, typer.Option("--top", "-n")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """List published policies.
+
+    Example: jumpstart-zoo list --algorithm iql --dataset antmaze-large-play --sort score
+    """
+    from ..api import list_policies
+
+    df = list_policies(zoo=zoo, revision=revision, algorithm=algorithm, dataset=dataset,
+                       collection=collection, expert_source=expert_source, min_score=min_score,
+                       max_score=max_score, sort=sort, ascending=ascending, top=top)
+    if as_json:
+        rows = [{k: _jsonable(v) for k, v in r.items()} for r in df.to_dict(orient="records")]
+        sys.stdout.write(json.dumps(rows, indent=1) + "\n")
+        return
+    table = Table(title=f"{len(df)} policies", show_lines=False)
+    for col in ("policy_id", "collection", "expert_source", "normalized_score", "return_mean",
+                "protocol_id", "aliases"):
+        table.add_column(col)
+    for r in df.itertuples(index=False):
+        score = "—" if r.normalized_score != r.normalized_score else f"{r.normalized_score:.3f}"
+        ret = "—" if r.return_mean != r.return_mean else f"{r.return_mean:.1f}"
+        table.add_row(r.policy_id, r.collection, r.expert_source, score, ret,
+                      r.protocol_id or "—", ",".join(r.aliases) if r.aliases is not None else "")
+    console.print(table)
+
+
+@app.command("info")
+def info_cmd(policy_id: Annotated[str, typer.Argument(help="e.g. iql/antmaze-large-play/trial-42")],
+             zoo: ZooOpt = None, revision: RevisionOpt = None, as_json: JsonOpt = False) -> None:
+    """Show a policy's config, provenance, scores and files (all verified).
+
+    Example: jumpstart-zoo info iql/antmaze-large-play/best --json
+    """
+    from ..api import info
+
+    card = info(policy_id, zoo=zoo, revision=revision)
+    if as_json:
+        sys.stdout.write(json.dumps(card.to_dict(), indent=1, default=str) + "\n")
+        return
+    row = card.row
+    console.print(f"[bold]{card.policy_id}[/bold]  ({card.zoo})")
+    if card.requested != card.policy_id:
+        console.print(f"  resolved from {card.requested}")
+    for key in ("collection", "expert_source", "minari_id", "backend", "trial", "seed",
+                "aliases", "normalized_score", "return_mean", "protocol_id", "gradient_steps",
+                "created_at"):
+        console.print(f"  {key}: {row.get(key)}")
+    console.print("  hyperparameters: " + json.dumps(card.config["hyperparameters"], sort_keys=True))
+    console.print(f"  dataset sha256: {card.provenance['dataset'].get('sha256')}")
+    console.print("  libraries: " + ", ".join(f"{k}={v}" for k, v in card.provenance["libraries"].items()))
+    files = Table("file", "sha256", "bytes")
+    for f in card.files:
+        files.add_row(f["name"], f["sha256"][:16] + "…", str(f["size"]))
+    console.print(files)
+
+
+@app.command("publish")
+def publish_cmd(
+    run_dirs: Annotated[list[Path], typer.Argument(help="Run directories (model.safetensors, "
+                                                    "config.json, provenance.json).")],
+    zoo: Annotated[str | None, typer.Option("--zoo", "-z", help="Local zoo folder.")] = None,
+    policy_id: Annotated[str | None, typer.Option("--id", help="Explicit id (one run).")] = None,
+    alias: Annotated[list[str] | None, typer.Option("--alias", help="best / p95; repeatable.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite")] = False,
+    no_verify: Annotated[bool, typer.Option("--no-verify", help="Skip rebuilding the policy.")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Publish run directories into a zoo, atomically.
+
+    Example: jumpstart-zoo publish runs/iql-3 --zoo ./zoo --alias best
+    """
+    from ..api import publish
+
+    ids = publish(run_dirs, zoo=zoo, policy_id=policy_id, aliases=alias or (), overwrite=overwrite,
+                  verify=not no_verify)
+    if as_json:
+        sys.stdout.write(json.dumps(ids) + "\n")
+    else:
+        for pid in ids:
+            console.print(f"published {pid}")
+
+
+@app.command("import-jumpstart")
+def import_cmd(
+    db: Annotated[Path, typer.Option("--db", help="The release's all_results.db.")],
+    files: Annotated[Path, typer.Option("--files", help="Folder file_path is relative to.")],
+    zoo: Annotated[str | None, typer.Option("--zoo", "-z", help="Local zoo folder.")] = None,
+    skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Import good rows, report bad.")] = False,
+    dt_target_return: Annotated[float | None, typer.Option("--dt-target-return")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Import the JumpStart release (.d3 files + SQLite) without unpickling code.
+
+    Example: jumpstart-zoo import-jumpstart --db all_results.db --files d3/ --zoo ./zoo
+    """
+    from rich.progress import Progress
+
+    from ..importer.release import import_release
+
+    with Progress(console=err_console, transient=True) as prog:
+        task = prog.add_task("converting .d3 files", total=None)
+        report = import_release(db, files, zoo, skip_bad=skip_bad, dt_target_return=dt_target_return,
+                                overwrite=overwrite,
+                                progress=lambda d, t: prog.update(task, completed=d, total=t))
+    if as_json:
+        sys.stdout.write(json.dumps({"imported": report.imported, "skipped": report.skipped,
+                                     "ignored_tables": report.ignored_tables}) + "\n")
+        return
+    console.print(f"imported {len(report.imported)} policies")
+    for table, rowid, why in report.skipped:
+        console.print(f"[yellow]skipped[/yellow] {table} rowid {rowid}: {why}")
+    if report.ignored_tables:
+        console.print("ignored tables: " + ", ".join(report.ignored_tables))
+
+
+@app.command("demo")
+def demo_cmd(
+    out: Annotated[Path | None, typer.Option("--out", help="Where to write the demo's "
+                                             "outputs (default $JUMPSTART_ZOO_HOME).")] = None,
+) -> None:
+    """Build the embedded demo zoo from self-generated datasets, list it, load a policy."""
+    from ..demo import run_demo
+
+    run_demo(out)
+
+
+def main() -> None:
+    """Console-script entry point: typed errors become one-line messages and exit code 2."""
+    try:
+        app(standalone_mode=False)
+    except typer.Exit as exc:
+        raise SystemExit(exc.exit_code) from None
+    except Exception as exc:  # map our typed errors to one line; let bugs show a traceback
+        import click
+
+        if isinstance(exc, click.exceptions.ClickException):
+            exc.show()
+            raise SystemExit(exc.exit_code) from None
+        if isinstance(exc, click.exceptions.Abort):
+            raise SystemExit(1) from None
+        for etype, code in EXIT_CODES:
+            if isinstance(exc, etype):
+                err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+                raise SystemExit(code) from None
+        raise

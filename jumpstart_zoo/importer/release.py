@@ -1,0 +1,197 @@
+"""Import the JumpStart release (``all_results.db`` + ``.d3`` files) into a zoo.
+
+The study's SQLite file has one table per algorithm (``IQL``, ``ReBRAC``, ``BC``, ...) with
+columns ``environment`` (the dataset: a Minari id or a catalog short name), ``score`` (the
+study's normalized score of that trial), ``file_path`` (the ``.d3`` file, relative to the files
+folder) and one column per hyperparameter. Each row becomes ``<algorithm>/<dataset>/trial-<n>``,
+with ``n`` the row's position among that table's rows for that dataset in ``rowid`` order.
+Weights are re-saved as safetensors (through the d3rlpy backend's export), hyperparameters and
+the score go into config.json/provenance.json and the manifest.
+
+Rows are validated and converted before anything is published; the publish is one atomic
+manifest commit. With ``skip_bad=True`` bad rows are reported and the rest imported.
+"""
+
+from __future__ import annotations
+
+import re
+import sqlite3
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .. import catalog
+from ..artifacts.files import write_run
+from ..artifacts.provenance import make_config, make_provenance
+from ..backends import backend_for
+from ..datasets.convert import action_space_doc
+from ..errors import JumpStartZooError, ReleaseImportError, UnsafePickleError
+from ..ids import ALGORITHMS
+from ..registry.publish import prepare_run, publish_runs
+
+__all__ = ["RELEASE_PROTOCOL_ID", "ImportReport", "table_algorithm", "import_release"]
+
+#: Protocol id recorded for scores taken from the release (not re-evaluated here).
+RELEASE_PROTOCOL_ID = "jumpstart-release-db"
+_REQUIRED = ("environment", "score", "file_path")
+_TABLE_ALIASES = {"decisiontransformer": "dt", "vqbet": "vqbet", "diffusionpolicy": "diffusion"}
+
+
+@dataclass
+class ImportReport:
+    """What an import did.
+
+    Attributes:
+        imported: published policy ids.
+        skipped: ``(table, rowid, reason)`` of rows not imported (``skip_bad=True`` only).
+        ignored_tables: tables that are not algorithm tables.
+    """
+
+    imported: list[str] = field(default_factory=list)
+    skipped: list[tuple[str, int, str]] = field(default_factory=list)
+    ignored_tables: list[str] = field(default_factory=list)
+
+
+def table_algorithm(table: str) -> str | None:
+    """Study algorithm of a release table name (``ReBRAC`` → ``rebrac``, ``VQ-BeT`` → ``vqbet``)."""
+    key = re.sub(r"[^a-z0-9]", "", table.lower())
+    key = _TABLE_ALIASES.get(key, key)
+    return key if key in ALGORITHMS else None
+
+
+def _action_space(entry: catalog.DatasetEntry, algo: Any, cache: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The action-space document of a dataset's env (Box bounds need the real env)."""
+    if entry.action_space == "discrete":
+        return {"type": "discrete", "n": int(algo.impl.action_size)}
+    if entry.env_id not in cache:
+        import gymnasium as gym
+
+        try:
+            import gymnasium_robotics
+
+            gym.register_envs(gymnasium_robotics)
+        except ImportError:
+            pass
+        try:
+            env = gym.make(entry.env_id)
+        except Exception as exc:
+            raise ReleaseImportError(f"cannot build env {entry.env_id} of {entry.dataset} to "
+                                     f"read its action bounds: {exc}") from None
+        cache[entry.env_id] = action_space_doc(env.action_space)
+        env.close()
+    return cache[entry.env_id]
+
+
+def _hyperparameters(row: sqlite3.Row) -> dict[str, Any]:
+    return {k: row[k] for k in row.keys()
+            if k not in (*_REQUIRED, "rowid") and row[k] is not None}
+
+
+def import_release(
+    db_path: str | Path,
+    files_dir: str | Path,
+    zoo: str | Path | None = None,
+    *,
+    skip_bad: bool = False,
+    dt_target_return: float | None = None,
+    overwrite: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> ImportReport:
+    """Convert every row of the release into a published policy.
+
+    Args:
+        db_path: the release's SQLite file.
+        files_dir: folder the ``file_path`` column is relative to.
+        zoo: target local zoo.
+        skip_bad: import good rows and report bad ones (default: any bad row aborts, nothing
+            is published).
+        dt_target_return: target return for DT rows without a ``target_return`` column.
+        overwrite: replace already-published ids.
+        progress: called as ``progress(done, total)`` after each row.
+
+    Raises:
+        ReleaseImportError: not an SQLite release, a table lacks a required column, or (without
+            ``skip_bad``) a row is bad; the message names the table and rowid.
+        UnsafePickleError: a ``.d3`` file references code (without ``skip_bad``).
+    """
+    from .safe_d3 import load_d3_algo
+
+    db = Path(db_path)
+    files = Path(files_dir).resolve()
+    if not db.is_file():
+        raise ReleaseImportError(f"{db} does not exist")
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+        con.row_factory = sqlite3.Row
+        tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")]
+    except sqlite3.DatabaseError as exc:
+        raise ReleaseImportError(f"{db} is not an SQLite database: {exc}") from None
+    report = ImportReport()
+    work: list[tuple[str, str, sqlite3.Row]] = []
+    for table in sorted(tables):
+        algorithm = table_algorithm(table)
+        if algorithm is None:
+            report.ignored_tables.append(table)
+            continue
+        cols = [r[1] for r in con.execute(f'PRAGMA table_info("{table}")')]
+        missing = [c for c in _REQUIRED if c not in cols]
+        if missing:
+            raise ReleaseImportError(f"table {table} lacks column(s) {missing}; a release table "
+                                     f"has {list(_REQUIRED)} plus one column per hyperparameter")
+        for row in con.execute(f'SELECT rowid, * FROM "{table}" ORDER BY rowid'):
+            work.append((table, algorithm, row))
+    con.close()
+
+    trial_counter: dict[tuple[str, str], int] = {}
+    env_cache: dict[str, dict[str, Any]] = {}
+    prepared = []
+    with tempfile.TemporaryDirectory(prefix="jumpstart-import-") as tmp:
+        for done, (table, algorithm, row) in enumerate(work, 1):
+            try:
+                entry = catalog.get(str(row["environment"]))
+                key = (table, entry.dataset)
+                trial = trial_counter.get(key, 0)
+                trial_counter[key] = trial + 1
+                d3 = (files / str(row["file_path"])).resolve()
+                if not d3.is_relative_to(files):
+                    raise ReleaseImportError(f"file_path {row['file_path']!r} leaves {files}")
+                if not d3.is_file():
+                    raise ReleaseImportError(f"file {d3} does not exist")
+                algo, version = load_d3_algo(d3)
+                hps = _hyperparameters(row)
+                inference = {}
+                if algorithm == "dt":
+                    target = hps.get("target_return", dt_target_return)
+                    if target is None:
+                        raise ReleaseImportError("a DT row needs a target_return column or "
+                                                 "--dt-target-return")
+                    inference["target_return"] = float(target)
+                backend = backend_for(algorithm)
+                exported = backend.export(algo, algorithm=algorithm,
+                                          action_space=_action_space(entry, algo, env_cache),
+                                          inference=inference)
+                score = float(row["score"])
+                provenance = make_provenance(
+                    entry.dataset, dataset_sha256=None, env_spec=None, eval_env_spec=None,
+                    seed=None, trial=trial,
+                    evaluation={"normalized_score": score, "protocol_id": RELEASE_PROTOCOL_ID,
+                                "source": f"{db.name}:{table}:rowid={row['rowid']}"},
+                    extra={"imported_from": {"db": db.name, "table": table, "rowid": row["rowid"],
+                                             "file_path": str(row["file_path"]),
+                                             "d3rlpy_version": version}})
+                config = make_config(algorithm, backend.name, exported, hps)
+                run_dir = write_run(Path(tmp) / f"{len(prepared)}", exported.tensors, config,
+                                    provenance)
+                prepared.append(prepare_run(run_dir, verify=False))
+            except (JumpStartZooError, ValueError, TypeError) as exc:
+                if not skip_bad:
+                    if isinstance(exc, UnsafePickleError):
+                        raise
+                    raise ReleaseImportError(f"table {table}, rowid {row['rowid']}: {exc}") from exc
+                report.skipped.append((table, int(row["rowid"]), str(exc)))
+            if progress:
+                progress(done, len(work))
+        report.imported = publish_runs(prepared, zoo, overwrite=overwrite)
+    return report

@@ -1,0 +1,96 @@
+"""Shared fixtures: isolated homes, tiny real Minari datasets, tiny trained runs.
+
+Every test gets its own ``JUMPSTART_ZOO_HOME`` and Hugging Face cache under ``tmp_path``
+(autouse). The tiny datasets are generated once per session with Minari's ``DataCollector``
+on the real envs and kept in a session folder pointed to by ``MINARI_DATASETS_PATH``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: (algorithm, dataset, d3rlpy kwargs) for every d3rlpy-backed (algorithm, action kind) pair.
+CONTINUOUS = "demo-invertedpendulum-expert"
+DISCRETE = "demo-cartpole-scripted"
+MEDIUM = "demo-invertedpendulum-medium"
+TINY = {"batch_size": 8}
+TINY_DT = {"batch_size": 4, "context_size": 4, "num_layers": 1}
+ALGO_CASES = [
+    ("bc", CONTINUOUS, TINY), ("bcp", CONTINUOUS, TINY), ("bcq", CONTINUOUS, TINY),
+    ("cql", CONTINUOUS, TINY), ("dt", CONTINUOUS, TINY_DT), ("iql", CONTINUOUS, TINY),
+    ("rebrac", CONTINUOUS, TINY),
+    ("bc", DISCRETE, TINY), ("bcp", DISCRETE, TINY), ("bcq", DISCRETE, TINY),
+    ("cql", DISCRETE, TINY), ("dt", DISCRETE, TINY_DT),
+]
+
+
+@pytest.fixture(scope="session")
+def minari_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("minari")
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(path)
+    from jumpstart_zoo.datasets import demo
+
+    demo.generate(CONTINUOUS, n_episodes=4, max_episode_steps=60, seed=0)
+    demo.generate(DISCRETE, n_episodes=4, max_episode_steps=60, seed=0)
+    demo.generate(MEDIUM, n_episodes=8, max_episode_steps=60, seed=0)
+    yield path
+    if old is None:
+        os.environ.pop("MINARI_DATASETS_PATH", None)
+    else:
+        os.environ["MINARI_DATASETS_PATH"] = old
+
+
+@pytest.fixture(autouse=True)
+def _isolated_homes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, request: pytest.FixtureRequest) -> None:
+    monkeypatch.setenv("JUMPSTART_ZOO_HOME", str(tmp_path / "zoo_home"))
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf_home"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    if "minari_dir" not in request.fixturenames:
+        monkeypatch.delenv("MINARI_DATASETS_PATH", raising=False)
+
+
+@pytest.fixture(scope="session")
+def trained(minari_dir: Path) -> dict:
+    """``{(algorithm, dataset): TrainedRun}`` — every case trained 3 gradient steps."""
+    from jumpstart_zoo.train.d3rlpy_run import train
+
+    out = {}
+    for algo, ds, kw in ALGO_CASES:
+        out[(algo, ds)] = train(algo, ds, n_steps=3, seed=0, d3rlpy_kwargs=dict(kw),
+                                train_percentile=50.0 if algo == "bcp" else None)
+    return out
+
+
+@pytest.fixture(scope="session")
+def run_dirs(trained: dict, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """``{(algorithm, dataset): run directory}`` exported once per session (read-only use)."""
+    from jumpstart_zoo.train.d3rlpy_run import export_run
+
+    base = tmp_path_factory.mktemp("runs")
+    return {key: export_run(run, base / f"{key[0]}-{key[1]}") for key, run in trained.items()}
+
+
+def run_python(code: str, args: list[str] | None = None, env: dict | None = None,
+               timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run Python code in a fresh interpreter (same venv), returning the completed process."""
+    full_env = dict(os.environ)
+    full_env.update(env or {})
+    return subprocess.run([sys.executable, "-c", code, *(args or [])], capture_output=True,
+                          text=True, env=full_env, timeout=timeout, cwd=ROOT)
+
+
+def tree_snapshot(root: Path) -> dict[str, bytes]:
+    """``{relative path: bytes}`` of every file (and '' for every dir) under root."""
+    snap: dict[str, bytes] = {}
+    for p in sorted(root.rglob("*")):
+        rel = str(p.relative_to(root))
+        snap[rel] = p.read_bytes() if p.is_file() else b"<dir>"
+    return snap
