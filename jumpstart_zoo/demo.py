@@ -94,7 +94,8 @@ def run_demo(out: Path | None = None) -> None:
         console.print(f"dataset {name}: content sha256 {digest[:16]}…")
     console.print(f"published {len(ids)} policies into {default_zoo()}")
 
-    listing = api.list_policies(sort="id", ascending=True, columns=["policy_id", "collection", "expert_source",
+    listing = api.list_policies(sort="id", ascending=True,
+                                columns=["policy_id", "collection", "expert_source",
                                                     "gradient_steps"])
     table = Table(title="jumpstart-zoo list")
     for col in listing.columns:

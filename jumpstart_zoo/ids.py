@@ -115,8 +115,8 @@ def parse_policy_id(value: str | PolicyId) -> PolicyId:
         )
     algorithm, dataset, selector = parts
     if algorithm != algorithm.lower() or dataset != dataset.lower() or selector != selector.lower():
-        raise InvalidPolicyId(value, "id", "policy ids are lower-case: "
-                              f"'{format_policy_id(algorithm.lower(), dataset.lower(), selector.lower(), revision)}'")
+        lower = format_policy_id(algorithm.lower(), dataset.lower(), selector.lower(), revision)
+        raise InvalidPolicyId(value, "id", f"policy ids are lower-case: '{lower}'")
     if algorithm not in ALGORITHMS:
         near = close_matches(algorithm, ALGORITHMS)
         hint = ("did you mean " + " or ".join(f"'{c}'" for c in near) + "?") if near else \

@@ -100,7 +100,7 @@ class Policy(ABC):
     def _act(self, obs: np.ndarray, rewards: np.ndarray | None, deterministic: bool) -> np.ndarray:
         """Backend-specific action computation on a validated batch."""
 
-    def reset(self, mask: Any = None) -> None:
+    def reset(self, mask: Any = None) -> None:  # noqa: B027 - stateless default is a no-op
         """Start new episodes: all rows (``mask=None``) or the rows where ``mask`` is True.
 
         Stateless policies ignore it.

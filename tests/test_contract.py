@@ -6,9 +6,9 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import ALGO_CASES, run_python
 
 import jumpstart_zoo as jz
-from conftest import ALGO_CASES, run_python
 
 DT_STEPS = 6
 DT_REWARDS = [0.0] + [0.5] * (DT_STEPS - 1)
@@ -108,10 +108,10 @@ def test_top_percentile_episodes():
 
 
 def test_bcp_trains_on_the_top_trajectories_only(minari_dir):
+    from conftest import MEDIUM
+
     from jumpstart_zoo.datasets.minari_io import episode_returns, load_dataset
     from jumpstart_zoo.train.d3rlpy_run import train
-
-    from conftest import MEDIUM
 
     returns = episode_returns(load_dataset(MEDIUM))
     assert len(set(returns.tolist())) > 1, "the medium demo data should have varied returns"
@@ -143,7 +143,7 @@ def test_dt_batch_rows_match_independent_wrappers(ds, trained, run_dirs):
     policy.reset(mask=[False, True, False])
     wrappers[1].reset()
     got = policy.act(obs, rewards=np.array([1.0, 0.0, 1.0]))
-    want = np.array([w.predict(obs[i], r) for i, (w, r) in enumerate(zip(wrappers, [1.0, 0.0, 1.0]))])
+    want = np.array([w.predict(obs[i], r) for i, (w, r) in enumerate(zip(wrappers, [1.0, 0.0, 1.0], strict=True))])
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
 
 

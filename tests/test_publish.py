@@ -7,9 +7,9 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import CONTINUOUS, DISCRETE, run_python, tree_snapshot
 
 import jumpstart_zoo as jz
-from conftest import CONTINUOUS, DISCRETE, run_python, tree_snapshot
 from jumpstart_zoo.errors import ArtifactError, InvalidPolicyId, ManifestError, PolicyExists
 from jumpstart_zoo.manifest.store import MANIFEST_RELPATH
 
@@ -182,8 +182,12 @@ def test_two_processes_publishing_fifty_each_lose_no_row(trained, tmp_path):
 
 def test_aliases_move_and_best_resolves(run_dirs, tmp_path):
     z = tmp_path / "zoo"
-    a = _copy(run_dirs[IQL], tmp_path / "a", trial=0, evaluation={"normalized_score": 0.3, "return_mean": 30.0, "return_std": 1.0, "protocol_id": "p"})
-    b = _copy(run_dirs[IQL], tmp_path / "b", trial=1, evaluation={"normalized_score": 0.8, "return_mean": 80.0, "return_std": 1.0, "protocol_id": "p"})
+    def ev(score):
+        return {"normalized_score": score, "return_mean": 100 * score, "return_std": 1.0,
+                "protocol_id": "p"}
+
+    a = _copy(run_dirs[IQL], tmp_path / "a", trial=0, evaluation=ev(0.3))
+    b = _copy(run_dirs[IQL], tmp_path / "b", trial=1, evaluation=ev(0.8))
     c = _copy(run_dirs[IQL], tmp_path / "c", trial=2)
     jz.publish([a, b, c], zoo=z)
     reg = jz.Registry(z)

@@ -53,9 +53,9 @@ def front_matter(policy_id: str, config: dict[str, Any], provenance: dict[str, A
                 "metrics": [
                     {"type": "normalized_score", "name": "Normalized score",
                      "value": round(float(ev["normalized_score"]), 6)},
-                    {"type": "mean_reward", "name": "Mean episode return",
-                     "value": round(float(ev["return_mean"]), 6)},
-                ],
+                ] + ([{"type": "mean_reward", "name": "Mean episode return",
+                       "value": round(float(ev["return_mean"]), 6)}]
+                     if ev.get("return_mean") is not None else []),
             }],
         }]
     return meta
@@ -70,8 +70,8 @@ def render_card(policy_id: str, config: dict[str, Any], provenance: dict[str, An
         evaluation = {"protocol_id": ev.get("protocol_id", "?"),
                       "n_episodes": len(ev.get("returns", [])) or ev.get("n_episodes", "?"),
                       "normalized_score": float(ev["normalized_score"]),
-                      "return_mean": float(ev["return_mean"]),
-                      "return_std": float(ev.get("return_std", 0.0))}
+                      "return_mean": ev.get("return_mean"),
+                      "return_std": ev.get("return_std")}
     return _template().render(
         front_matter=yaml.safe_dump(front_matter(policy_id, config, provenance), sort_keys=False),
         policy_id=policy_id,

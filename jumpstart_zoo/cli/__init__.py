@@ -50,6 +50,15 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+def _cell(v: Any, digits: int | None = None) -> str:
+    """A table cell: '—' for missing values, floats to ``digits`` places."""
+    if v is None or (isinstance(v, float) and v != v):
+        return "—"
+    if digits is not None and isinstance(v, (int, float)):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
 @app.command("list")
 def list_cmd(
     zoo: ZooOpt = None,
@@ -86,10 +95,9 @@ def list_cmd(
                 "protocol_id", "aliases"):
         table.add_column(col)
     for r in df.itertuples(index=False):
-        score = "—" if r.normalized_score != r.normalized_score else f"{r.normalized_score:.3f}"
-        ret = "—" if r.return_mean != r.return_mean else f"{r.return_mean:.1f}"
-        table.add_row(r.policy_id, r.collection, r.expert_source, score, ret,
-                      r.protocol_id or "—", ",".join(r.aliases) if r.aliases is not None else "")
+        table.add_row(r.policy_id, r.collection, r.expert_source, _cell(r.normalized_score, 3),
+                      _cell(r.return_mean, 1), _cell(r.protocol_id),
+                      ",".join(r.aliases) if r.aliases is not None else "")
     console.print(table)
 
 

@@ -80,8 +80,9 @@ def _update_array(h: Any, arr: Any) -> None:
 
 
 def content_sha256(dataset: Any) -> str:
-    """sha256 over every episode's arrays (observations, actions, rewards, terminations,
-    truncations), in episode order, with dtypes and shapes.
+    """sha256 over every episode's arrays, in episode order, with dtypes and shapes.
+
+    The arrays are observations, actions, rewards, terminations and truncations.
 
     Independent of file format and timestamps: the same data gives the same hash.
     """

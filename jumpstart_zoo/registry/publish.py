@@ -290,7 +290,7 @@ def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
     displaced: list[tuple[Path, Path]] = []  # (final, aside) old folders moved aside
     created: list[Path] = []                 # parent folders this commit made
     try:
-        for run, folder, row in staged:
+        for _, folder, row in staged:
             final = zoo / row["artifact_path"]
             if final.exists():
                 aside = staging / f"{os.getpid()}-old-{uuid.uuid4().hex}"

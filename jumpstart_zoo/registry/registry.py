@@ -221,8 +221,10 @@ _REG_LOCK = threading.Lock()
 
 
 def registry_for(zoo: str | Path | None = None, revision: str | None = None) -> Registry:
-    """A shared :class:`Registry` per (zoo, revision), so repeated ``load`` calls reuse the
-    parsed manifest."""
+    """A shared :class:`Registry` per (zoo, revision).
+
+    Repeated ``load`` calls reuse its parsed manifest (re-read only when the file changes).
+    """
     root = open_root(zoo, revision)
     key = (root.url, root.revision)
     with _REG_LOCK:

@@ -1,0 +1,33 @@
+# The two commands of the README: `make demo` (main job) and `make test` (the test suite).
+# Each creates the virtual environment from nothing when it is missing or pyproject changed.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test test-fast lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	$(BIN)/python -m pip check
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/jumpstart-zoo demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow"
+
+lint: $(STAMP)
+	$(BIN)/ruff check jumpstart_zoo tests benchmarks scripts
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/manifest_scale.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache

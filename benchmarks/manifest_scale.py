@@ -1,0 +1,138 @@
+"""Manifest at the study's scale: 162,864 rows (10 algorithms x 114 datasets, realistic
+hyperparameter columns). Measures, as medians of repeated runs in one process:
+
+- open: a fresh Registry reading the Parquet manifest (cold parse each time);
+- query: ``list_policies(algorithm="iql", collection="AntMaze", sort="score", top=10)``;
+- info: ``info(<id>)`` (resolve + read and verify config.json and provenance.json);
+- load: ``load(<id>)`` of a policy whose files are on local disk (d3rlpy already imported);
+- publish: one more policy into the full zoo (manifest re-read and rewritten under the lock).
+
+Every row points at one real published IQL artifact, so info/load do their full work.
+
+Usage: python benchmarks/manifest_scale.py [--rows 162864] [--repeats 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _median_ms(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1000)
+    return statistics.median(times)
+
+
+def _synthetic_rows(template: dict, n: int, rng: np.random.Generator) -> list[dict]:
+    from jumpstart_zoo import catalog, search_spaces
+    from jumpstart_zoo.ids import ALGORITHMS
+
+    entries = [e for e in catalog.entries() if e.in_study]
+    rows = []
+    per_pair = -(-n // (len(ALGORITHMS) * len(entries)))
+    for algo in ALGORITHMS:
+        for e in entries:
+            space = "discrete" if e.action_space == "discrete" else "continuous"
+            try:
+                params = search_spaces.params(algo, space)
+            except Exception:
+                params = search_spaces.params(algo, "continuous")
+            for trial in range(per_pair):
+                if len(rows) == n:
+                    return rows
+                hps = {}
+                for p in params:
+                    if p["dist"] == "categorical":
+                        hps[p["name"]] = p["choices"][int(rng.integers(len(p["choices"])))]
+                    elif p["dist"] == "int":
+                        hps[p["name"]] = int(rng.integers(p["low"], p["high"] + 1))
+                    elif p["dist"] == "loguniform":
+                        hps[p["name"]] = float(np.exp(rng.uniform(np.log(p["low"]), np.log(p["high"]))))
+                    else:
+                        hps[p["name"]] = float(rng.uniform(p["low"], p["high"]))
+                row = dict(template)
+                row.update({
+                    "policy_id": f"{algo}/{e.dataset}/trial-{trial}", "algorithm": algo,
+                    "dataset": e.dataset, "minari_id": e.minari_id, "collection": e.collection,
+                    "expert_source": e.expert_source, "action_space": e.action_space,
+                    "selector": f"trial-{trial}", "selector_kind": "trial", "trial": trial,
+                    "seed": int(rng.integers(1000)), "aliases": [], "hyperparameters": hps,
+                    "normalized_score": float(rng.beta(2, 3)), "return_mean": float(rng.normal(500, 100)),
+                    "return_std": float(abs(rng.normal(50, 10))), "n_episodes": 100,
+                    "protocol_id": "jumpstart-study-v1", "search": "tpe",
+                })
+                rows.append(row)
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rows", type=int, default=162_864)
+    parser.add_argument("--repeats", type=int, default=7)
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["JUMPSTART_ZOO_HOME"] = str(Path(tmp) / "home")
+        os.environ["MINARI_DATASETS_PATH"] = str(Path(tmp) / "minari")
+        import jumpstart_zoo as jz
+        from jumpstart_zoo.datasets import demo
+        from jumpstart_zoo.manifest.schema import rows_to_table
+        from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, write_manifest_atomic
+        from jumpstart_zoo.train.d3rlpy_run import export_run, train
+
+        zoo = Path(tmp) / "zoo"
+        demo.generate("demo-invertedpendulum-expert", n_episodes=2, max_episode_steps=50)
+        run = train("iql", "demo-invertedpendulum-expert", n_steps=2, d3rlpy_kwargs={"batch_size": 8})
+        [real_id] = jz.publish(export_run(run, Path(tmp) / "run"), zoo=zoo)
+        template = jz.info(real_id, zoo=zoo).row
+
+        t0 = time.perf_counter()
+        rows = _synthetic_rows(template, args.rows, np.random.default_rng(0))
+        table = rows_to_table(rows)
+        build_s = time.perf_counter() - t0
+        path = zoo / MANIFEST_RELPATH
+        write_manifest_atomic(table, path)
+        size_mb = path.stat().st_size / 1e6
+        probe = "iql/antmaze-large-play/trial-42"
+
+        open_ms = _median_ms(lambda: jz.Registry(zoo).manifest(), args.repeats)
+        reg = jz.Registry(zoo)
+        reg.manifest()
+        query_ms = _median_ms(lambda: reg.list(algorithm="iql", collection="AntMaze", sort="score",
+                                               top=10), args.repeats)
+        top = reg.list(algorithm="iql", collection="AntMaze", sort="score", top=10)
+        info_ms = _median_ms(lambda: reg.info(probe), args.repeats)
+        reg.load(probe)  # first load imports d3rlpy/torch; "cached" = warm process, files local
+        load_ms = _median_ms(lambda: reg.load(probe), args.repeats)
+        api_load_ms = _median_ms(lambda: jz.load(probe, zoo=zoo), args.repeats)
+        # one more publish into the full zoo: the manifest is re-read and rewritten in full
+        runs = [export_run(run, Path(tmp) / f"pub{i}", trial=10_000 + i) for i in range(3)]
+        it = iter(runs)
+        publish_ms = _median_ms(lambda: jz.publish(next(it), zoo=zoo), 3)
+
+    result = {
+        "rows": table.num_rows, "columns": table.num_columns, "manifest_mb": round(size_mb, 1),
+        "build_s": round(build_s, 1), "open_ms": round(open_ms, 1), "query_ms": round(query_ms, 2),
+        "info_ms": round(info_ms, 2), "load_ms": round(load_ms, 2),
+        "api_load_ms": round(api_load_ms, 2), "publish_one_ms": round(publish_ms, 1),
+        "query_top1": top["policy_id"].iloc[0],
+        "goals": {"open_ms": 1000, "query_ms": 50, "load_ms": 100},
+        "measured_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+    }
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

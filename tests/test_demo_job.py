@@ -1,0 +1,30 @@
+"""The README's main job, end to end (slow: trains 12 short d3rlpy runs)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import jumpstart_zoo as jz
+
+EXE = str(Path(sys.executable).with_name("jumpstart-zoo"))
+
+
+@pytest.mark.slow
+def test_demo_builds_a_zoo_and_acts(tmp_path, monkeypatch):
+    home = tmp_path / "demo_home"
+    monkeypatch.setenv("JUMPSTART_ZOO_HOME", str(home))
+    r = subprocess.run([EXE, "demo"], capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert "published 12 policies" in r.stdout
+    assert "demo finished" in r.stdout
+    df = jz.list_policies(zoo=home / "zoo")
+    assert len(df) == 12
+    assert set(df["algorithm"]) == {"bc", "bcp", "bcq", "cql", "dt", "iql", "rebrac"}
+    # the expert-data BC policy really balances the pendulum for the whole episode
+    assert "return 1000.0 in 1000 steps" in r.stdout
+    # running it again is idempotent (datasets reused, policies overwritten)
+    r2 = subprocess.run([EXE, "demo"], capture_output=True, text=True, timeout=1200)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert len(jz.list_policies(zoo=home / "zoo")) == 12

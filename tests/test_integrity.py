@@ -1,0 +1,78 @@
+"""Any changed byte in a published file → IntegrityError naming the file; nothing loads."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import CONTINUOUS
+
+import jumpstart_zoo as jz
+from jumpstart_zoo.errors import ArtifactError, IntegrityError
+
+PID = "iql/demo-invertedpendulum-expert/seed-0"
+
+
+@pytest.fixture
+def zoo(run_dirs, tmp_path):
+    z = tmp_path / "zoo"
+    jz.publish(run_dirs[("iql", CONTINUOUS)], zoo=z)
+    return z
+
+
+def _folder(zoo):
+    return zoo / "policies/iql/demo-invertedpendulum-expert/seed-0"
+
+
+@pytest.mark.parametrize("name, offset", [
+    ("model.safetensors", -1), ("model.safetensors", 100), ("config.json", 10),
+])
+def test_tampered_file_is_refused(zoo, name, offset):
+    path = _folder(zoo) / name
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(IntegrityError, match=name.replace(".", r"\.")) as ei:
+        jz.load(PID, zoo=zoo)
+    assert ei.value.path.endswith(name)
+    assert isinstance(ei.value, ValueError)
+
+
+def test_tampered_provenance_and_card_refused_by_info_and_card(zoo):
+    (_folder(zoo) / "provenance.json").write_text(
+        (_folder(zoo) / "provenance.json").read_text().replace('"seed": 0', '"seed": 1'))
+    with pytest.raises(IntegrityError, match="provenance.json"):
+        jz.info(PID, zoo=zoo)
+    (_folder(zoo) / "README.md").write_text("# hijacked\n")
+    with pytest.raises(IntegrityError, match="README.md"):
+        jz.Registry(zoo).card(PID)
+
+
+def test_weights_swapped_with_consistent_manifest_still_caught(zoo, run_dirs):
+    """Replace config.json and fix the manifest hash: the safetensors header still disagrees."""
+    import pyarrow as pa
+
+    from jumpstart_zoo.hashing import sha256_file
+    from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, read_manifest, write_manifest_atomic
+
+    cfg_path = _folder(zoo) / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["hyperparameters"]["forged"] = True
+    cfg_path.write_text(json.dumps(cfg))
+    t = read_manifest(zoo / MANIFEST_RELPATH)
+    i = t.column_names.index("config_sha256")
+    t = t.set_column(i, "config_sha256", pa.array([sha256_file(cfg_path)] * t.num_rows))
+    j = t.column_names.index("config_size")
+    t = t.set_column(j, "config_size", pa.array([cfg_path.stat().st_size] * t.num_rows, pa.int64()))
+    write_manifest_atomic(t, zoo / MANIFEST_RELPATH)
+    with pytest.raises(IntegrityError, match="header records config sha256"):
+        jz.load(PID, zoo=zoo)
+
+
+def test_missing_file(zoo):
+    (_folder(zoo) / "model.safetensors").unlink()
+    with pytest.raises(ArtifactError, match="missing"):
+        jz.load(PID, zoo=zoo)
+
+
+def test_untampered_loads(zoo):
+    assert jz.load(PID, zoo=zoo).act(np.zeros((2, 4))).shape == (2, 1)
