@@ -153,3 +153,18 @@ def test_act_is_batch_first(run_dirs):
         policy.act(np.zeros(4))
     with pytest.raises(ValueError, match="does not match"):
         policy.act(np.zeros((2, 5)))
+
+
+def test_to_d3rlpy_fine_tunes_from_the_baseline(trained, run_dirs):
+    """The loaded module is a live d3rlpy algorithm: fit continues from the published weights."""
+    policy = jz.load(*jz.publish(run_dirs[("iql", "demo-invertedpendulum-expert")]))
+    algo = policy.to_d3rlpy()
+    obs = _obs((4,), n=3)
+    before = policy.act(obs).copy()
+    torch.manual_seed(0)
+    assert np.array_equal(before, trained[("iql", "demo-invertedpendulum-expert")].algo.predict(obs))
+    import d3rlpy
+
+    algo.fit(trained[("iql", "demo-invertedpendulum-expert")].data.mdp, n_steps=3, n_steps_per_epoch=3,
+             show_progress=False, logger_adapter=d3rlpy.logging.NoopAdapterFactory())
+    assert not np.array_equal(policy.act(obs), before)  # same object: the policy moved with it
