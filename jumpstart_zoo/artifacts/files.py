@@ -69,6 +69,17 @@ _PROVENANCE_REQUIRED = {"schema_version", "dataset", "env_spec", "libraries", "s
                         "created_at"}
 
 
+def _check_document(doc: Any, where: str, name: str, version: int, required: set[str]) -> None:
+    """A JSON object of the expected schema version with every required key."""
+    if not isinstance(doc, dict):
+        raise ArtifactError(where, f"{name} must hold a JSON object")
+    if doc.get("schema_version") != version:
+        raise ArtifactError(where, f"{name} schema_version {doc.get('schema_version')!r} is not {version}")
+    missing = required - set(doc)
+    if missing:
+        raise ArtifactError(where, f"{name} lacks {sorted(missing)}")
+
+
 def validate_config(cfg: Any, where: str) -> dict[str, Any]:
     """Check a config.json document; return it.
 
@@ -76,14 +87,7 @@ def validate_config(cfg: Any, where: str) -> dict[str, Any]:
         ArtifactError: not a dict, wrong schema version, missing/unknown keys, unknown
             algorithm, or a malformed action space.
     """
-    if not isinstance(cfg, dict):
-        raise ArtifactError(where, "config.json must hold a JSON object")
-    if cfg.get("schema_version") != CONFIG_SCHEMA_VERSION:
-        raise ArtifactError(where, f"config schema_version {cfg.get('schema_version')!r} is not "
-                                   f"{CONFIG_SCHEMA_VERSION}")
-    missing = _CONFIG_KEYS - set(cfg)
-    if missing:
-        raise ArtifactError(where, f"config.json lacks {sorted(missing)}")
+    _check_document(cfg, where, CONFIG_FILE, CONFIG_SCHEMA_VERSION, _CONFIG_KEYS)
     unknown = set(cfg) - _CONFIG_KEYS
     if unknown:
         raise ArtifactError(where, f"config.json has unknown keys {sorted(unknown)}")
@@ -115,14 +119,7 @@ def validate_provenance(prov: Any, where: str) -> dict[str, Any]:
         ArtifactError: not a dict, wrong schema version, missing keys, or a dataset that is not
             in the catalog.
     """
-    if not isinstance(prov, dict):
-        raise ArtifactError(where, "provenance.json must hold a JSON object")
-    if prov.get("schema_version") != PROVENANCE_SCHEMA_VERSION:
-        raise ArtifactError(where, f"provenance schema_version {prov.get('schema_version')!r} "
-                                   f"is not {PROVENANCE_SCHEMA_VERSION}")
-    missing = _PROVENANCE_REQUIRED - set(prov)
-    if missing:
-        raise ArtifactError(where, f"provenance.json lacks {sorted(missing)}")
+    _check_document(prov, where, PROVENANCE_FILE, PROVENANCE_SCHEMA_VERSION, _PROVENANCE_REQUIRED)
     ds = prov["dataset"]
     if not isinstance(ds, dict) or "name" not in ds:
         raise ArtifactError(where, "provenance dataset must be {'name': <short name>, ...}")
