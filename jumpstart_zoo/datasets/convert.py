@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from ..preprocessing import Identity, Recipe
+
 __all__ = ["ConvertedDataset", "to_mdp_dataset", "top_percentile_episodes", "action_space_doc"]
 
 
@@ -20,12 +22,14 @@ class ConvertedDataset:
         episode_indices: which Minari episodes it holds (after any filter).
         episode_returns: ``(n_kept,)`` undiscounted returns of those episodes.
         action_space: the action-space document (``{"type": "box", ...}`` / ``{"type": "discrete", "n"}``).
+        recipe: the preprocessing recipe the observations went through.
     """
 
     mdp: Any
     episode_indices: list[int]
     episode_returns: np.ndarray
     action_space: dict[str, Any]
+    recipe: Recipe
 
 
 def action_space_doc(space: Any) -> dict[str, Any]:
@@ -62,31 +66,32 @@ def top_percentile_episodes(returns: np.ndarray, percentile: float) -> list[int]
     return kept.tolist() if kept.size else [int(np.argmax(returns))]
 
 
-def to_mdp_dataset(dataset: Any, episode_indices: Sequence[int] | None = None) -> ConvertedDataset:
-    """Convert a Minari dataset (Box observations) to a d3rlpy ``MDPDataset``.
+def to_mdp_dataset(dataset: Any, episode_indices: Sequence[int] | None = None,
+                   recipe: Recipe | None = None) -> ConvertedDataset:
+    """Convert a Minari dataset to a d3rlpy ``MDPDataset`` through a preprocessing recipe.
 
-    Each Minari episode has ``T + 1`` observations and ``T`` actions; d3rlpy takes the first
-    ``T`` observations. An episode's last step is a terminal (``terminations``) or a timeout
-    (``truncations``); an episode cut with neither is marked as a timeout.
+    Each Minari episode has ``T + 1`` observations and ``T`` actions; the recipe turns the
+    ``T + 1`` raw observations into policy inputs (the same code the evaluation harness runs on
+    live observations) and d3rlpy takes the first ``T``. An episode's last step is a terminal
+    (``terminations``) or a timeout (``truncations``); an episode cut with neither is marked as
+    a timeout.
 
     Args:
         dataset: a ``minari.MinariDataset``.
         episode_indices: keep only these episodes (default: all).
+        recipe: the preprocessing recipe (default: identity for Box observations).
     """
-    import gymnasium as gym
     from d3rlpy.constants import ActionSpace
     from d3rlpy.dataset import MDPDataset
 
-    if not isinstance(dataset.observation_space, gym.spaces.Box):
-        raise ValueError(f"observation space {dataset.observation_space} is not a Box; dict "
-                         "observations need a preprocessing recipe that flattens them")
+    recipe = recipe or Identity()
     space = action_space_doc(dataset.action_space)
     discrete = space["type"] == "discrete"
     indices = list(range(dataset.total_episodes)) if episode_indices is None else list(episode_indices)
     obs, act, rew, term, trunc, rets = [], [], [], [], [], []
     for ep in dataset.iterate_episodes(indices):
         n = len(ep.actions)
-        obs.append(np.asarray(ep.observations[:n]))
+        obs.append(recipe.episode(ep.observations)[:n])
         act.append(np.asarray(ep.actions).reshape(n, -1) if not discrete
                    else np.asarray(ep.actions).reshape(n, 1))
         rew.append(np.asarray(ep.rewards, dtype=np.float32).reshape(n, 1))
@@ -110,4 +115,4 @@ def to_mdp_dataset(dataset: Any, episode_indices: Sequence[int] | None = None) -
         action_size=int(space["n"]) if discrete else int(np.prod(space["shape"])),
     )
     return ConvertedDataset(mdp=mdp, episode_indices=indices, episode_returns=np.array(rets),
-                            action_space=space)
+                            action_space=space, recipe=recipe)

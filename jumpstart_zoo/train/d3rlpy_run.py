@@ -22,6 +22,7 @@ from ..backends import backend_for
 from ..backends.d3rlpy_backend import d3rlpy_config_type
 from ..datasets.convert import ConvertedDataset, to_mdp_dataset, top_percentile_episodes
 from ..datasets.minari_io import content_sha256, load_dataset
+from ..preprocessing import default_recipe
 
 __all__ = ["TrainedRun", "quiet_d3rlpy", "make_d3rlpy_config", "train", "export_run"]
 
@@ -138,7 +139,8 @@ def train(
         hyperparameters["train_percentile"] = pct
         extra["bcp_kept_episodes"] = len(indices)
         extra["bcp_total_episodes"] = int(returns.size)
-    data = to_mdp_dataset(minari_ds, indices)
+    data = to_mdp_dataset(minari_ds, indices,
+                          recipe=default_recipe(entry.collection, minari_ds.observation_space))
     inference: dict[str, Any] = {}
     if algorithm == "dt":
         inference["target_return"] = float(returns.max() if target_return is None else target_return)
@@ -166,7 +168,8 @@ def export_run(run: TrainedRun, out_dir: str | Path, *, trial: int | None = None
     backend = backend_for(run.algorithm)
     exported = backend.export(run.algo, algorithm=run.algorithm, action_space=run.data.action_space,
                               inference=run.inference)
-    config = make_config(run.algorithm, backend.name, exported, run.hyperparameters)
+    config = make_config(run.algorithm, backend.name, exported, run.hyperparameters,
+                         preprocessing=run.data.recipe.to_config())
     provenance = make_provenance(
         run.dataset, dataset_sha256=run.dataset_sha256, env_spec=run.env_spec,
         eval_env_spec=run.eval_env_spec, seed=run.seed, trial=trial, search=search,

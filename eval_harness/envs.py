@@ -1,0 +1,147 @@
+"""Rebuild the exact environment a dataset was recorded on, from its Minari metadata.
+
+The env comes from the dataset's stored spec (``env_spec`` for the protocol's ``collection``
+choice, ``eval_env_spec`` for ``eval``) through ``gymnasium.envs.registration.EnvSpec.from_json``
+— id, version, kwargs, time limit and recorded wrappers. What Minari does not store is added from
+a per-collection table (:data:`COLLECTION_ENV_RECIPES`): Atari data was recorded on raw
+``ALE/<Game>-v5`` with ``repeat_action_probability=0`` and ``max_episode_steps=27000``.
+Observation preprocessing (grayscale/resize/stack, dict flattening) is the policy's recipe from
+its config.json, applied by the runner — the same code training used.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from jumpstart_zoo import catalog
+from jumpstart_zoo.versions import package_version
+
+from .errors import EnvMismatchError
+from .protocol import Protocol
+
+__all__ = ["COLLECTION_ENV_RECIPES", "EnvInfo", "register_env_packages", "env_info", "make_env_fn"]
+
+#: What Minari's stored spec does not carry, per collection: env kwargs and time limit.
+COLLECTION_ENV_RECIPES: dict[str, dict[str, Any]] = {
+    "Atari": {"kwargs": {"repeat_action_probability": 0.0}, "max_episode_steps": 27000},
+}
+
+
+@dataclass
+class EnvInfo:
+    """The env an evaluation runs on, and how it relates to the dataset's records.
+
+    Attributes:
+        dataset: catalog short name.
+        choice: ``collection`` or ``eval``.
+        spec_json: the Gymnasium spec JSON actually used (after the collection recipe).
+        env_id: its id.
+        max_episode_steps: the time limit in force.
+        requirement_mismatches: ``"<package>: dataset <req>, installed <version>"`` lines.
+        dataset_meta: the dataset's Minari metadata (env specs, reference scores, ...).
+    """
+
+    dataset: str
+    choice: str
+    spec_json: str
+    env_id: str
+    max_episode_steps: int | None
+    requirement_mismatches: list[str] = field(default_factory=list)
+    dataset_meta: dict[str, Any] = field(default_factory=dict)
+
+
+def register_env_packages() -> None:
+    """Register the env families the study's datasets use (ALE, Gymnasium-Robotics)."""
+    import gymnasium as gym
+
+    for module in ("ale_py", "gymnasium_robotics"):
+        try:
+            gym.register_envs(__import__(module))
+        except ImportError:  # pragma: no cover - both are pinned dependencies
+            pass
+
+
+def _requirement_mismatches(requirements: list[str] | None) -> list[str]:
+    out = []
+    for req in requirements or []:
+        for op in ("==", ">=", "<=", "~=", ">", "<"):
+            if op in req:
+                name, version = (s.strip() for s in req.split(op, 1))
+                break
+        else:
+            name, op, version = req.strip(), "", ""
+        installed = package_version(name)
+        if installed is None:
+            out.append(f"{name}: dataset requires {req}, not installed")
+        elif op == "==" and installed != version:
+            out.append(f"{name}: dataset recorded with {version}, installed {installed}")
+    return out
+
+
+def env_info(dataset_name: str, protocol: Protocol, dataset: Any | None = None) -> EnvInfo:
+    """Resolve the env spec of a dataset under a protocol and check it can be rebuilt.
+
+    Args:
+        dataset_name: catalog short name or Minari id.
+        protocol: chooses ``collection`` vs ``eval`` and may override the time limit.
+        dataset: an already-open ``MinariDataset`` (default: opened by name).
+
+    Raises:
+        DatasetNotFound: not in the catalog; FileNotFoundError: not available locally.
+        EnvMismatchError: the recorded env id/version is not registered here (unless the
+            protocol allows a mismatch), or the dataset stores no spec for the choice.
+    """
+    import gymnasium as gym
+    from gymnasium.envs.registration import EnvSpec
+
+    from jumpstart_zoo.datasets.minari_io import load_dataset
+
+    entry = catalog.get(dataset_name)
+    ds = dataset if dataset is not None else load_dataset(entry.dataset)
+    meta = dict(ds.storage.metadata)
+    key = "env_spec" if protocol.env == "collection" else "eval_env_spec"
+    spec_json = meta.get(key) or (meta.get("env_spec") if key == "eval_env_spec" else None)
+    if not spec_json:
+        raise EnvMismatchError(f"dataset {entry.minari_id} stores no {key}; cannot rebuild its env")
+    spec_doc = json.loads(spec_json)
+    recipe = COLLECTION_ENV_RECIPES.get(entry.collection, {})
+    spec_doc["kwargs"] = {**spec_doc.get("kwargs", {}), **recipe.get("kwargs", {})}
+    if recipe.get("max_episode_steps"):
+        spec_doc["max_episode_steps"] = recipe["max_episode_steps"]
+    if protocol.max_episode_steps is not None:
+        spec_doc["max_episode_steps"] = protocol.max_episode_steps
+    register_env_packages()
+    env_id = spec_doc["id"]
+    if env_id not in gym.registry:
+        ns, name, version = gym.envs.registration.parse_env_id(env_id)
+        others = sorted(k for k in gym.registry
+                        if gym.envs.registration.parse_env_id(k)[:2] == (ns, name))
+        msg = (f"dataset {entry.minari_id} was recorded on {env_id}, which is not registered "
+               f"here" + (f" (available: {', '.join(others)})" if others else ""))
+        if not protocol.allow_env_mismatch or not others:
+            raise EnvMismatchError(msg + ("; set allow_env_mismatch in the protocol to evaluate "
+                                          "on the closest version" if others else ""))
+        spec_doc["id"] = others[-1]
+        env_id = others[-1]
+    used = json.dumps(spec_doc)
+    EnvSpec.from_json(used)  # validates the document
+    return EnvInfo(dataset=entry.dataset, choice=protocol.env, spec_json=used, env_id=env_id,
+                   max_episode_steps=spec_doc.get("max_episode_steps"),
+                   requirement_mismatches=_requirement_mismatches(meta.get("requirements")),
+                   dataset_meta=meta)
+
+
+def make_env_fn(info: EnvInfo) -> Callable[[], Any]:
+    """A zero-argument factory building the env from :attr:`EnvInfo.spec_json`."""
+    import gymnasium as gym
+    from gymnasium.envs.registration import EnvSpec
+
+    def make() -> Any:
+        register_env_packages()
+        spec = EnvSpec.from_json(info.spec_json)
+        return gym.make(spec)
+
+    return make

@@ -1,0 +1,45 @@
+"""The harness's typed errors (subclasses of jumpstart_zoo's base error and stdlib types)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from jumpstart_zoo.errors import JumpStartZooError
+
+__all__ = ["ProtocolError", "EnvMismatchError", "AuditError", "McapFormatError"]
+
+
+class ProtocolError(JumpStartZooError, ValueError):
+    """A protocol field (or protocol file) is invalid.
+
+    Attributes:
+        field: the offending field.
+        value: its value.
+    """
+
+    def __init__(self, field: str, value: Any, expected: str):
+        self.field = field
+        self.value = value
+        super().__init__(f"protocol field '{field}' = {value!r} is invalid; expected {expected}")
+
+
+class EnvMismatchError(JumpStartZooError, RuntimeError):
+    """The env the dataset was recorded on cannot be rebuilt at the same version here."""
+
+
+class McapFormatError(JumpStartZooError, ValueError):
+    """A file is not an MCAP evaluation log (not MCAP, truncated, or missing records)."""
+
+
+class AuditError(JumpStartZooError, ValueError):
+    """An evaluation log does not support the result it claims.
+
+    Attributes:
+        problems: one line per mismatch, naming the episode (or file).
+    """
+
+    def __init__(self, path: str, problems: list[str]):
+        self.path = path
+        self.problems = problems
+        shown = "; ".join(problems[:5]) + (f"; ... {len(problems) - 5} more" if len(problems) > 5 else "")
+        super().__init__(f"audit of {path} failed: {shown}")

@@ -1,0 +1,228 @@
+"""``evaluate``: rebuild the dataset's env, run the protocol's episodes, score, log to MCAP."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import platform
+import socket
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from jumpstart_zoo import catalog
+from jumpstart_zoo.errors import SpaceMismatchError
+from jumpstart_zoo.policy import Policy
+from jumpstart_zoo.preprocessing import recipe_from_config
+from jumpstart_zoo.versions import library_versions
+
+from .envs import EnvInfo, env_info, make_env_fn
+from .mcap_log import McapLogger
+from .protocol import Protocol
+from .references import get_references, normalized_score
+from .runner import run_episodes
+
+__all__ = ["EvalResult", "evaluate", "check_spaces"]
+
+
+@dataclass
+class EvalResult:
+    """The outcome of one evaluation, per episode.
+
+    Attributes:
+        policy_id: the evaluated policy (None for an unpublished in-memory policy).
+        dataset: catalog short name of its training data.
+        protocol: the protocol.
+        returns: ``(episodes,)`` per-episode undiscounted returns, in episode order.
+        lengths: per-episode lengths (steps).
+        seeds: per-episode reset seeds (``protocol.seed + i``).
+        terminated: per-episode: ended by termination (else truncation).
+        return_mean: mean of ``returns``.
+        return_std: population std of ``returns``.
+        normalized_score: the study's ``(R − R_random) / (R_expert − R_random)``.
+        r_random: mean return of 100 seeded random-policy episodes in this env.
+        r_expert: mean episode return of the dataset.
+        minari_normalized_score: with Minari's ``ref_min_score``/``ref_max_score`` (None if absent).
+        weights_sha256: ``{file: sha256}`` of the policy's verified artifact files.
+        env_id: env id evaluated on; env_spec: its Gymnasium spec JSON.
+        recipe: the preprocessing recipe document.
+        requirement_mismatches: dataset-recorded package versions that differ from installed.
+        wall_time_s: wall time of the episodes (s); env_steps: steps; steps_per_s: throughput.
+        mcap_path: the audit log, if written.
+    """
+
+    policy_id: str | None
+    dataset: str
+    protocol: Protocol
+    returns: list[float]
+    lengths: list[int]
+    seeds: list[int]
+    terminated: list[bool]
+    return_mean: float
+    return_std: float
+    normalized_score: float | None
+    r_random: float
+    r_expert: float
+    minari_normalized_score: float | None
+    weights_sha256: dict[str, str]
+    env_id: str
+    env_spec: str
+    recipe: dict[str, Any]
+    requirement_mismatches: list[str] = field(default_factory=list)
+    wall_time_s: float = 0.0
+    env_steps: int = 0
+    steps_per_s: float = 0.0
+    mcap_path: str | None = None
+
+    @property
+    def protocol_id(self) -> str:
+        """The protocol's stable id."""
+        return self.protocol.id
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able dict (the protocol as its file document)."""
+        d = asdict(self)
+        d["protocol"] = self.protocol.to_dict()
+        d["protocol_id"] = self.protocol_id
+        return d
+
+    def evaluation_doc(self) -> dict[str, Any]:
+        """The ``evaluation`` block for provenance.json / the manifest."""
+        return {"protocol_id": self.protocol_id, "protocol": self.protocol.to_dict(),
+                "returns": self.returns, "lengths": self.lengths, "seeds": self.seeds,
+                "return_mean": self.return_mean, "return_std": self.return_std,
+                "normalized_score": self.normalized_score, "r_random": self.r_random,
+                "r_expert": self.r_expert, "env_id": self.env_id}
+
+
+def check_spaces(policy: Policy, info: EnvInfo, recipe: Any) -> None:
+    """Refuse a policy whose observation/action spaces do not fit the env (before any run).
+
+    Raises:
+        SpaceMismatchError: names both shapes/spaces.
+    """
+    import gymnasium as gym
+
+    env = make_env_fn(info)()
+    try:
+        raw, _ = env.reset(seed=0)
+        shape = tuple(recipe.online(1).reset(0, raw).shape)
+        if shape != tuple(policy.observation_shape):
+            raise SpaceMismatchError(tuple(policy.observation_shape), shape,
+                                     f"policy {policy.policy_id or policy.algorithm} does not fit "
+                                     f"{info.env_id}'s observations after recipe '{recipe.id}'")
+        space = env.action_space
+        if policy.is_discrete != isinstance(space, gym.spaces.Discrete):
+            raise SpaceMismatchError(policy.config["action_space"], space,
+                                     f"action space of {info.env_id} does not match the policy")
+        if policy.is_discrete and int(space.n) != int(policy.config["action_space"]["n"]):
+            raise SpaceMismatchError(policy.config["action_space"]["n"], int(space.n),
+                                     f"number of actions of {info.env_id} differs")
+        if not policy.is_discrete and tuple(space.shape) != tuple(policy.config["action_space"]["shape"]):
+            raise SpaceMismatchError(tuple(policy.config["action_space"]["shape"]), space.shape,
+                                     f"action shape of {info.env_id} differs")
+    finally:
+        env.close()
+
+
+def _resolve(policy_or_id: Policy | str, zoo: Any, dataset: str | None) -> tuple[Policy, str, dict[str, str]]:
+    import jumpstart_zoo as jz
+
+    if isinstance(policy_or_id, Policy):
+        if dataset is None:
+            raise SpaceMismatchError("a dataset name", None, "an in-memory policy needs dataset=")
+        return policy_or_id, catalog.get(dataset).dataset, dict(policy_or_id.files)
+    card = jz.info(policy_or_id, zoo=zoo)
+    policy = jz.load(card.policy_id, zoo=zoo)
+    files = {f["name"]: f["sha256"] for f in card.files}
+    return policy, card.provenance["dataset"]["name"], files
+
+
+def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zoo: Any = None,
+             mcap_path: str | Path | None = None, dataset: str | None = None,
+             references_cache: str | Path | None = None, progress: bool = True) -> EvalResult:
+    """Evaluate a policy under a protocol.
+
+    Args:
+        policy_or_id: a policy id (loaded and verified from ``zoo``) or a loaded Policy.
+        protocol: default :class:`Protocol` () — 100 episodes, seed 0, the collection env.
+        zoo: the zoo to load from (default zoo when None).
+        mcap_path: write the audit log here.
+        dataset: the training dataset (only for an in-memory Policy without provenance).
+        references_cache: references file (default ``$JUMPSTART_ZOO_HOME/references.json``).
+        progress: show a progress bar over episodes.
+
+    Raises:
+        InvalidPolicyId, PolicyNotFound, IntegrityError: bad id / artifact.
+        EnvMismatchError: the recorded env cannot be rebuilt at its version.
+        SpaceMismatchError: the policy does not fit the env.
+    """
+    import torch
+
+    from jumpstart_zoo.datasets.minari_io import content_sha256, load_dataset
+
+    protocol = protocol or Protocol()
+    policy, dataset_name, files = _resolve(policy_or_id, zoo, dataset)
+    minari_ds = load_dataset(dataset_name)
+    info = env_info(dataset_name, protocol, minari_ds)
+    recipe = recipe_from_config(policy.config["preprocessing"])
+    check_spaces(policy, info, recipe)
+    refs = get_references(info, minari_ds, content_sha256(minari_ds), references_cache)
+
+    meta = {"policy_id": str(policy.policy_id), "dataset": dataset_name,
+            "protocol": json.dumps(protocol.to_dict(), sort_keys=True), "env_spec": info.spec_json,
+            "recipe": json.dumps(recipe.to_config(), sort_keys=True),
+            "libraries": json.dumps(library_versions(), sort_keys=True),
+            "host": f"{socket.gethostname()} ({platform.platform()})",
+            "created_at": dt.datetime.now(dt.UTC).isoformat()}
+    logger = McapLogger(mcap_path, meta, files) if mcap_path else None
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(protocol.seed)
+    if hasattr(policy, "seed"):
+        policy.seed(protocol.seed)
+    try:
+        def act(batch: np.ndarray, rewards: np.ndarray) -> np.ndarray:
+            return policy.act(batch, rewards=rewards, deterministic=protocol.deterministic)
+
+        stats = _run_with_progress(act, policy, info, recipe, protocol, logger, progress)
+    except BaseException:
+        if logger:
+            logger.abort()
+        raise
+    finally:
+        torch.set_num_threads(threads)
+    returns = [e.episode_return for e in stats.episodes]
+    mean = float(np.mean(returns))
+    result = EvalResult(
+        policy_id=policy.policy_id, dataset=dataset_name, protocol=protocol, returns=returns,
+        lengths=[e.length for e in stats.episodes], seeds=[e.seed for e in stats.episodes],
+        terminated=[e.terminated for e in stats.episodes], return_mean=mean,
+        return_std=float(np.std(returns)),
+        normalized_score=normalized_score(mean, refs.r_random, refs.r_expert),
+        r_random=refs.r_random, r_expert=refs.r_expert,
+        minari_normalized_score=normalized_score(mean, refs.minari_ref_min, refs.minari_ref_max),
+        weights_sha256=files, env_id=info.env_id, env_spec=info.spec_json,
+        recipe=recipe.to_config(), requirement_mismatches=info.requirement_mismatches,
+        wall_time_s=stats.wall_time_s, env_steps=stats.env_steps, steps_per_s=stats.steps_per_s,
+        mcap_path=str(mcap_path) if mcap_path else None)
+    if logger:
+        logger.finish({k: json.dumps(v) for k, v in result.evaluation_doc().items()})
+    return result
+
+
+def _run_with_progress(act, policy, info, recipe, protocol, logger, progress):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    make = make_env_fn(info)
+    if not progress:
+        return run_episodes(act, policy.reset, make, recipe, episodes=protocol.episodes,
+                            seed=protocol.seed, num_envs=protocol.num_envs, sink=logger)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), transient=True) as bar:
+        task = bar.add_task(f"evaluating {policy.policy_id or policy.algorithm}", total=protocol.episodes)
+        return run_episodes(act, policy.reset, make, recipe, episodes=protocol.episodes,
+                            seed=protocol.seed, num_envs=protocol.num_envs, sink=logger,
+                            on_episode=lambda ep: bar.advance(task))

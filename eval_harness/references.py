@@ -1,0 +1,125 @@
+"""Reference returns for the study's normalized score, computed once and cached.
+
+``normalized = (R_eval − R_random) / (R_expert − R_random)`` where ``R_expert`` is the mean
+episode return of the dataset and ``R_random`` the mean return of 100 seeded random-policy
+episodes in the protocol's env. The cache is a JSON file (default
+``$JUMPSTART_ZOO_HOME/references.json``) keyed by ``<minari id>|<env choice>|<max steps>``
+and holding the dataset's content hash, so a regenerated dataset is never scored against stale
+references.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from jumpstart_zoo.paths import zoo_home
+from jumpstart_zoo.preprocessing import Identity
+
+from .envs import EnvInfo, make_env_fn
+from .runner import run_episodes
+
+__all__ = ["RANDOM_EPISODES", "RANDOM_SEED", "References", "references_path", "get_references",
+           "normalized_score"]
+
+RANDOM_EPISODES = 100
+RANDOM_SEED = 1_000_000  # random-policy episode i resets with RANDOM_SEED + i
+
+
+@dataclass
+class References:
+    """Reference returns of a (dataset, env choice, time limit).
+
+    Attributes:
+        r_random: mean return of 100 seeded random-policy episodes.
+        r_expert: mean episode return of the dataset.
+        random_returns: the 100 random-policy returns.
+        dataset_sha256: content hash of the dataset they were computed from.
+        minari_ref_min: Minari's ``ref_min_score`` (None if the dataset has none).
+        minari_ref_max: Minari's ``ref_max_score`` (None if the dataset has none).
+    """
+
+    r_random: float
+    r_expert: float
+    random_returns: list[float]
+    dataset_sha256: str
+    minari_ref_min: float | None
+    minari_ref_max: float | None
+
+
+def references_path() -> Path:
+    """``$JUMPSTART_ZOO_HOME/references.json``."""
+    return zoo_home() / "references.json"
+
+
+def _key(info: EnvInfo) -> str:
+    return f"{info.dataset_meta.get('dataset_id')}|{info.choice}|{info.max_episode_steps}"
+
+
+class _Blind(Identity):
+    """The random policy ignores observations: feed the runner a constant placeholder."""
+
+    def one(self, obs: Any) -> np.ndarray:
+        return np.zeros(1, dtype=np.float32)
+
+
+def _random_returns(info: EnvInfo) -> list[float]:
+    make = make_env_fn(info)
+    probe = make()
+    space = probe.action_space
+    probe.close()
+    space.seed(RANDOM_SEED)
+
+    def act(batch: np.ndarray, rewards: np.ndarray) -> np.ndarray:
+        return np.stack([np.asarray(space.sample()) for _ in range(len(batch))])
+
+    stats = run_episodes(act, lambda mask: None, make, _Blind(), episodes=RANDOM_EPISODES,
+                         seed=RANDOM_SEED, num_envs=10)
+    return [e.episode_return for e in stats.episodes]
+
+
+def get_references(info: EnvInfo, dataset: Any, dataset_sha256: str,
+                   cache: str | Path | None = None) -> References:
+    """Cached references for the env in ``info`` and its dataset (computing them if needed)."""
+    from filelock import FileLock
+
+    from jumpstart_zoo.datasets.minari_io import episode_returns
+
+    path = Path(cache) if cache else references_path()
+    key = _key(info)
+    hit = _read(path).get(key)
+    if hit and hit.get("dataset_sha256") == dataset_sha256:
+        return References(**hit)
+
+    randoms = _random_returns(info)
+    meta = info.dataset_meta
+    ref = References(r_random=float(np.mean(randoms)),
+                     r_expert=float(np.mean(episode_returns(dataset))),
+                     random_returns=randoms, dataset_sha256=dataset_sha256,
+                     minari_ref_min=meta.get("ref_min_score"), minari_ref_max=meta.get("ref_max_score"))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(path) + ".lock", timeout=600):
+        table = _read(path)
+        table[key] = asdict(ref)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".incomplete")
+        with os.fdopen(fd, "w") as f:
+            json.dump(table, f, indent=1, sort_keys=True)
+        os.replace(tmp, path)
+    return ref
+
+
+def _read(path: Path) -> dict[str, Any]:
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def normalized_score(mean_return: float, low: float | None, high: float | None) -> float | None:
+    """``(R − low) / (high − low)``, or None when a reference is missing or degenerate."""
+    if low is None or high is None or high == low:
+        return None
+    return (float(mean_return) - float(low)) / (float(high) - float(low))

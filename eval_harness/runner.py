@@ -1,0 +1,163 @@
+"""The vectorized episode runner: ``num_envs`` envs stepped together with one batched ``act``.
+
+Exactly the protocol's episodes run, each with its assigned seed (``seed + i``): a slot that
+finishes an episode takes the next unassigned one, so short episodes are never over-counted
+("the first N to finish"). Stateful policies are reset per slot when its episode ends. The
+policy always sees a full batch of ``num_envs`` rows (finished slots repeat their last input and
+their actions are discarded), so a row keeps its identity for stateful policies.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol as TypingProtocol
+
+import numpy as np
+
+from jumpstart_zoo.preprocessing import Recipe
+
+__all__ = ["StepSink", "Episode", "RunStats", "run_episodes"]
+
+
+class StepSink(TypingProtocol):
+    """Receives every step (the MCAP logger implements it)."""
+
+    def step(self, *, env_index: int, episode: int, t: int, observation: np.ndarray,
+             action: np.ndarray, reward: float, terminated: bool, truncated: bool) -> None:
+        """One env step: the policy input that chose ``action`` and what the env returned."""
+
+    def episode_end(self, *, env_index: int, episode: int, seed: int, episode_return: float,
+                    length: int, terminated: bool) -> None:
+        """An episode boundary."""
+
+
+@dataclass
+class Episode:
+    """One finished episode.
+
+    Attributes:
+        index: episode number in the protocol (0-based).
+        seed: the reset seed.
+        episode_return: undiscounted return (float64 sum in step order).
+        length: steps.
+        terminated: ended by termination (False: truncated by the time limit).
+    """
+
+    index: int
+    seed: int
+    episode_return: float
+    length: int
+    terminated: bool
+
+
+@dataclass
+class RunStats:
+    """Totals of a run: wall time (s), env steps, steps per second."""
+
+    wall_time_s: float = 0.0
+    env_steps: int = 0
+    episodes: list[Episode] = field(default_factory=list)
+
+    @property
+    def steps_per_s(self) -> float:
+        """Env steps per wall-clock second."""
+        return self.env_steps / self.wall_time_s if self.wall_time_s > 0 else 0.0
+
+
+def run_episodes(
+    act: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    reset: Callable[[np.ndarray | None], None],
+    make_env: Callable[[], Any],
+    recipe: Recipe,
+    *,
+    episodes: int,
+    seed: int,
+    num_envs: int,
+    sink: StepSink | None = None,
+    on_episode: Callable[[Episode], None] | None = None,
+) -> RunStats:
+    """Run exactly ``episodes`` episodes, episode ``i`` reset with ``seed + i``.
+
+    Args:
+        act: ``act(obs_batch, rewards) -> actions`` on a ``(num_envs, *shape)`` batch.
+        reset: ``reset(mask)`` starts new episodes for the rows where mask is True (None: all).
+        make_env: builds one env.
+        recipe: the policy's preprocessing recipe (applied to every raw observation).
+        episodes: how many episodes.
+        seed: base seed.
+        num_envs: envs stepped together (at most ``episodes``).
+        sink: receives every step and episode boundary.
+        on_episode: called when an episode finishes (progress bars).
+
+    Returns:
+        Stats with the episodes sorted by index.
+    """
+    n = max(1, min(num_envs, episodes))
+    envs = [make_env() for _ in range(n)]
+    online = recipe.online(n)
+    stats = RunStats()
+    t0 = time.perf_counter()
+    try:
+        reset(None)
+        next_episode = 0
+        slot_episode = [-1] * n
+        inputs: list[np.ndarray | None] = [None] * n
+        rewards = np.zeros(n)
+        returns = [0.0] * n
+        lengths = [0] * n
+        for i in range(n):
+            raw, _ = envs[i].reset(seed=seed + next_episode)
+            slot_episode[i] = next_episode
+            inputs[i] = online.reset(i, raw)
+            next_episode += 1
+        active = [True] * n
+        while any(active):
+            batch = np.stack(inputs)  # type: ignore[arg-type]
+            actions = act(batch, rewards)
+            done_mask = np.zeros(n, dtype=bool)
+            for i in range(n):
+                if not active[i]:
+                    continue
+                a = actions[i]
+                raw, r, terminated, truncated, _ = envs[i].step(a)
+                r = float(r)
+                if sink is not None:
+                    sink.step(env_index=i, episode=slot_episode[i], t=lengths[i],
+                              observation=batch[i], action=np.asarray(a), reward=r,
+                              terminated=bool(terminated), truncated=bool(truncated))
+                returns[i] += r
+                lengths[i] += 1
+                rewards[i] = r
+                stats.env_steps += 1
+                if terminated or truncated:
+                    ep = Episode(index=slot_episode[i], seed=seed + slot_episode[i],
+                                 episode_return=returns[i], length=lengths[i],
+                                 terminated=bool(terminated))
+                    stats.episodes.append(ep)
+                    if sink is not None:
+                        sink.episode_end(env_index=i, episode=ep.index, seed=ep.seed,
+                                         episode_return=ep.episode_return, length=ep.length,
+                                         terminated=ep.terminated)
+                    if on_episode is not None:
+                        on_episode(ep)
+                    done_mask[i] = True
+                    returns[i], lengths[i], rewards[i] = 0.0, 0, 0.0
+                    if next_episode < episodes:
+                        raw, _ = envs[i].reset(seed=seed + next_episode)
+                        slot_episode[i] = next_episode
+                        inputs[i] = online.reset(i, raw)
+                        next_episode += 1
+                    else:
+                        active[i] = False
+                else:
+                    inputs[i] = online.step(i, raw)
+            if done_mask.any():
+                reset(done_mask)
+    finally:
+        for env in envs:
+            env.close()
+    stats.wall_time_s = time.perf_counter() - t0
+    stats.episodes.sort(key=lambda e: e.index)
+    return stats
