@@ -24,7 +24,8 @@ from .protocol import Protocol
 
 __all__ = ["COLLECTION_ENV_RECIPES", "EnvInfo", "register_env_packages", "env_info", "make_env_fn"]
 
-#: What Minari's stored spec does not carry, per collection: env kwargs and time limit.
+#: What Minari's stored spec does not carry, per domain (catalog ``domain``): env kwargs and
+#: time limit.
 COLLECTION_ENV_RECIPES: dict[str, dict[str, Any]] = {
     "Atari": {"kwargs": {"repeat_action_probability": 0.0}, "max_episode_steps": 27000},
 }
@@ -107,7 +108,7 @@ def env_info(dataset_name: str, protocol: Protocol, dataset: Any | None = None) 
     if not spec_json:
         raise EnvMismatchError(f"dataset {entry.minari_id} stores no {key}; cannot rebuild its env")
     spec_doc = json.loads(spec_json)
-    recipe = COLLECTION_ENV_RECIPES.get(entry.collection, {})
+    recipe = COLLECTION_ENV_RECIPES.get(entry.domain, {})
     spec_doc["kwargs"] = {**spec_doc.get("kwargs", {}), **recipe.get("kwargs", {})}
     if recipe.get("max_episode_steps"):
         spec_doc["max_episode_steps"] = recipe["max_episode_steps"]

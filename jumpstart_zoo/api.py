@@ -57,18 +57,19 @@ def list_policies(*, zoo: str | Path | None = None, revision: str | None = None,
                   expert_source: str | Sequence[str] | None = None,
                   min_score: float | None = None, max_score: float | None = None,
                   sort: str | None = "score", ascending: bool = False, top: int | None = None,
-                  columns: list[str] | None = None) -> pd.DataFrame:
+                  columns: list[str] | None = None, protocol: str | None = None) -> pd.DataFrame:
     """Published policies as a pandas DataFrame, filtered, sorted and cut to ``top``.
 
     String filters take a value, an fnmatch pattern (``"antmaze-*"``) or a list. ``sort`` is
     ``score``, ``return``, ``created``, ``id``, ``trial``, ``seed`` or any manifest column
     (nulls last). ``columns=None`` gives the default columns; pass a list for others (e.g.
-    ``hp.iql.expectile``).
+    ``hp.iql.expectile``). ``protocol`` (an id) takes the scores from that protocol's recorded
+    re-evaluations (``jumpstart-eval batch``).
     """
     reg = registry_for(zoo, revision)
     return reg.list(algorithm=algorithm, dataset=dataset, collection=collection,
                     expert_source=expert_source, min_score=min_score, max_score=max_score,
-                    sort=sort, ascending=ascending, top=top, columns=columns)
+                    sort=sort, ascending=ascending, top=top, columns=columns, protocol=protocol)
 
 
 def info(policy_id: str, *, zoo: str | Path | None = None, revision: str | None = None) -> PolicyInfo:

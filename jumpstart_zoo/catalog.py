@@ -42,6 +42,9 @@ class DatasetEntry:
         dataset: short name, lower-case, used in policy ids.
         minari_id: the Minari dataset id (``namespace/name-vN``).
         collection: one of :data:`COLLECTIONS`.
+        domain: the env family (``Atari``, ``AntMaze``, ``PointMaze``, ``Adroit``, ``Kitchen``,
+            ``MuJoCo``, ``Classic``): the collection for study data, derived from the env for
+            demo data; env and preprocessing recipes are keyed by it.
         expert_source: one of :data:`EXPERT_SOURCES` (the study's five groups).
         action_space: ``"continuous"`` or ``"discrete"``.
         env_id: the Gymnasium env id the data was collected on (the catalog's expectation;
@@ -55,6 +58,7 @@ class DatasetEntry:
     dataset: str
     minari_id: str
     collection: str
+    domain: str
     expert_source: str
     action_space: Literal["continuous", "discrete"]
     env_id: str
@@ -75,6 +79,7 @@ def _load() -> tuple[dict[str, DatasetEntry], dict[str, str]]:
                 dataset=row["dataset"],
                 minari_id=row["minari_id"],
                 collection=row["collection"],
+                domain=row["domain"],
                 expert_source=row["expert_source"],
                 action_space=row["action_space"],  # type: ignore[arg-type]
                 env_id=row["env_id"],

@@ -228,15 +228,15 @@ def recipe_from_config(doc: Mapping[str, Any]) -> Recipe:
         raise ArtifactError("config.json", f"bad parameters for recipe '{rid}': {exc}") from None
 
 
-def default_recipe(collection: str, observation_space: Any) -> Recipe:
-    """The recipe a collection's data is trained with (the study's preprocessing).
+def default_recipe(domain: str, observation_space: Any) -> Recipe:
+    """The recipe a domain's data is trained with (the study's preprocessing).
 
     Atari: ``atari`` (84, 4). Dict observations: ``flatten_dict`` over ``observation`` then the
     goal keys (``desired_goal``, then ``achieved_goal`` if present). Box: ``identity``.
     """
     import gymnasium as gym
 
-    if collection == "Atari":
+    if domain == "Atari":
         return AtariFrames()
     if isinstance(observation_space, gym.spaces.Dict):
         keys = [k for k in ("observation", "desired_goal", "achieved_goal")

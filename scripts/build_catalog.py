@@ -61,10 +61,25 @@ DEMO = [
      "continuous", "InvertedPendulum-v5"),
     ("demo-cartpole-scripted", "jumpstart-demo/cartpole/scripted-v0", "scripted",
      "discrete", "CartPole-v1"),
+    ("demo-atari-breakout", "jumpstart-demo/breakout/scripted-v0", "scripted",
+     "discrete", "ALE/Breakout-v5"),
 ]
 
-FIELDS = ["dataset", "minari_id", "collection", "expert_source", "action_space", "env_id",
-          "ale_env", "paper_name", "in_study", "filtered"]
+FIELDS = ["dataset", "minari_id", "collection", "domain", "expert_source", "action_space",
+          "env_id", "ale_env", "paper_name", "in_study", "filtered"]
+
+
+def domain_of(collection: str, env_id: str) -> str:
+    """The env family that decides env and preprocessing recipes (Demo data included)."""
+    if collection != "Demo":
+        return collection
+    if env_id.startswith("ALE/"):
+        return "Atari"
+    for prefix, domain in (("PointMaze_", "PointMaze"), ("AntMaze_", "AntMaze"),
+                           ("AdroitHand", "Adroit"), ("FrankaKitchen", "Kitchen")):
+        if env_id.startswith(prefix):
+            return domain
+    return "Classic" if env_id in ("CartPole-v1", "Acrobot-v1", "MountainCar-v0") else "MuJoCo"
 
 
 def env_id_for(minari_id: str, collection: str, ale_env: str) -> str:
@@ -100,6 +115,7 @@ def main() -> None:
                 "dataset": r["dataset"],
                 "minari_id": r["minari_id"],
                 "collection": r["collection"],
+                "domain": r["collection"],
                 "expert_source": r["expert_source"],
                 "action_space": r["action_space"],
                 "env_id": env_id_for(r["minari_id"], r["collection"], r["ale_env"]),
@@ -110,8 +126,8 @@ def main() -> None:
             })
     for name, mid, source, space, env_id in DEMO:
         rows.append({"dataset": name, "minari_id": mid, "collection": "Demo",
-                     "expert_source": source, "action_space": space, "env_id": env_id,
-                     "ale_env": "", "paper_name": "", "in_study": "false", "filtered": "false"})
+                     "domain": domain_of("Demo", env_id), "expert_source": source, "action_space": space, "env_id": env_id,
+                     "ale_env": env_id if env_id.startswith("ALE/") else "", "paper_name": "", "in_study": "false", "filtered": "false"})
     with args.out.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=FIELDS, lineterminator="\n")
         w.writeheader()

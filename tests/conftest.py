@@ -20,6 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONTINUOUS = "demo-invertedpendulum-expert"
 DISCRETE = "demo-cartpole-scripted"
 MEDIUM = "demo-invertedpendulum-medium"
+ATARI = "demo-atari-breakout"
 TINY = {"batch_size": 8}
 TINY_DT = {"batch_size": 4, "context_size": 4, "num_layers": 1}
 ALGO_CASES = [
@@ -41,6 +42,7 @@ def minari_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     demo.generate(CONTINUOUS, n_episodes=4, max_episode_steps=60, seed=0)
     demo.generate(DISCRETE, n_episodes=4, max_episode_steps=60, seed=0)
     demo.generate(MEDIUM, n_episodes=8, max_episode_steps=60, seed=0)
+    demo.generate(ATARI, n_episodes=2, max_episode_steps=40, seed=0)
     yield path
     if old is None:
         os.environ.pop("MINARI_DATASETS_PATH", None)

@@ -21,7 +21,7 @@ from rich.table import Table
 
 from ..errors import JumpStartZooError
 
-__all__ = ["app", "main"]
+__all__ = ["app", "main", "run_app", "EXIT_CODES"]
 
 app = typer.Typer(name="jumpstart-zoo", no_args_is_help=True, add_completion=False,
                   help="Find, inspect, publish and import JumpStart Zoo policies.")
@@ -204,8 +204,13 @@ def demo_cmd(
 
 def main() -> None:
     """Console-script entry point: typed errors become one-line messages and exit code 2."""
+    run_app(app)
+
+
+def run_app(typer_app: typer.Typer) -> None:
+    """Run a typer app; the exceptions of :data:`EXIT_CODES` print one line and exit."""
     try:
-        app(standalone_mode=False)
+        typer_app(standalone_mode=False)
     except typer.Exit as exc:
         raise SystemExit(exc.exit_code) from None
     except Exception as exc:  # map our typed errors to one line; let bugs show a traceback

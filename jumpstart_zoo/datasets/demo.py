@@ -9,7 +9,9 @@ mistaken for the study's data. The catalog lists them as collection ``Demo``.
   controller with small Gaussian action noise;
 - ``demo-invertedpendulum-medium``: the same controller with large noise and 25% random actions;
 - ``demo-cartpole-scripted``: CartPole-v1, a linear bang-bang controller with 5% random actions
-  (discrete actions, for the discrete algorithm variants).
+  (discrete actions, for the discrete algorithm variants);
+- ``demo-atari-breakout``: raw ``ALE/Breakout-v5`` frames with ``repeat_action_probability=0``
+  (as Minari's Atari datasets were recorded), a stochastic ball-tracking player.
 
 Same arguments and seed → same content hash (:func:`~jumpstart_zoo.datasets.minari_io.content_sha256`).
 """
@@ -53,6 +55,23 @@ def _cartpole(random_prob: float) -> Controller:
     return act
 
 
+def _breakout(random_prob: float) -> Controller:
+    """Track the ball with the paddle from the raw RGB frame; FIRE when no ball is in play."""
+    paddle_rgb = np.array([200, 72, 72], dtype=np.uint8)
+
+    def act(obs: np.ndarray, rng: np.random.Generator) -> int:
+        if rng.random() < random_prob:
+            return int(rng.integers(4))
+        paddle = np.flatnonzero((obs[189:193] == paddle_rgb).all(axis=-1).any(axis=0))
+        ball = np.flatnonzero((obs[93:189] == paddle_rgb).all(axis=-1).any(axis=0))
+        if ball.size == 0 or paddle.size == 0:
+            return 1  # FIRE: serve
+        offset = ball.mean() - paddle.mean()
+        return 0 if abs(offset) < 4 else (2 if offset > 0 else 3)
+
+    return act
+
+
 @dataclass(frozen=True)
 class DemoSpec:
     """How one demo dataset is generated.
@@ -64,6 +83,7 @@ class DemoSpec:
         algorithm_name: recorded in Minari metadata.
         n_episodes: default episode count.
         description: recorded in Minari metadata.
+        env_kwargs: extra ``gym.make`` arguments (recorded in the env spec).
     """
 
     dataset: str
@@ -72,6 +92,7 @@ class DemoSpec:
     algorithm_name: str
     n_episodes: int
     description: str
+    env_kwargs: tuple[tuple[str, Any], ...] = ()
 
 
 DEMO_SPECS: dict[str, DemoSpec] = {
@@ -88,6 +109,12 @@ DEMO_SPECS: dict[str, DemoSpec] = {
                  "scripted-bang-bang-controller", 20,
                  "CartPole-v1 driven by the sign of a linear function of the state, 5% random "
                  "actions."),
+        DemoSpec("demo-atari-breakout", "ALE/Breakout-v5", _breakout(0.2),
+                 "scripted-ball-tracking-player", 3,
+                 "Raw ALE/Breakout-v5 RGB frames (repeat_action_probability=0, as Minari's Atari "
+                 "datasets were recorded); a stochastic player that tracks the ball from the "
+                 "frame, 20% random actions.",
+                 env_kwargs=(("repeat_action_probability", 0.0), ("max_episode_steps", 27000))),
     )
 }
 
@@ -135,8 +162,17 @@ def generate(name: str, *, n_episodes: int | None = None, seed: int = 0,
             if not overwrite:
                 return minari.load_dataset(entry.minari_id)
             minari.delete_dataset(entry.minari_id)
-        kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
-        env = DataCollector(gym.make(spec.env_id, **kwargs), record_infos=False)
+        if spec.env_id.startswith("ALE/"):
+            import ale_py
+
+            gym.register_envs(ale_py)
+        kwargs = dict(spec.env_kwargs)
+        if max_episode_steps is not None:
+            kwargs["max_episode_steps"] = int(max_episode_steps)
+        # Minari 0.5.4 JPEG-encodes image observations by default (lossy): stored frames would
+        # then differ from the frames the live env produces. Record them losslessly.
+        env = DataCollector(gym.make(spec.env_id, **kwargs), record_infos=False,
+                            jpeg_encoding=False)
         rng = np.random.default_rng(seed)
         try:
             for ep in range(episodes):
@@ -145,9 +181,10 @@ def generate(name: str, *, n_episodes: int | None = None, seed: int = 0,
                 while not done:
                     obs, _, terminated, truncated, _ = env.step(spec.controller(obs, rng))
                     done = terminated or truncated
-            # Both envs pay 1 per step, so the best possible return is the time limit: an exact
-            # ref_max_score. ref_min_score is left to Minari's seeded random-policy estimate.
-            limit = env.spec.max_episode_steps if env.spec else None
+            # Pendulum and CartPole pay 1 per step, so the best possible return is the time
+            # limit: an exact ref_max_score. Breakout has no such bound: no reference scores.
+            # ref_min_score is left to Minari's seeded random-policy estimate.
+            limit = env.spec.max_episode_steps if env.spec and spec.env_id != "ALE/Breakout-v5" else None
             dataset = env.create_dataset(
                 dataset_id=entry.minari_id,
                 eval_env=gym.make(spec.env_id, **kwargs).spec,

@@ -12,10 +12,12 @@ import pyarrow.parquet as pq
 from ..errors import ManifestError
 from .schema import check_schema, empty_table
 
-__all__ = ["MANIFEST_RELPATH", "read_manifest", "write_manifest_atomic"]
+__all__ = ["MANIFEST_RELPATH", "LOCK_NAME", "read_manifest", "write_manifest_atomic"]
 
 #: Where a zoo keeps its manifest, relative to the zoo root.
 MANIFEST_RELPATH = "manifests/policies.parquet"
+#: The lock file every writer of a zoo's tables holds, relative to the zoo root.
+LOCK_NAME = ".zoo.lock"
 
 
 def read_manifest(path: str | Path, *, missing_ok: bool = True) -> pa.Table:

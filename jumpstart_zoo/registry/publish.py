@@ -32,13 +32,12 @@ from ..errors import ArtifactError, InvalidPolicyId, PolicyExists, ZooNotFound
 from ..hashing import sha256_file
 from ..ids import PolicyId, format_policy_id, parse_policy_id
 from ..manifest.schema import ARTIFACT_FILES, rows_to_table, version_column
-from ..manifest.store import MANIFEST_RELPATH, read_manifest, write_manifest_atomic
+from ..manifest.store import LOCK_NAME, MANIFEST_RELPATH, read_manifest, write_manifest_atomic
 from ..versions import TRACKED_PACKAGES
 from .roots import LocalRoot, ZooRoot, open_root
 
 __all__ = ["LOCK_NAME", "STAGING_DIR", "PreparedRun", "prepare_run", "publish_runs"]
 
-LOCK_NAME = ".zoo.lock"
 STAGING_DIR = ".staging"
 LOCK_TIMEOUT_S = 600.0
 

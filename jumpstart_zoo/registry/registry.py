@@ -95,9 +95,28 @@ class Registry:
                 self._key = key
             return self._table
 
-    def list(self, *, columns: list[str] | None = None, **filters: Any) -> pd.DataFrame:
-        """Policies matching ``filters`` (see :func:`~jumpstart_zoo.manifest.query.filter_table`)."""
-        table = filter_table(self.manifest(), **filters)
+    def evaluations(self) -> pa.Table:
+        """Evaluation results recorded in this zoo (local zoos; empty for hf:// zoos)."""
+        from ..manifest.evaluations import evaluations_schema, read_evaluations
+        from .roots import LocalRoot
+
+        if isinstance(self.root, LocalRoot):
+            return read_evaluations(self.root.path)
+        return evaluations_schema().empty_table()
+
+    def list(self, *, columns: list[str] | None = None, protocol: str | None = None,
+             **filters: Any) -> pd.DataFrame:
+        """Policies matching ``filters`` (see :func:`~jumpstart_zoo.manifest.query.filter_table`).
+
+        With ``protocol`` (a protocol id) the score columns come from that protocol's recorded
+        evaluations instead of the publish-time scores (null where not evaluated).
+        """
+        table = self.manifest()
+        if protocol is not None:
+            from ..manifest.evaluations import join_protocol
+
+            table = join_protocol(table, self.evaluations(), protocol)
+        table = filter_table(table, **filters)
         return to_frame(table, columns if columns is not None else LIST_COLUMNS)
 
     def _row(self, table: pa.Table, index: int) -> dict[str, Any]:

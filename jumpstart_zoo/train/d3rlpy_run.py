@@ -140,7 +140,7 @@ def train(
         extra["bcp_kept_episodes"] = len(indices)
         extra["bcp_total_episodes"] = int(returns.size)
     data = to_mdp_dataset(minari_ds, indices,
-                          recipe=default_recipe(entry.collection, minari_ds.observation_space))
+                          recipe=default_recipe(entry.domain, minari_ds.observation_space))
     inference: dict[str, Any] = {}
     if algorithm == "dt":
         inference["target_return"] = float(returns.max() if target_return is None else target_return)

@@ -1,0 +1,164 @@
+"""``jumpstart-eval``: run, audit and batch-re-evaluate (a thin typer layer).
+
+Examples:
+    jumpstart-eval run iql/antmaze-large-play/trial-42 --episodes 100 --mcap out.mcap
+    jumpstart-eval audit out.mcap --replay
+    jumpstart-eval batch --filter algorithm=iql --protocol jumpstart-study --zoo ./zoo
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from jumpstart_zoo.cli import run_app
+
+from .protocol import Protocol, list_protocols, load_protocol
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(name="jumpstart-eval", no_args_is_help=True, add_completion=False,
+                  help="Evaluate zoo policies under a stated protocol and audit the logs.")
+console = Console()
+
+ZooOpt = Annotated[str | None, typer.Option("--zoo", "-z", help="Zoo folder or hf://org/name.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Machine-readable JSON on stdout.")]
+
+
+def _protocol(protocol: str | None, episodes: int | None, seed: int | None, env: str | None,
+              num_envs: int | None, max_steps: int | None, stochastic: bool,
+              allow_env_mismatch: bool) -> Protocol:
+    base = load_protocol(protocol) if protocol else Protocol()
+    fields = base.fields()
+    for key, value in (("episodes", episodes), ("seed", seed), ("env", env), ("num_envs", num_envs),
+                       ("max_episode_steps", max_steps)):
+        if value is not None:
+            fields[key] = value
+    if stochastic:
+        fields["deterministic"] = False
+    if allow_env_mismatch:
+        fields["allow_env_mismatch"] = True
+    return Protocol(**fields, name=base.name if fields == base.fields() else "")
+
+
+@app.command("run")
+def run_cmd(
+    policy_id: Annotated[str, typer.Argument(help="e.g. iql/antmaze-large-play/trial-42")],
+    zoo: ZooOpt = None,
+    protocol: Annotated[str | None, typer.Option("--protocol", "-p", help="Protocol file, name "
+                                                 "under manifests/protocols/, or id.")] = None,
+    episodes: Annotated[int | None, typer.Option("--episodes", "-n")] = None,
+    seed: Annotated[int | None, typer.Option("--seed")] = None,
+    env: Annotated[str | None, typer.Option("--env", help="collection | eval")] = None,
+    num_envs: Annotated[int | None, typer.Option("--num-envs")] = None,
+    max_steps: Annotated[int | None, typer.Option("--max-steps")] = None,
+    stochastic: Annotated[bool, typer.Option("--stochastic", help="Sample actions.")] = False,
+    allow_env_mismatch: Annotated[bool, typer.Option("--allow-env-mismatch")] = False,
+    mcap: Annotated[Path | None, typer.Option("--mcap", help="Write the audit log here.")] = None,
+    record: Annotated[bool, typer.Option("--record", help="Store the result in the zoo.")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Evaluate one policy (default protocol: 100 episodes, seed 0, the dataset's env).
+
+    Example: jumpstart-eval run bc/demo-invertedpendulum-expert/seed-0 --episodes 100 --mcap bc.mcap
+    """
+    from .batch import record_result
+    from .evaluate import evaluate
+
+    proto = _protocol(protocol, episodes, seed, env, num_envs, max_steps, stochastic, allow_env_mismatch)
+    result = evaluate(policy_id, proto, zoo=zoo, mcap_path=mcap)
+    if record:
+        from jumpstart_zoo.registry.registry import registry_for
+
+        record_result(result, registry_for(zoo).root.url)
+    if as_json:
+        sys.stdout.write(json.dumps(result.to_dict(), indent=1) + "\n")
+        return
+    score = "—" if result.normalized_score is None else f"{result.normalized_score:.4f}"
+    console.print(f"[bold]{result.policy_id}[/bold] on {result.env_id} under {result.protocol_id}")
+    console.print(f"  episodes {len(result.returns)}  return {result.return_mean:.2f} ± "
+                  f"{result.return_std:.2f}  normalized {score}  (R_random {result.r_random:.2f}, "
+                  f"R_expert {result.r_expert:.2f})")
+    if result.minari_normalized_score is not None:
+        console.print(f"  Minari ref-score normalization: {result.minari_normalized_score:.4f}")
+    console.print(f"  {result.env_steps} steps in {result.wall_time_s:.1f} s "
+                  f"({result.steps_per_s:.0f} steps/s)")
+    for line in result.requirement_mismatches:
+        console.print(f"  [yellow]requirement mismatch[/yellow]: {line}")
+    if mcap:
+        console.print(f"  audit log: {mcap}")
+
+
+@app.command("audit")
+def audit_cmd(
+    path: Annotated[Path, typer.Argument(help="An MCAP evaluation log.")],
+    replay: Annotated[bool, typer.Option("--replay", help="Reload the policy and re-run every "
+                                         "episode from its logged seed.")] = False,
+    zoo: ZooOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Recompute every episode's return from the log and check the claimed result.
+
+    Example: jumpstart-eval audit bc.mcap --replay
+    """
+    from .audit import audit
+
+    report = audit(path, replay=replay, zoo=zoo)
+    if as_json:
+        sys.stdout.write(json.dumps(report.__dict__) + "\n")
+        return
+    console.print(f"[green]audit passed[/green]: {report.policy_id}, {report.episodes} episodes, "
+                  f"{report.steps} steps" + (", replayed step by step" if report.replayed else ""))
+
+
+@app.command("batch")
+def batch_cmd(
+    zoo: Annotated[str, typer.Option("--zoo", "-z", help="Local zoo folder.")],
+    filter_: Annotated[list[str] | None, typer.Option("--filter", help="key=value "
+                       "(algorithm, dataset, collection, expert_source); repeatable.")] = None,
+    protocol: Annotated[str | None, typer.Option("--protocol", "-p")] = None,
+    mcap_dir: Annotated[Path | None, typer.Option("--mcap-dir")] = None,
+    workers: Annotated[int, typer.Option("--workers")] = 1,
+    as_json: JsonOpt = False,
+) -> None:
+    """Re-evaluate many policies under one protocol; resumable.
+
+    Example: jumpstart-eval batch --zoo ./zoo --filter algorithm=iql --protocol jumpstart-study
+    """
+    from jumpstart_zoo.errors import InvalidPolicyId
+
+    from .batch import batch_evaluate
+
+    filters: dict[str, str] = {}
+    for item in filter_ or []:
+        key, sep, value = item.partition("=")
+        if not sep or key not in ("algorithm", "dataset", "collection", "expert_source"):
+            raise InvalidPolicyId(item, "filter", "filters are key=value with key one of "
+                                                  "algorithm, dataset, collection, expert_source")
+        filters[key] = value
+    proto = load_protocol(protocol) if protocol else Protocol()
+    report = batch_evaluate(zoo, proto, filters=filters, mcap_dir=mcap_dir, workers=workers)
+    if as_json:
+        sys.stdout.write(json.dumps(report.__dict__) + "\n")
+        return
+    console.print(f"protocol {proto.id}: evaluated {len(report.evaluated)}, already recorded "
+                  f"{len(report.skipped)}, failed {len(report.failed)}")
+    for pid, why in report.failed:
+        console.print(f"  [red]failed[/red] {pid}: {why}")
+
+
+@app.command("protocols")
+def protocols_cmd() -> None:
+    """List the protocol files shipped under manifests/protocols/."""
+    for name, proto in list_protocols().items():
+        console.print(f"{name}: {proto.id} {json.dumps(proto.fields())}")
+
+
+def main() -> None:
+    """Console-script entry point (typed errors → one line, exit code 2)."""
+    run_app(app)

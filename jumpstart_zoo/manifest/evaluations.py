@@ -1,0 +1,108 @@
+"""Evaluation results of a zoo: one row per (policy id, protocol id), beside the manifest.
+
+``<zoo>/manifests/evaluations.parquet`` is written by the evaluation harness (batch
+re-evaluation, ``jumpstart-eval run --record``) and read by ``list_policies(protocol=...)``.
+Rows are replaced per key under the zoo lock, so an interrupted batch resumes without
+duplicated or lost results.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from ..errors import ManifestError
+from .schema import SCHEMA_VERSION, SCHEMA_VERSION_KEY
+from .store import LOCK_NAME, write_manifest_atomic
+
+__all__ = ["EVALUATIONS_RELPATH", "evaluations_schema", "read_evaluations", "record_evaluations",
+           "join_protocol"]
+
+EVALUATIONS_RELPATH = "manifests/evaluations.parquet"
+
+
+def evaluations_schema() -> pa.Schema:
+    """Schema of the evaluations table."""
+    return pa.schema([
+        pa.field("policy_id", pa.string(), nullable=False),
+        pa.field("protocol_id", pa.string(), nullable=False),
+        pa.field("protocol", pa.string(), nullable=False),
+        pa.field("normalized_score", pa.float64()),
+        pa.field("return_mean", pa.float64(), nullable=False),
+        pa.field("return_std", pa.float64(), nullable=False),
+        pa.field("n_episodes", pa.int64(), nullable=False),
+        pa.field("returns", pa.list_(pa.float64()), nullable=False),
+        pa.field("lengths", pa.list_(pa.int64()), nullable=False),
+        pa.field("seeds", pa.list_(pa.int64()), nullable=False),
+        pa.field("r_random", pa.float64()),
+        pa.field("r_expert", pa.float64()),
+        pa.field("env_id", pa.string()),
+        pa.field("model_sha256", pa.string()),
+        pa.field("mcap_path", pa.string()),
+        pa.field("steps_per_s", pa.float64()),
+        pa.field("created_at", pa.timestamp("us", tz="UTC"), nullable=False),
+    ], metadata={SCHEMA_VERSION_KEY: str(SCHEMA_VERSION).encode()})
+
+
+def read_evaluations(zoo: str | Path) -> pa.Table:
+    """The evaluations table of a local zoo (empty if none yet).
+
+    Raises:
+        ManifestError: unreadable file or another schema.
+    """
+    path = Path(zoo) / EVALUATIONS_RELPATH
+    if not path.exists():
+        return evaluations_schema().empty_table()
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise ManifestError(f"{path} is not a readable evaluations table: {exc}") from None
+    if not table.schema.equals(evaluations_schema(), check_metadata=False):
+        raise ManifestError(f"{path} does not have the evaluations schema of this version")
+    return table
+
+
+def record_evaluations(zoo: str | Path, rows: list[Mapping[str, Any]]) -> None:
+    """Insert or replace rows keyed by (policy_id, protocol_id), atomically under the zoo lock.
+
+    Raises:
+        ManifestError: a row does not fit the schema (nothing is written).
+    """
+    from filelock import FileLock
+
+    zoo = Path(zoo)
+    now = _dt.datetime.now(_dt.UTC)
+    full = [{**{"created_at": now}, **dict(r)} for r in rows]
+    try:
+        new = pa.Table.from_pylist(full, schema=evaluations_schema())
+    except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, KeyError) as exc:
+        raise ManifestError(f"evaluation rows do not fit the schema: {exc}") from None
+    keys = pa.array([f"{r['policy_id']}\x00{r['protocol_id']}" for r in full])
+    (zoo / "manifests").mkdir(parents=True, exist_ok=True)
+    with FileLock(str(zoo / LOCK_NAME), timeout=600):
+        old = read_evaluations(zoo)
+        old_keys = pc.binary_join_element_wise(old.column("policy_id"), old.column("protocol_id"), "\x00")
+        keep = pc.invert(pc.is_in(old_keys, value_set=keys))
+        write_manifest_atomic(pa.concat_tables([old.filter(keep), new]), zoo / EVALUATIONS_RELPATH)
+
+
+def join_protocol(manifest: pa.Table, evaluations: pa.Table, protocol_id: str) -> pa.Table:
+    """The manifest with its score columns taken from ``protocol_id``'s evaluations.
+
+    Policies not evaluated under that protocol get null scores.
+    """
+    ev = evaluations.filter(pc.equal(evaluations.column("protocol_id"), protocol_id))
+    ev = ev.select(["policy_id", "normalized_score", "return_mean", "return_std", "n_episodes"])
+    ev = ev.append_column("protocol_id", pa.array([protocol_id] * ev.num_rows, pa.string()))
+    replaced = ["normalized_score", "return_mean", "return_std", "n_episodes", "protocol_id"]
+    base = manifest.drop_columns(replaced)
+    joined = base.join(ev, "policy_id", join_type="left outer")
+    # restore the manifest's column order and row order
+    order = pc.sort_indices(joined, sort_keys=[("policy_id", "ascending")])
+    return joined.take(order).select(manifest.column_names).cast(manifest.schema)

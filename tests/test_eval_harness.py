@@ -1,0 +1,163 @@
+"""The evaluation harness on real envs rebuilt from the tiny demo datasets' Minari metadata."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jumpstart_zoo as jz
+from conftest import ATARI, CONTINUOUS, DISCRETE, ROOT
+from eval_harness import EnvMismatchError, Protocol, ProtocolError, evaluate, load_protocol
+from eval_harness.envs import env_info, make_env_fn
+from eval_harness.protocol import STUDY_PROTOCOL
+from eval_harness.runner import run_episodes
+from jumpstart_zoo.errors import PolicyNotFound, SpaceMismatchError
+from jumpstart_zoo.preprocessing import Identity
+
+
+@pytest.fixture
+def zoo(run_dirs, tmp_path):
+    z = tmp_path / "zoo"
+    jz.publish(list(run_dirs.values()), zoo=z)
+    return z
+
+
+def test_jumpstart_zoo_never_imports_eval_harness():
+    for path in (ROOT / "jumpstart_zoo").rglob("*.py"):
+        assert "eval_harness" not in path.read_text(), path
+    code = ("import sys, jumpstart_zoo, jumpstart_zoo.cli, jumpstart_zoo.registry.publish, "
+            "jumpstart_zoo.importer.release, jumpstart_zoo.train.d3rlpy_run, jumpstart_zoo.demo; "
+            "assert not [m for m in sys.modules if m.startswith('eval_harness')]")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_protocol_id_is_a_stable_hash_and_files_round_trip(tmp_path):
+    assert Protocol().id == Protocol(name="other").id  # the name is a label, not a field
+    assert Protocol(seed=1).id != Protocol().id
+    shipped = load_protocol("jumpstart-study")
+    assert shipped == STUDY_PROTOCOL and shipped.id == STUDY_PROTOCOL.id
+    assert load_protocol(STUDY_PROTOCOL.id) == STUDY_PROTOCOL
+    doc = STUDY_PROTOCOL.to_dict()
+    (tmp_path / "bad.json").write_text(json.dumps({**doc, "episods": 10}))
+    with pytest.raises(ProtocolError, match="'episods'"):
+        load_protocol(tmp_path / "bad.json")
+    (tmp_path / "bad2.json").write_text(json.dumps({**doc, "episodes": 0, "id": "x"}))
+    with pytest.raises(ProtocolError, match="episodes"):
+        load_protocol(tmp_path / "bad2.json")
+    (tmp_path / "bad3.json").write_text(json.dumps({**doc, "seed": 5}))
+    with pytest.raises(ProtocolError, match="'id'"):
+        load_protocol(tmp_path / "bad3.json")
+    with pytest.raises(ProtocolError, match="env"):
+        Protocol(env="test")
+    with pytest.raises(ProtocolError, match="jumpstart-study"):
+        load_protocol("nonexistent-protocol")
+
+
+def test_evaluate_gives_per_episode_data_deterministically(zoo):
+    pid = f"iql/{CONTINUOUS}/seed-0"
+    proto = Protocol(episodes=12, seed=3, num_envs=5)
+    r = evaluate(pid, proto, zoo=zoo, progress=False)
+    assert r.policy_id == pid and r.protocol_id == proto.id and r.dataset == CONTINUOUS
+    assert len(r.returns) == len(r.lengths) == 12 and r.seeds == list(range(3, 15))
+    assert r.return_mean == pytest.approx(np.mean(r.returns))
+    assert r.normalized_score == pytest.approx((r.return_mean - r.r_random) / (r.r_expert - r.r_random))
+    assert r.r_expert == 60.0  # the tiny expert dataset's episodes all last its 60-step limit
+    assert r.env_id == "InvertedPendulum-v5" and r.env_steps == sum(r.lengths)
+    assert set(r.weights_sha256) == {"model.safetensors", "config.json", "provenance.json", "README.md"}
+    again = evaluate(pid, proto, zoo=zoo, progress=False)
+    assert again.returns == r.returns and again.lengths == r.lengths
+    sequential = evaluate(pid, Protocol(episodes=12, seed=3, num_envs=1), zoo=zoo, progress=False)
+    assert sequential.returns == r.returns
+
+
+def test_exactly_the_protocols_episodes_with_their_seeds(minari_dir):
+    """Episode i always runs with seed base+i, whatever finishes first."""
+    info = env_info(DISCRETE, Protocol())
+    make = make_env_fn(info)
+
+    def act(batch, rewards):  # a fixed deterministic rule: episodes of varied lengths
+        return (batch[:, 2] + 0.2 * batch[:, 0] > 0).astype(np.int64)
+
+    stats = run_episodes(act, lambda m: None, make, Identity(), episodes=9, seed=40, num_envs=4)
+    assert [e.index for e in stats.episodes] == list(range(9))
+    assert [e.seed for e in stats.episodes] == list(range(40, 49))
+    for e in stats.episodes:
+        one = run_episodes(act, lambda m: None, make, Identity(), episodes=1, seed=e.seed, num_envs=1)
+        assert one.episodes[0].episode_return == e.episode_return
+    assert len({e.length for e in stats.episodes}) > 1
+
+
+def test_references_are_computed_once_and_cached(zoo, monkeypatch):
+    import eval_harness.references as refs
+
+    calls = []
+    real = refs._random_returns
+    monkeypatch.setattr(refs, "_random_returns", lambda info: calls.append(1) or real(info))
+    evaluate(f"bc/{DISCRETE}/seed-0", Protocol(episodes=2), zoo=zoo, progress=False)
+    evaluate(f"bcq/{DISCRETE}/seed-0", Protocol(episodes=3, seed=9), zoo=zoo, progress=False)
+    assert len(calls) == 1
+    table = json.loads(refs.references_path().read_text())
+    [(key, entry)] = table.items()
+    assert key.startswith("jumpstart-demo/cartpole/scripted-v0|collection|")
+    assert len(entry["random_returns"]) == 100 and entry["r_random"] == pytest.approx(np.mean(entry["random_returns"]))
+    evaluate(f"bc/{DISCRETE}/seed-0", Protocol(episodes=2, env="eval"), zoo=zoo, progress=False)
+    assert len(calls) == 2  # another env choice is another reference
+
+
+def test_stateful_dt_is_reset_per_sub_env(zoo):
+    pid = f"dt/{DISCRETE}/seed-0"
+    many = evaluate(pid, Protocol(episodes=6, num_envs=3), zoo=zoo, progress=False)
+    one = evaluate(pid, Protocol(episodes=6, num_envs=1), zoo=zoo, progress=False)
+    assert many.returns == one.returns
+
+
+def test_stochastic_protocol_is_reproducible(zoo):
+    pid = f"cql/{DISCRETE}/seed-0"
+    p = Protocol(episodes=4, num_envs=2, deterministic=False, seed=5)
+    a = evaluate(pid, p, zoo=zoo, progress=False)
+    b = evaluate(pid, p, zoo=zoo, progress=False)
+    assert a.returns == b.returns and a.protocol_id != Protocol(episodes=4, num_envs=2, seed=5).id
+
+
+def test_bad_inputs_are_typed_and_leave_nothing(zoo, run_dirs, tmp_path):
+    mcap = tmp_path / "out.mcap"
+    with pytest.raises(PolicyNotFound):
+        evaluate(f"iql/{CONTINUOUS}/seed-9", Protocol(episodes=1), zoo=zoo, mcap_path=mcap)
+    policy = jz.load(f"iql/{CONTINUOUS}/seed-0", zoo=zoo)
+    with pytest.raises(SpaceMismatchError, match="action space of CartPole-v1"):
+        evaluate(policy, Protocol(episodes=1), dataset=DISCRETE, mcap_path=mcap)
+    cartpole = jz.load(f"bc/{DISCRETE}/seed-0", zoo=zoo)
+    with pytest.raises(SpaceMismatchError, match=r"does not fit ALE/Breakout-v5's observations"):
+        evaluate(cartpole, Protocol(episodes=1), dataset=ATARI, mcap_path=mcap)
+    assert not mcap.exists() and not list(tmp_path.glob("*.incomplete"))
+
+
+def _edit_metadata(minari_dir, dataset_path, **changes):
+    meta_path = minari_dir / dataset_path / "data" / "metadata.json"
+    original = meta_path.read_text()
+    meta = json.loads(original)
+    for key, fn in changes.items():
+        meta[key] = fn(meta[key])
+    meta_path.write_text(json.dumps(meta))
+    return meta_path, original
+
+
+def test_env_version_mismatch_raises_unless_allowed(zoo, minari_dir):
+    def bump(spec):
+        d = json.loads(spec)
+        d["id"] = "InvertedPendulum-v99"
+        return json.dumps(d)
+
+    path, original = _edit_metadata(minari_dir, "jumpstart-demo/invertedpendulum/expert-v0",
+                                    env_spec=bump, requirements=lambda r: r + ["mujoco==9.9.9"])
+    try:
+        with pytest.raises(EnvMismatchError, match=r"InvertedPendulum-v99.*InvertedPendulum-v5"):
+            evaluate(f"bc/{CONTINUOUS}/seed-0", Protocol(episodes=1), zoo=zoo, progress=False)
+        r = evaluate(f"bc/{CONTINUOUS}/seed-0", Protocol(episodes=1, allow_env_mismatch=True),
+                     zoo=zoo, progress=False)
+        assert r.env_id == "InvertedPendulum-v5"
+        assert any("mujoco: dataset recorded with 9.9.9" in m for m in r.requirement_mismatches)
+    finally:
+        path.write_text(original)
