@@ -24,7 +24,7 @@ test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow"
 
 lint: $(STAMP)
-	$(BIN)/ruff check jumpstart_zoo tests benchmarks scripts
+	$(BIN)/ruff check jumpstart_zoo eval_harness tests benchmarks scripts
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/manifest_scale.py

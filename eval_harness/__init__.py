@@ -1,5 +1,7 @@
-"""The evaluation harness: exact env reconstruction, protocol-driven vectorized evaluation, the
-study's normalized score, and MCAP audit logs.
+"""The evaluation harness: rebuild the dataset's env, evaluate under a protocol, audit the log.
+
+Exact env reconstruction, protocol-driven vectorized evaluation, the study's normalized score,
+and MCAP audit logs.
 
 >>> from eval_harness import evaluate, Protocol
 >>> result = evaluate("iql/antmaze-large-play/trial-42", Protocol(episodes=100, seed=0),

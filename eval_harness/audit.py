@@ -1,5 +1,8 @@
-"""Audit an evaluation log: recompute every return from the logged rewards and, with
-``replay``, re-run each episode from its logged seed and compare actions and rewards."""
+"""Audit an evaluation log against the result it claims.
+
+Recompute every return from the logged rewards and, with ``replay``, re-run each episode
+from its logged seed and compare actions and rewards.
+"""
 
 from __future__ import annotations
 
@@ -84,7 +87,8 @@ def _check_log(log: LoggedRun) -> list[str]:
         if lo is not None and hi is not None and hi != lo:
             want = (mean - lo) / (hi - lo)
             if score is None or not math.isclose(score, want, rel_tol=1e-12, abs_tol=1e-12):
-                problems.append(f"normalized_score {score!r} != (mean − r_random)/(r_expert − r_random) = {want!r}")
+                problems.append(f"normalized_score {score!r} != (mean − r_random)/(r_expert − "
+                                f"r_random) = {want!r}")
     return problems
 
 

@@ -73,9 +73,10 @@ def batch_evaluate(zoo: str | Path, protocol: Protocol, *, filters: dict[str, An
     Returns:
         The report; a failing policy is reported, not recorded, and the batch goes on.
     """
+    from rich.progress import Progress
+
     import jumpstart_zoo as jz
     from jumpstart_zoo.manifest.evaluations import read_evaluations, record_evaluations
-    from rich.progress import Progress
 
     zoo = str(Path(zoo))
     ids = jz.list_policies(zoo=zoo, sort="id", ascending=True, **(filters or {}))["policy_id"].tolist()

@@ -6,9 +6,9 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import ATARI, CONTINUOUS, DISCRETE, ROOT
 
 import jumpstart_zoo as jz
-from conftest import ATARI, CONTINUOUS, DISCRETE, ROOT
 from eval_harness import EnvMismatchError, Protocol, ProtocolError, evaluate, load_protocol
 from eval_harness.envs import env_info, make_env_fn
 from eval_harness.protocol import STUDY_PROTOCOL

@@ -3,9 +3,9 @@
 import json
 
 import pytest
+from conftest import CONTINUOUS, DISCRETE
 
 import jumpstart_zoo as jz
-from conftest import CONTINUOUS, DISCRETE
 from eval_harness import AuditError, McapFormatError, Protocol, evaluate
 from eval_harness.audit import audit
 

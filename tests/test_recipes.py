@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from conftest import ATARI
 
 import jumpstart_zoo as jz
-from conftest import ATARI
 from eval_harness import Protocol, evaluate
 from eval_harness.envs import env_info, make_env_fn
 from jumpstart_zoo.datasets.convert import to_mdp_dataset

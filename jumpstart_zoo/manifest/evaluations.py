@@ -98,11 +98,11 @@ def join_protocol(manifest: pa.Table, evaluations: pa.Table, protocol_id: str) -
     Policies not evaluated under that protocol get null scores.
     """
     ev = evaluations.filter(pc.equal(evaluations.column("protocol_id"), protocol_id))
-    ev = ev.select(["policy_id", "normalized_score", "return_mean", "return_std", "n_episodes"])
-    ev = ev.append_column("protocol_id", pa.array([protocol_id] * ev.num_rows, pa.string()))
-    replaced = ["normalized_score", "return_mean", "return_std", "n_episodes", "protocol_id"]
-    base = manifest.drop_columns(replaced)
-    joined = base.join(ev, "policy_id", join_type="left outer")
-    # restore the manifest's column order and row order
-    order = pc.sort_indices(joined, sort_keys=[("policy_id", "ascending")])
-    return joined.take(order).select(manifest.column_names).cast(manifest.schema)
+    idx = pc.index_in(manifest.column("policy_id"), value_set=ev.column("policy_id"))
+    out = manifest
+    for name in ("normalized_score", "return_mean", "return_std", "n_episodes"):
+        col = ev.column(name).take(idx).cast(manifest.schema.field(name).type)
+        out = out.set_column(out.column_names.index(name), manifest.schema.field(name), col)
+    proto = pc.if_else(pc.is_valid(idx), pa.scalar(protocol_id), pa.scalar(None, pa.string()))
+    return out.set_column(out.column_names.index("protocol_id"), manifest.schema.field("protocol_id"),
+                          proto)
