@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from .errors import AuditError
-from .mcap_log import LoggedRun, decode_array, read_log
+from .mcap_log import LoggedRun, read_log
 from .protocol import Protocol
 
 __all__ = ["AuditReport", "audit"]
@@ -119,7 +119,7 @@ def _replay(log: LoggedRun, zoo: Any, path: str) -> list[str]:
             problems.append(f"episode {i}: replay ran {len(other)} steps, the log has {len(steps)}")
             continue
         for a, b in zip(steps, other, strict=True):
-            if not np.array_equal(decode_array(a["action"]), decode_array(b["action"])):
+            if not np.array_equal(a["action"], b["action"]):
                 problems.append(f"episode {i}, step {a['t']}: replayed action differs from the log")
                 break
             if a["reward"] != b["reward"]:

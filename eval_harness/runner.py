@@ -23,11 +23,13 @@ __all__ = ["StepSink", "Episode", "RunStats", "run_episodes"]
 
 
 class StepSink(TypingProtocol):
-    """Receives every step (the MCAP logger implements it)."""
+    """Receives every step (the MCAP logger implements it), one call per batched env step."""
 
-    def step(self, *, env_index: int, episode: int, t: int, observation: np.ndarray,
-             action: np.ndarray, reward: float, terminated: bool, truncated: bool) -> None:
-        """One env step: the policy input that chose ``action`` and what the env returned."""
+    def steps(self, *, env_indices: list[int], episodes: list[int], ts: list[int],
+              observations: np.ndarray, actions: np.ndarray, rewards: list[float],
+              terminated: list[bool], truncated: list[bool]) -> None:
+        """The steps of one iteration: row ``j`` is env ``env_indices[j]``; ``observations[j]``
+        is the policy input that chose ``actions[j]``, then the env returned the rest."""
 
     def episode_end(self, *, env_index: int, episode: int, seed: int, episode_return: float,
                     length: int, terminated: bool) -> None:
@@ -44,6 +46,7 @@ class Episode:
         episode_return: undiscounted return (float64 sum in step order).
         length: steps.
         terminated: ended by termination (False: truncated by the time limit).
+        env_index: the env slot that ran it.
     """
 
     index: int
@@ -51,6 +54,7 @@ class Episode:
     episode_return: float
     length: int
     terminated: bool
+    env_index: int = 0
 
 
 @dataclass
@@ -118,6 +122,8 @@ def run_episodes(
             batch = np.stack(inputs)  # type: ignore[arg-type]
             actions = act(batch, rewards)
             done_mask = np.zeros(n, dtype=bool)
+            log: tuple[list, ...] = ([], [], [], [], [], [])  # env, episode, t, r, term, trunc
+            finished: list[Episode] = []
             for i in range(n):
                 if not active[i]:
                     continue
@@ -125,9 +131,9 @@ def run_episodes(
                 raw, r, terminated, truncated, _ = envs[i].step(a)
                 r = float(r)
                 if sink is not None:
-                    sink.step(env_index=i, episode=slot_episode[i], t=lengths[i],
-                              observation=batch[i], action=np.asarray(a), reward=r,
-                              terminated=bool(terminated), truncated=bool(truncated))
+                    for column, value in zip(log, (i, slot_episode[i], lengths[i], r,
+                                                   bool(terminated), bool(truncated)), strict=True):
+                        column.append(value)
                 returns[i] += r
                 lengths[i] += 1
                 rewards[i] = r
@@ -135,12 +141,9 @@ def run_episodes(
                 if terminated or truncated:
                     ep = Episode(index=slot_episode[i], seed=seed + slot_episode[i],
                                  episode_return=returns[i], length=lengths[i],
-                                 terminated=bool(terminated))
+                                 terminated=bool(terminated), env_index=i)
                     stats.episodes.append(ep)
-                    if sink is not None:
-                        sink.episode_end(env_index=i, episode=ep.index, seed=ep.seed,
-                                         episode_return=ep.episode_return, length=ep.length,
-                                         terminated=ep.terminated)
+                    finished.append(ep)
                     if on_episode is not None:
                         on_episode(ep)
                     done_mask[i] = True
@@ -154,6 +157,15 @@ def run_episodes(
                         active[i] = False
                 else:
                     inputs[i] = online.step(i, raw)
+            if sink is not None:
+                rows = log[0]
+                sink.steps(env_indices=rows, episodes=log[1], ts=log[2],
+                           observations=batch[rows], actions=np.asarray(actions)[rows],
+                           rewards=log[3], terminated=log[4], truncated=log[5])
+                for ep in finished:
+                    sink.episode_end(env_index=ep.env_index, episode=ep.index, seed=ep.seed,
+                                     episode_return=ep.episode_return, length=ep.length,
+                                     terminated=ep.terminated)
             if done_mask.any():
                 reset(done_mask)
     finally:

@@ -56,8 +56,8 @@ def test_log_holds_every_step_and_the_metadata(logged):
         summary = reader.get_summary()
         topics = {c.topic for c in summary.channels.values()}
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        n_steps = sum(1 for _, c, _ in reader.iter_messages(topics=["/step"]))
-    assert topics == {"/step", "/episode"}
+        n_steps = sum(len(json.loads(m.data)["steps"]) for _, _, m in reader.iter_messages(topics=["/steps"]))
+    assert topics == {"/steps", "/episode"}
     assert n_steps == sum(result.lengths)
     assert meta["evaluation"]["policy_id"] == PID
     assert json.loads(meta["evaluation"]["protocol"])["id"] == result.protocol_id
@@ -80,8 +80,10 @@ def test_editing_one_reward_fails_the_audit_naming_the_episode(logged, tmp_path)
     bad = tmp_path / "edited.mcap"
 
     def edit(topic, doc):
-        if topic == "/step" and doc["episode"] == 3 and doc["t"] == 2:
-            doc["reward"] = 7.0
+        if topic == "/steps":
+            for s in doc["steps"]:
+                if s["episode"] == 3 and s["t"] == 2:
+                    s["reward"] = 7.0
 
     _rewrite(path, bad, edit)
     with pytest.raises(AuditError, match=r"episode 3: logged rewards sum to") as ei:

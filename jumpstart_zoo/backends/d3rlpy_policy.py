@@ -108,43 +108,56 @@ class DecisionTransformerPolicy(Policy):
             self._rows = [_History(self._context, self.target_return, self._pad)
                           for _ in range(batch)]
 
+    def _context_batch(self) -> list[np.ndarray]:
+        """Every row's context, left-zero-padded to the context size, stacked on axis 0.
+
+        Mirrors ``TorchTransformerInput.from_numpy`` (same padding, same masks) in numpy, so
+        the whole batch is converted to torch once instead of once per row.
+        """
+        k = self._context
+        out: list[list[np.ndarray]] = [[], [], [], [], []]
+        for row in self._rows:
+            length = len(row.observations)
+            parts = (np.array(row.observations), np.array(row.actions),
+                     np.array(row.returns_to_go).reshape((-1, 1)), np.array(row.timesteps),
+                     np.ones(length, dtype=np.float32))
+            for j, arr in enumerate(parts):
+                padded = np.zeros((k, *arr.shape[1:]), dtype=arr.dtype)
+                padded[k - length:] = arr
+                out[j].append(padded)
+        return [np.stack(parts) for parts in out]
+
     def _act(self, obs: np.ndarray, rewards: np.ndarray | None, deterministic: bool) -> np.ndarray:
         import torch
-        from d3rlpy.algos.transformer.inputs import TorchTransformerInput, TransformerInput
+        from d3rlpy.torch_utility import convert_to_torch
 
         batch = obs.shape[0]
         self._ensure_rows(batch)
         r = np.zeros(batch) if rewards is None else rewards
         cfg = self._algo.config
         device = self._algo.impl.device
-        inputs = []
         for i, row in enumerate(self._rows):
             reward = float(r[i])
             row.observations.append(_as_input(obs[i]))
             row.rewards.append(reward)
             row.returns_to_go.append(row.return_rest - reward)
             row.timesteps.append(row.timestep)
-            inpt = TransformerInput(
-                observations=np.array(row.observations),
-                actions=np.array(row.actions),
-                rewards=np.array(row.rewards).reshape((-1, 1)),
-                returns_to_go=np.array(row.returns_to_go).reshape((-1, 1)),
-                timesteps=np.array(row.timesteps),
-            )
-            inputs.append(TorchTransformerInput.from_numpy(
-                inpt=inpt, context_size=self._context, device=device,
-                observation_scaler=cfg.observation_scaler, action_scaler=cfg.action_scaler,
-                reward_scaler=cfg.reward_scaler))
+        np_obs, np_actions, np_rtg, np_timesteps, np_masks = self._context_batch()
+        t_obs = convert_to_torch(np_obs, device)
+        t_actions = convert_to_torch(np_actions, device)
+        t_rtg = convert_to_torch(np_rtg, device)
+        t_timesteps = convert_to_torch(np_timesteps, device).long()
+        t_masks = convert_to_torch(np_masks, device)
+        if cfg.observation_scaler:
+            t_obs = cfg.observation_scaler.transform(t_obs)
+        if cfg.action_scaler:
+            t_actions = cfg.action_scaler.transform(t_actions)
+        if cfg.reward_scaler:
+            t_rtg = cfg.reward_scaler.transform(t_rtg)
         impl = self._algo.impl
         impl.modules.set_eval()
         with torch.no_grad():
-            out = impl.modules.transformer(
-                torch.cat([x.observations for x in inputs]),
-                torch.cat([x.actions for x in inputs]),
-                torch.cat([x.returns_to_go for x in inputs]),
-                torch.cat([x.timesteps for x in inputs]),
-                1 - torch.cat([x.masks for x in inputs]),
-            )
+            out = impl.modules.transformer(t_obs, t_actions, t_rtg, t_timesteps, 1 - t_masks)
             if self.is_discrete:
                 logits = out[1][:, -1].cpu().numpy()
                 if deterministic:
