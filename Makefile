@@ -14,8 +14,13 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip check
 	touch $(STAMP)
 
+DEMO_ID := bc/demo-invertedpendulum-expert/seed-0
+DEMO_LOG = $${JUMPSTART_ZOO_HOME:-$$HOME/.cache/jumpstart_zoo}/audit/demo-bc.mcap
+
 demo: $(STAMP)
 	$(BIN)/jumpstart-zoo demo
+	$(BIN)/jumpstart-eval run $(DEMO_ID) --episodes 20 --mcap $(DEMO_LOG) --record
+	$(BIN)/jumpstart-eval audit $(DEMO_LOG) --replay
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

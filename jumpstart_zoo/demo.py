@@ -6,6 +6,9 @@
 3. Publish them into the default zoo (``$JUMPSTART_ZOO_HOME/zoo``) in one atomic commit.
 4. List the zoo, load one policy by id (weights verified) and act with it in the real env.
 
+``make demo`` then evaluates that policy with the harness (``jumpstart-eval run ... --mcap``) and
+audits the log (``jumpstart-eval audit``); this package never imports the harness.
+
 Run with ``make demo`` or ``jumpstart-zoo demo``.
 """
 
@@ -76,9 +79,10 @@ def run_demo(out: Path | None = None) -> None:
     console.rule(f"JumpStart Zoo demo — home {zoo_home()}")
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=console) as prog:
-        task = prog.add_task("generating demo datasets", total=len(demo_data.DEMO_SPECS))
+        needed = sorted({dataset for _, dataset, *_ in DEMO_RUNS})
+        task = prog.add_task("generating demo datasets", total=len(needed))
         hashes = {}
-        for name in demo_data.DEMO_SPECS:
+        for name in needed:
             hashes[name] = content_sha256(demo_data.generate(name, seed=0))
             prog.advance(task)
         task = prog.add_task("training d3rlpy policies", total=len(DEMO_RUNS))
@@ -110,3 +114,4 @@ def run_demo(out: Path | None = None) -> None:
     ret, steps = _rollout(policy, entry.env_id, seed=12345)
     console.print(f"loaded {policy!r}; one {entry.env_id} episode: return {ret:.1f} in {steps} steps")
     console.print(f"demo finished in {time.perf_counter() - t0:.1f} s")
+
