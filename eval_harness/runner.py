@@ -28,8 +28,11 @@ class StepSink(TypingProtocol):
     def steps(self, *, env_indices: list[int], episodes: list[int], ts: list[int],
               observations: np.ndarray, actions: np.ndarray, rewards: list[float],
               terminated: list[bool], truncated: list[bool]) -> None:
-        """The steps of one iteration: row ``j`` is env ``env_indices[j]``; ``observations[j]``
-        is the policy input that chose ``actions[j]``, then the env returned the rest."""
+        """The steps of one batched iteration.
+
+        Row ``j`` is env ``env_indices[j]``; ``observations[j]`` is the policy input that chose
+        ``actions[j]``; the rest is what the env returned.
+        """
 
     def episode_end(self, *, env_index: int, episode: int, seed: int, episode_return: float,
                     length: int, terminated: bool) -> None:

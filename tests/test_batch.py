@@ -9,9 +9,9 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import CONTINUOUS, DISCRETE
 
 import jumpstart_zoo as jz
-from conftest import CONTINUOUS, DISCRETE
 from eval_harness import Protocol
 from eval_harness.batch import batch_evaluate
 from jumpstart_zoo.manifest.evaluations import EVALUATIONS_RELPATH, read_evaluations
@@ -49,7 +49,7 @@ def test_batch_records_results_visible_in_list_policies(zoo, tmp_path):
 def test_killed_batch_resumes_without_duplicates_or_losses(zoo):
     p = Protocol(episodes=40, num_envs=4)
     code = ("import sys; from eval_harness import Protocol; from eval_harness.batch import batch_evaluate; "
-            f"batch_evaluate(sys.argv[1], Protocol(episodes=40, num_envs=4), progress=False)")
+            "batch_evaluate(sys.argv[1], Protocol(episodes=40, num_envs=4), progress=False)")
     proc = subprocess.Popen([sys.executable, "-c", code, str(zoo)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     path = zoo / EVALUATIONS_RELPATH
     deadline = time.time() + 300

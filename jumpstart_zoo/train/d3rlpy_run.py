@@ -23,6 +23,7 @@ from ..backends.d3rlpy_backend import d3rlpy_config_type
 from ..datasets.convert import ConvertedDataset, to_mdp_dataset, top_percentile_episodes
 from ..datasets.minari_io import content_sha256, load_dataset
 from ..preprocessing import default_recipe
+from .hyperparameters import to_d3rlpy, validate
 
 __all__ = ["TrainedRun", "quiet_d3rlpy", "make_d3rlpy_config", "train", "export_run"]
 
@@ -97,6 +98,7 @@ def train(
     n_steps: int,
     seed: int = 0,
     d3rlpy_kwargs: dict[str, Any] | None = None,
+    hyperparameters: dict[str, Any] | None = None,
     train_percentile: float | None = None,
     target_return: float | None = None,
     show_progress: bool = False,
@@ -108,7 +110,10 @@ def train(
         dataset: catalog short name or Minari id.
         n_steps: gradient steps.
         seed: seeds Python, NumPy and torch through ``d3rlpy.seed``.
-        d3rlpy_kwargs: keyword arguments of the d3rlpy config.
+        d3rlpy_kwargs: keyword arguments of the d3rlpy config (fixed settings such as
+            ``batch_size``).
+        hyperparameters: the study's hyperparameters (names of its search spaces), validated
+            and mapped onto the d3rlpy config by :mod:`~jumpstart_zoo.train.hyperparameters`.
         train_percentile: BCP only: keep episodes at or above this return percentile
             (default 0 = all).
         target_return: DT only: the return to condition on (default: best dataset return).
@@ -116,7 +121,9 @@ def train(
 
     Raises:
         UnknownAlgorithm: the algorithm has no d3rlpy variant for the dataset's action space.
-        ValueError: ``n_steps`` < 1, or ``train_percentile`` given for another algorithm.
+        HyperparameterError: a study hyperparameter is unknown, mistyped or out of range.
+        ValueError: ``n_steps`` < 1, ``train_percentile`` given for another algorithm, or a
+            setting given both as a hyperparameter and as a d3rlpy keyword.
     """
     import d3rlpy
 
@@ -124,13 +131,23 @@ def train(
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     entry = catalog.get(dataset)
     backend_for(algorithm)
-    config = make_d3rlpy_config(algorithm, entry.action_space, d3rlpy_kwargs)
     if train_percentile is not None and algorithm != "bcp":
         raise ValueError(f"train_percentile is a BCP hyperparameter, not {algorithm}'s")
+    study = validate(algorithm, entry.action_space, hyperparameters or {})
     quiet_d3rlpy()
     minari_ds = load_dataset(entry.dataset)
+    recipe = default_recipe(entry.domain, minari_ds.observation_space)
+    image = len(recipe.observation_shape(minari_ds.observation_space.sample())) == 3
+    mapped = to_d3rlpy(algorithm, entry.action_space, study, image_observations=image)
+    clash = sorted(set(mapped.kwargs) & set(d3rlpy_kwargs or {}))
+    if clash:
+        raise ValueError(f"{clash} set both by hyperparameters and by d3rlpy_kwargs")
+    config = make_d3rlpy_config(algorithm, entry.action_space, {**mapped.kwargs, **(d3rlpy_kwargs or {})})
+    if mapped.train_percentile is not None:
+        train_percentile = mapped.train_percentile
     returns = np.array([float(np.sum(ep.rewards)) for ep in minari_ds.iterate_episodes()])
-    hyperparameters = dict(d3rlpy_kwargs or {})
+    hyperparameters = {**study, **{k: v for k, v in (d3rlpy_kwargs or {}).items()
+                                   if isinstance(v, (int, float, str, bool))}}
     extra: dict[str, Any] = {}
     indices = None
     if algorithm == "bcp":
@@ -139,8 +156,7 @@ def train(
         hyperparameters["train_percentile"] = pct
         extra["bcp_kept_episodes"] = len(indices)
         extra["bcp_total_episodes"] = int(returns.size)
-    data = to_mdp_dataset(minari_ds, indices,
-                          recipe=default_recipe(entry.domain, minari_ds.observation_space))
+    data = to_mdp_dataset(minari_ds, indices, recipe=recipe)
     inference: dict[str, Any] = {}
     if algorithm == "dt":
         inference["target_return"] = float(returns.max() if target_return is None else target_return)

@@ -1,0 +1,178 @@
+"""The study's hyperparameters → d3rlpy config arguments, one table per algorithm.
+
+Every parameter of the study's search spaces (``manifests/search_spaces.json``) has a place:
+
+- plain fields are renamed onto the d3rlpy config (``expectile`` → ``IQLConfig.expectile``,
+  discrete BC's ``regularization`` → ``DiscreteBCConfig.beta``, ...);
+- ``weight_decay`` and ``grad_clip`` build the optimizer factory
+  (``AdamFactory(weight_decay=..., clip_grad_norm=...)``);
+- ``hidden_units`` and ``dropout`` build the encoder factory (``VectorEncoderFactory`` with
+  ``[h, h]`` for BC/BCP and ``[h, h, h]`` for DT — DT's transformer width is the encoder's
+  output size —, or ``PixelEncoderFactory(feature_size=h)`` on image observations); DT's
+  ``dropout`` sets its attention, residual and embedding dropout;
+- DT's ``reward_scale`` is a ``MultiplyRewardScaler(reward_scale)`` on rewards and returns-to-go;
+- BCP's ``train_percentile`` is not a d3rlpy field: it filters the training trajectories.
+
+:func:`validate` checks names, types and ranges first, so bad input fails before training.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from .. import search_spaces
+from ..errors import JumpStartZooError
+
+__all__ = ["HyperparameterError", "D3rlpyArgs", "validate", "to_d3rlpy", "RENAMES"]
+
+
+class HyperparameterError(JumpStartZooError, ValueError):
+    """A hyperparameter is unknown, of the wrong type, or outside the study's range.
+
+    Attributes:
+        name: the parameter.
+        value: the value given.
+    """
+
+    def __init__(self, name: str, value: Any, reason: str):
+        self.name = name
+        self.value = value
+        super().__init__(f"hyperparameter '{name}' = {value!r}: {reason}")
+
+
+#: (algorithm, action kind) → {study parameter: d3rlpy config field} for plain renames.
+RENAMES: dict[tuple[str, str], dict[str, str]] = {
+    ("bc", "continuous"): {"learning_rate": "learning_rate", "policy_type": "policy_type"},
+    ("bcq", "continuous"): {p: p for p in (
+        "actor_learning_rate", "critic_learning_rate", "imitator_learning_rate", "gamma", "tau",
+        "n_critics", "update_actor_interval", "lam", "n_action_samples", "rl_start_step", "beta")},
+    ("cql", "continuous"): {p: p for p in (
+        "actor_learning_rate", "critic_learning_rate", "temp_learning_rate", "alpha_learning_rate",
+        "gamma", "tau", "conservative_weight", "alpha_threshold", "n_action_samples", "n_critics")},
+    ("dt", "continuous"): {"learning_rate": "learning_rate", "context_size": "context_size",
+                           "num_heads": "num_heads", "num_layers": "num_layers", "gamma": "gamma"},
+    ("iql", "continuous"): {p: p for p in (
+        "actor_learning_rate", "critic_learning_rate", "gamma", "tau", "n_critics", "expectile",
+        "weight_temp")},
+    ("rebrac", "continuous"): {p: p for p in (
+        "actor_learning_rate", "critic_learning_rate", "actor_beta", "critic_beta", "gamma", "tau",
+        "n_critics", "target_smoothing_sigma", "target_smoothing_clip")},
+    ("bc", "discrete"): {"learning_rate": "learning_rate", "regularization": "beta"},
+    ("bcq", "discrete"): {p: p for p in (
+        "learning_rate", "gamma", "n_critics", "target_update_interval", "action_flexibility",
+        "beta")},
+    ("cql", "discrete"): {p: p for p in (
+        "learning_rate", "gamma", "n_critics", "target_update_interval", "alpha")},
+}
+RENAMES[("bcp", "continuous")] = RENAMES[("bc", "continuous")]
+RENAMES[("bcp", "discrete")] = RENAMES[("bc", "discrete")]
+RENAMES[("dt", "discrete")] = RENAMES[("dt", "continuous")]
+
+_COMPOSITE = {"weight_decay", "grad_clip", "hidden_units", "dropout", "reward_scale",
+              "train_percentile"}
+
+
+@dataclass
+class D3rlpyArgs:
+    """What a study configuration becomes.
+
+    Attributes:
+        kwargs: keyword arguments of the d3rlpy config.
+        train_percentile: BCP's trajectory filter (None for other algorithms).
+        mapped: ``{study parameter: where it went}`` (for provenance and tests).
+    """
+
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    train_percentile: float | None = None
+    mapped: dict[str, str] = field(default_factory=dict)
+
+
+def _check_value(p: dict[str, Any], value: Any) -> Any:
+    name = p["name"]
+    if p["dist"] == "categorical":
+        if value not in p["choices"] or isinstance(value, bool) != isinstance(p["choices"][0], bool):
+            raise HyperparameterError(name, value, f"must be one of {p['choices']}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise HyperparameterError(name, value, f"must be a number in [{p['low']}, {p['high']}]")
+    if p["dist"] == "int":
+        if isinstance(value, float) and not value.is_integer():
+            raise HyperparameterError(name, value, "must be an integer")
+        value = int(value)
+    elif not math.isfinite(value):
+        raise HyperparameterError(name, value, "must be finite")
+    if not p["low"] <= value <= p["high"]:
+        raise HyperparameterError(name, value, f"outside the study's range [{p['low']}, {p['high']}]")
+    return float(value) if p["dist"] in ("uniform", "loguniform") else value
+
+
+def validate(algorithm: str, action_kind: str, params: Mapping[str, Any]) -> dict[str, Any]:
+    """Check a configuration against the study's search space; return it with clean types.
+
+    Raises:
+        UnknownAlgorithm: no search space for (algorithm, action kind).
+        HyperparameterError: unknown name (with the valid names), wrong type, or out of range.
+    """
+    space = {p["name"]: p for p in search_spaces.params(algorithm, action_kind)}
+    out = {}
+    for name, value in params.items():
+        if name not in space:
+            from ..errors import close_matches
+
+            near = close_matches(name, space)
+            hint = f"did you mean '{near[0]}'?" if near else "valid: " + ", ".join(sorted(space))
+            raise HyperparameterError(name, value, f"not a {algorithm} ({action_kind}) "
+                                                   f"hyperparameter; {hint}")
+        out[name] = _check_value(space[name], value)
+    return out
+
+
+def to_d3rlpy(algorithm: str, action_kind: str, params: Mapping[str, Any], *,
+              image_observations: bool = False) -> D3rlpyArgs:
+    """Map a validated configuration onto d3rlpy config arguments (see module docstring).
+
+    Raises:
+        HyperparameterError, UnknownAlgorithm: as :func:`validate`.
+    """
+    from d3rlpy.models.encoders import PixelEncoderFactory, VectorEncoderFactory
+    from d3rlpy.optimizers import AdamFactory
+    from d3rlpy.preprocessing import MultiplyRewardScaler
+
+    clean = validate(algorithm, action_kind, params)
+    renames = RENAMES.get((algorithm, action_kind), {})
+    args = D3rlpyArgs()
+    for name, value in clean.items():
+        if name in renames:
+            args.kwargs[renames[name]] = value
+            args.mapped[name] = renames[name]
+        elif name not in _COMPOSITE:  # pragma: no cover - guarded by test_every_parameter_is_mapped
+            raise HyperparameterError(name, value, f"no mapping for {algorithm} yet")
+    if "weight_decay" in clean or "grad_clip" in clean:
+        args.kwargs["optim_factory"] = AdamFactory(weight_decay=clean.get("weight_decay", 0.0),
+                                                   clip_grad_norm=clean.get("grad_clip"))
+        args.mapped.update({k: "optim_factory" for k in ("weight_decay", "grad_clip") if k in clean})
+    if "hidden_units" in clean or ("dropout" in clean and algorithm != "dt"):
+        width = clean.get("hidden_units", 256)
+        dropout = None if algorithm == "dt" else clean.get("dropout")
+        if image_observations:
+            enc = PixelEncoderFactory(feature_size=width, dropout_rate=dropout)
+        else:
+            layers = 3 if algorithm == "dt" else 2
+            enc = VectorEncoderFactory(hidden_units=[width] * layers, dropout_rate=dropout)
+        args.kwargs["encoder_factory"] = enc
+        args.mapped.update({k: "encoder_factory" for k in ("hidden_units", "dropout")
+                            if k in clean and not (k == "dropout" and algorithm == "dt")})
+    if algorithm == "dt" and "dropout" in clean:
+        for f in ("attn_dropout", "resid_dropout", "embed_dropout"):
+            args.kwargs[f] = clean["dropout"]
+        args.mapped["dropout"] = "attn_dropout,resid_dropout,embed_dropout"
+    if "reward_scale" in clean:
+        args.kwargs["reward_scaler"] = MultiplyRewardScaler(multiplier=float(clean["reward_scale"]))
+        args.mapped["reward_scale"] = "reward_scaler"
+    if "train_percentile" in clean:
+        args.train_percentile = clean["train_percentile"]
+        args.mapped["train_percentile"] = "trajectory filter"
+    return args
