@@ -191,6 +191,74 @@ def import_cmd(
         console.print("ignored tables: " + ", ".join(report.ignored_tables))
 
 
+def _load_params(config: Path | None, trial_params: str | None, algorithm: str) -> dict[str, Any]:
+    """Hyperparameters from ``--config FILE`` (JSON or YAML) or ``--trial-params JSON``."""
+    from ..errors import ArtifactError
+
+    if config is not None and trial_params is not None:
+        raise ArtifactError(str(config), "give --config or --trial-params, not both")
+    if trial_params is not None:
+        try:
+            doc = json.loads(trial_params)
+        except json.JSONDecodeError as exc:
+            raise ArtifactError("--trial-params", f"not JSON: {exc}") from None
+    elif config is not None:
+        import yaml
+
+        try:
+            doc = yaml.safe_load(config.read_text())
+        except (OSError, yaml.YAMLError) as exc:
+            raise ArtifactError(str(config), f"unreadable config: {exc}") from None
+    else:
+        return {}
+    if not isinstance(doc, dict):
+        raise ArtifactError(str(config or "--trial-params"), "expected a mapping of hyperparameters")
+    if "hyperparameters" in doc:  # {"algorithm": ..., "hyperparameters": {...}}
+        if doc.get("algorithm", algorithm) != algorithm:
+            raise ArtifactError(str(config), f"the config is for {doc['algorithm']}, not {algorithm}")
+        doc = doc["hyperparameters"]
+    return dict(doc)
+
+
+@app.command("train")
+def train_cmd(
+    algorithm: Annotated[str, typer.Option("--algorithm", "-a")],
+    dataset: Annotated[str, typer.Option("--dataset", "-d")],
+    config: Annotated[Path | None, typer.Option("--config", help="JSON/YAML hyperparameters.")] = None,
+    trial_params: Annotated[str | None, typer.Option("--trial-params", help="JSON hyperparameters.")] = None,
+    steps: Annotated[int | None, typer.Option("--steps", help="Gradient steps (default: the "
+                                              "study's budget).")] = None,
+    epochs: Annotated[int | None, typer.Option("--epochs")] = None,
+    batch_size: Annotated[int | None, typer.Option("--batch-size")] = None,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    trial: Annotated[int | None, typer.Option("--trial", help="Publish as trial-<n> (default: "
+                                              "seed-<seed>).")] = None,
+    protocol: Annotated[str | None, typer.Option("--protocol", help="Evaluation protocol "
+                                                 "(default: the study's).")] = None,
+    no_eval: Annotated[bool, typer.Option("--no-eval")] = False,
+    zoo: Annotated[str | None, typer.Option("--zoo", "-z")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Train one run, evaluate it with the harness, publish it.
+
+    Example: jumpstart-zoo train --algorithm iql --dataset demo-invertedpendulum-expert --steps 2000
+    """
+    from ..train.pipeline import train_and_publish
+
+    params = _load_params(config, trial_params, algorithm)
+    kwargs = {"batch_size": batch_size} if batch_size else None
+    pid, evaluation = train_and_publish(
+        algorithm, dataset, hyperparameters=params, d3rlpy_kwargs=kwargs, steps=steps,
+        epochs=epochs, seed=seed, trial=trial, protocol=protocol, evaluate=not no_eval, zoo=zoo,
+        overwrite=overwrite, show_progress=not as_json)
+    score = None if evaluation is None else evaluation.get("normalized_score")
+    if as_json:
+        sys.stdout.write(json.dumps({"policy_id": pid, "normalized_score": score}) + "\n")
+    else:
+        console.print(f"published {pid}" + ("" if score is None else f" (normalized score {score:.3f})"))
+
+
 @app.command("demo")
 def demo_cmd(
     out: Annotated[Path | None, typer.Option("--out", help="Where to write the demo's "

@@ -46,6 +46,7 @@ class TrainedRun:
         eval_env_spec: the dataset's eval env spec JSON.
         inference: inference settings (DT's target return).
         extra: further provenance facts.
+        fit_metrics: d3rlpy's per-epoch metrics from ``fit`` (None where it returns none).
     """
 
     algorithm: str
@@ -61,6 +62,7 @@ class TrainedRun:
     eval_env_spec: str | None
     inference: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    fit_metrics: list[tuple[int, dict[str, float]]] | None = None
 
 
 def quiet_d3rlpy() -> None:
@@ -163,19 +165,21 @@ def train(
     d3rlpy.seed(seed)
     algo = config.create(device="cpu:0")
     t0 = time.perf_counter()
-    algo.fit(data.mdp, n_steps=n_steps, n_steps_per_epoch=n_steps, show_progress=show_progress,
-             save_interval=n_steps + 1, logger_adapter=d3rlpy.logging.NoopAdapterFactory())
+    metrics = algo.fit(data.mdp, n_steps=n_steps, n_steps_per_epoch=n_steps,
+                       show_progress=show_progress, save_interval=n_steps + 1,
+                       logger_adapter=d3rlpy.logging.NoopAdapterFactory())
     wall = time.perf_counter() - t0
     meta = minari_ds.storage.metadata
     return TrainedRun(algorithm=algorithm, dataset=entry.dataset, algo=algo, data=data,
                       hyperparameters=hyperparameters, seed=seed, gradient_steps=n_steps,
                       wall_time_s=wall, dataset_sha256=content_sha256(minari_ds),
                       env_spec=meta.get("env_spec"), eval_env_spec=meta.get("eval_env_spec"),
-                      inference=inference, extra=extra)
+                      inference=inference, extra=extra, fit_metrics=metrics)
 
 
 def export_run(run: TrainedRun, out_dir: str | Path, *, trial: int | None = None,
-               search: str | None = None, evaluation: dict[str, Any] | None = None) -> Path:
+               search: str | None = None, evaluation: dict[str, Any] | None = None,
+               epochs: int | None = None) -> Path:
     """Write a trained run as a run directory (model.safetensors, config.json, provenance.json).
 
     Raises:
@@ -189,6 +193,7 @@ def export_run(run: TrainedRun, out_dir: str | Path, *, trial: int | None = None
     provenance = make_provenance(
         run.dataset, dataset_sha256=run.dataset_sha256, env_spec=run.env_spec,
         eval_env_spec=run.eval_env_spec, seed=run.seed, trial=trial, search=search,
-        gradient_steps=run.gradient_steps, wall_time_s=run.wall_time_s, evaluation=evaluation,
+        gradient_steps=run.gradient_steps, epochs=epochs, wall_time_s=run.wall_time_s,
+        evaluation=evaluation,
         extra=run.extra or None)
     return write_run(out_dir, exported.tensors, config, provenance)

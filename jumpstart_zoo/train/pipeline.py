@@ -1,0 +1,157 @@
+"""One run of the study's pipeline: train → evaluate → publish as ``<algo>/<dataset>/trial-<n>``.
+
+Budgets default to the study's (``manifests/search_spaces.json``): value-based algorithms run
+500k gradient steps on continuous data and 250k on discrete data; BC, BCP and DT run 50 epochs
+(epochs × transitions / batch size gradient steps). ``steps``/``epochs`` shrink them and the
+manifest records what actually ran.
+
+Evaluation goes through an *evaluator plugin* found by entry point (group
+``jumpstart_zoo.evaluators``): the evaluation harness registers one, so this package never
+imports the harness. Without a plugin, runs are published unevaluated.
+
+A run whose loss or weights become non-finite raises :class:`TrainingDiverged` and is never
+published.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any
+
+from .. import catalog, search_spaces
+from ..errors import JumpStartZooError
+
+__all__ = ["TrainingDiverged", "Budget", "budget_for", "find_evaluator", "train_and_publish",
+           "EVALUATOR_GROUP"]
+
+EVALUATOR_GROUP = "jumpstart_zoo.evaluators"
+Evaluator = Callable[..., dict[str, Any]]
+
+
+class TrainingDiverged(JumpStartZooError, RuntimeError):
+    """A loss or a weight became NaN/inf; the run is not published."""
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Gradient steps to run, and the epochs they correspond to (epoch-budgeted algorithms)."""
+
+    gradient_steps: int
+    epochs: int | None
+    steps_per_epoch: int
+
+
+def budget_for(algorithm: str, action_kind: str, transitions: int, batch_size: int, *,
+               steps: int | None = None, epochs: int | None = None) -> Budget:
+    """The study's budget for an algorithm, or the override.
+
+    Raises:
+        ValueError: both ``steps`` and ``epochs``, or a non-positive override.
+    """
+    if steps is not None and epochs is not None:
+        raise ValueError("give --steps or --epochs, not both")
+    for name, v in (("steps", steps), ("epochs", epochs)):
+        if v is not None and v < 1:
+            raise ValueError(f"{name} must be >= 1, got {v}")
+    per_epoch = max(1, math.ceil(transitions / batch_size))
+    study = search_spaces.load()["budgets"][action_kind].get(algorithm, {})
+    if steps is not None:
+        return Budget(steps, None, per_epoch)
+    if epochs is not None or "epochs" in study:
+        n = epochs if epochs is not None else int(study["epochs"])
+        return Budget(n * per_epoch, n, per_epoch)
+    return Budget(int(study["gradient_steps"]), None, per_epoch)
+
+
+def find_evaluator(name: str | None = None) -> Evaluator | None:
+    """The registered evaluator plugin (``name`` or the first one), or None."""
+    for ep in entry_points(group=EVALUATOR_GROUP):
+        if name is None or ep.name == name:
+            return ep.load()
+    return None
+
+
+def _finite_weights(algo: Any) -> bool:
+    import torch
+
+    for mod in algo.impl.modules.create_checkpointer("cpu:0").modules.values():
+        if isinstance(mod, torch.nn.Module):
+            for t in mod.state_dict().values():
+                if t.is_floating_point() and not torch.isfinite(t).all():
+                    return False
+    return True
+
+
+def train_and_publish(
+    algorithm: str,
+    dataset: str,
+    *,
+    hyperparameters: dict[str, Any] | None = None,
+    d3rlpy_kwargs: dict[str, Any] | None = None,
+    steps: int | None = None,
+    epochs: int | None = None,
+    seed: int = 0,
+    trial: int | None = None,
+    search: str | None = None,
+    protocol: str | None = None,
+    evaluate: bool = True,
+    zoo: str | Path | None = None,
+    policy_id: str | None = None,
+    aliases: tuple[str, ...] = (),
+    overwrite: bool = False,
+    show_progress: bool = True,
+) -> tuple[str, dict[str, Any] | None]:
+    """Train one run, evaluate it (if an evaluator plugin is installed), publish it.
+
+    Returns:
+        ``(policy id, evaluation document or None)``.
+
+    Raises:
+        UnknownAlgorithm, DatasetNotFound, HyperparameterError, ValueError: before training.
+        TrainingDiverged: non-finite loss or weights; nothing is published.
+    """
+    from ..api import publish
+    from ..artifacts.files import read_run, read_tensors
+    from ..backends import backend_for
+    from .d3rlpy_run import export_run, train
+
+    entry = catalog.get(dataset)
+    batch_size = int((d3rlpy_kwargs or {}).get("batch_size", 256))
+    from ..datasets.minari_io import load_dataset
+
+    transitions = int(load_dataset(entry.dataset).total_steps)
+    budget = budget_for(algorithm, entry.action_space, transitions, batch_size, steps=steps,
+                        epochs=epochs)
+    run = train(algorithm, entry.dataset, n_steps=budget.gradient_steps, seed=seed,
+                d3rlpy_kwargs=d3rlpy_kwargs, hyperparameters=hyperparameters,
+                show_progress=show_progress)
+    losses = [v for _, metrics in (run.fit_metrics or []) for k, v in metrics.items()
+              if k.endswith("loss")]
+    if any(not math.isfinite(v) for v in losses) or not _finite_weights(run.algo):
+        raise TrainingDiverged(f"{algorithm} on {entry.dataset} (trial {trial}) diverged: "
+                               "non-finite loss or weights")
+    run.extra["budget"] = {"gradient_steps": budget.gradient_steps, "epochs": budget.epochs,
+                           "steps_per_epoch": budget.steps_per_epoch}
+    evaluation = None
+    with tempfile.TemporaryDirectory(prefix="jumpstart-run-") as tmp:
+        first = export_run(run, Path(tmp) / "unevaluated", trial=trial, search=search)
+        evaluator = find_evaluator() if evaluate else None
+        if evaluator is not None:
+            config, _ = read_run(first)
+            tensors = read_tensors((first / "model.safetensors").read_bytes(),
+                                   (first / "config.json").read_bytes(), str(first))
+            backend = backend_for(algorithm)
+            policy = backend.policy(backend.build(config, tensors), config)
+            evaluation = evaluator(policy, dataset=entry.dataset, protocol=protocol)
+            final = export_run(run, Path(tmp) / "evaluated", trial=trial, search=search,
+                               evaluation=evaluation, epochs=budget.epochs)
+        else:
+            final = export_run(run, Path(tmp) / "final", trial=trial, search=search,
+                               epochs=budget.epochs)
+        [pid] = publish(final, zoo=zoo, policy_id=policy_id, aliases=aliases, overwrite=overwrite)
+    return pid, evaluation
