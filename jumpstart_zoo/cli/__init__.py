@@ -259,6 +259,47 @@ def train_cmd(
         console.print(f"published {pid}" + ("" if score is None else f" (normalized score {score:.3f})"))
 
 
+@app.command("sweep")
+def sweep_cmd(
+    algorithm: Annotated[str, typer.Option("--algorithm", "-a")],
+    dataset: Annotated[str, typer.Option("--dataset", "-d")],
+    trials: Annotated[int, typer.Option("--trials", "-n")] = 50,
+    search: Annotated[str, typer.Option("--search", help="tpe | random")] = "tpe",
+    executor: Annotated[str, typer.Option("--executor", help="local (Ray: not yet)")] = "local",
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    storage: Annotated[str | None, typer.Option("--storage", help="Optuna RDB URL (default "
+                                                "sqlite:///$JUMPSTART_ZOO_HOME/sweeps.db).")] = None,
+    steps: Annotated[int | None, typer.Option("--steps")] = None,
+    epochs: Annotated[int | None, typer.Option("--epochs")] = None,
+    batch_size: Annotated[int | None, typer.Option("--batch-size")] = None,
+    protocol: Annotated[str | None, typer.Option("--protocol")] = None,
+    zoo: Annotated[str | None, typer.Option("--zoo", "-z")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Tune an algorithm on a dataset (Optuna TPE or random search); resumable.
+
+    Example: jumpstart-zoo sweep -a cql -d demo-invertedpendulum-expert --trials 50 --search tpe
+    """
+    from ..errors import UnknownAlgorithm
+    from ..train.sweep import sweep
+
+    if executor != "local":
+        raise UnknownAlgorithm(executor, ["local"], reason="this version runs sweeps on executor")
+    report = sweep(algorithm, dataset, trials=trials, search=search, seed=seed, storage=storage,
+                   steps=steps, epochs=epochs,
+                   d3rlpy_kwargs={"batch_size": batch_size} if batch_size else None,
+                   protocol=protocol, zoo=zoo, progress=not as_json)
+    doc = {"study": report.study_name, "completed": report.completed, "failed": report.failed,
+           "recovered": report.recovered, "best": report.best}
+    if as_json:
+        sys.stdout.write(json.dumps(doc) + "\n")
+        return
+    console.print(f"study {report.study_name}: {len(report.completed)} trials published, "
+                  f"{len(report.failed)} failed, {len(report.recovered)} recovered from a kill")
+    if report.best:
+        console.print(f"best: {report.best[0]} (normalized score {report.best[1]:.3f})")
+
+
 @app.command("demo")
 def demo_cmd(
     out: Annotated[Path | None, typer.Option("--out", help="Where to write the demo's "

@@ -5,7 +5,8 @@ Schema version 1. Columns:
 - identity: ``policy_id`` (unique), ``algorithm``, ``dataset``, ``minari_id``, ``collection``,
   ``expert_source``, ``action_space``, ``selector``, ``selector_kind``, ``trial``, ``seed``,
   ``aliases`` (list of alias names this row answers to, e.g. ``["best"]``), ``status``
-  (``published``; ``failed`` rows record crashed trials and have no files);
+  (``published``; ``failed`` rows record crashed or diverged trials and have no files),
+  ``failure`` (why it failed);
 - training: ``backend``, ``hyperparameters`` (JSON text, every hyperparameter), and one typed
   column ``hp.<algorithm>.<param>`` per parameter of the study's search spaces, ``search``
   (``tpe``/``random``/None), ``gradient_steps``, ``epochs``, ``wall_time_s``;
@@ -85,6 +86,7 @@ def schema() -> pa.Schema:
         pa.field("seed", pa.int64()),
         pa.field("aliases", pa.list_(pa.string())),
         pa.field("status", pa.string(), nullable=False),
+        pa.field("failure", pa.string()),
         pa.field("backend", pa.string(), nullable=False),
         pa.field("hyperparameters", pa.string(), nullable=False),
         pa.field("search", pa.string()),

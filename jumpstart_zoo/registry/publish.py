@@ -36,7 +36,8 @@ from ..manifest.store import LOCK_NAME, MANIFEST_RELPATH, read_manifest, write_m
 from ..versions import TRACKED_PACKAGES
 from .roots import LocalRoot, ZooRoot, open_root
 
-__all__ = ["LOCK_NAME", "STAGING_DIR", "PreparedRun", "prepare_run", "publish_runs"]
+__all__ = ["LOCK_NAME", "STAGING_DIR", "PreparedRun", "prepare_run", "publish_runs",
+           "record_failed_run"]
 
 STAGING_DIR = ".staging"
 LOCK_TIMEOUT_S = 600.0
@@ -321,3 +322,36 @@ def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
         raise
     for _, aside in displaced:
         shutil.rmtree(aside, ignore_errors=True)
+
+
+def record_failed_run(zoo: str | Path | ZooRoot | None, policy_id: str, *,
+                      hyperparameters: dict[str, Any], reason: str, trial: int | None = None,
+                      seed: int | None = None, search: str | None = None) -> None:
+    """Record a run that crashed or diverged: a manifest row with ``status="failed"``, no files.
+
+    The id stays unusable for ``load`` (``PolicyNotFound`` says the run failed); publishing a
+    later successful run under the same id needs ``overwrite``.
+    """
+    from filelock import FileLock
+
+    root = open_root(zoo)
+    if not isinstance(root, LocalRoot):
+        raise ZooNotFound(root.url, "hf:// zoos are read-only from this library")
+    pid = parse_policy_id(policy_id)
+    entry = catalog.get(pid.dataset)
+    row = {
+        "policy_id": pid.base, "algorithm": pid.algorithm, "dataset": entry.dataset,
+        "minari_id": entry.minari_id, "collection": entry.collection,
+        "expert_source": entry.expert_source, "action_space": entry.action_space,
+        "selector": pid.selector, "selector_kind": pid.kind, "trial": trial, "seed": seed,
+        "aliases": [], "status": "failed", "backend": "d3rlpy",
+        "hyperparameters": hyperparameters, "failure": reason[:2000], "search": search,
+        "created_at": _dt.datetime.now(_dt.UTC),
+    }
+    new = rows_to_table([row])
+    root.path.mkdir(parents=True, exist_ok=True)
+    manifest_path = root.path / MANIFEST_RELPATH
+    with FileLock(str(root.path / LOCK_NAME), timeout=LOCK_TIMEOUT_S):
+        table = read_manifest(manifest_path)
+        keep = pc.invert(pc.equal(table.column("policy_id"), pid.base))
+        write_manifest_atomic(pa.concat_tables([table.filter(keep), new]), manifest_path)

@@ -142,7 +142,8 @@ class Registry:
         row = self._row(table, idx)
         if row["status"] != "published":
             raise PolicyNotFound(str(pid), self.url, reason=f"its status is '{row['status']}': "
-                                                            "the run failed and has no artifact")
+                                                            f"the run failed ({row['failure']}) "
+                                                            "and has no artifact")
         return row
 
     def _resolve_alias(self, pid: PolicyId, table: pa.Table) -> dict[str, Any]:

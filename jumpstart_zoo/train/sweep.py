@@ -1,0 +1,179 @@
+"""Hyperparameter sweeps with Optuna (TPE or random search), resumable from an RDB storage.
+
+The study lives in an Optuna RDB storage (SQLite by default: ``$JUMPSTART_ZOO_HOME/sweeps.db``),
+so a sweep can be killed and rerun: the rerun loads the study, settles trials the kill left
+``RUNNING`` (completed from the zoo if the policy was published before the kill, else marked
+failed), and runs trials until ``trials`` have finished. Optuna assigns trial numbers, so no
+number is used twice; each finished trial is published as ``<algo>/<dataset>/trial-<number>``
+with its normalized score as the objective. A trial that crashes or diverges is recorded as
+failed in the study and in the manifest (``status="failed"``) and the sweep goes on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .. import catalog, search_spaces
+from ..paths import zoo_home
+from .hyperparameters import HyperparameterError
+
+__all__ = ["SweepReport", "default_storage", "suggest", "sweep"]
+
+SEARCHES = ("tpe", "random")
+
+
+@dataclass
+class SweepReport:
+    """What a sweep call did.
+
+    Attributes:
+        study_name: the Optuna study.
+        completed: trial numbers published by this call.
+        failed: ``(trial number, reason)`` of trials that failed in this call.
+        recovered: trial numbers left RUNNING by an earlier, killed call and settled now.
+        best: ``(policy id, normalized score)`` of the best trial so far, if any.
+    """
+
+    study_name: str
+    completed: list[int] = field(default_factory=list)
+    failed: list[tuple[int, str]] = field(default_factory=list)
+    recovered: list[int] = field(default_factory=list)
+    best: tuple[str, float] | None = None
+
+
+def default_storage() -> str:
+    """``sqlite:///$JUMPSTART_ZOO_HOME/sweeps.db``."""
+    path = zoo_home() / "sweeps.db"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{path}"
+
+
+def suggest(trial: Any, algorithm: str, action_kind: str) -> dict[str, Any]:
+    """Sample one configuration from the study's search space with an Optuna trial."""
+    out: dict[str, Any] = {}
+    for p in search_spaces.params(algorithm, action_kind):
+        name = p["name"]
+        if p["dist"] == "categorical":
+            out[name] = trial.suggest_categorical(name, p["choices"])
+        elif p["dist"] == "int":
+            out[name] = trial.suggest_int(name, int(p["low"]), int(p["high"]))
+        else:
+            out[name] = trial.suggest_float(name, float(p["low"]), float(p["high"]),
+                                            log=p["dist"] == "loguniform")
+    return out
+
+
+def _settle_stale(study: Any, storage: Any, algorithm: str, dataset: str, zoo: Any,
+                  report: SweepReport) -> None:
+    """Trials left RUNNING by a killed sweep: complete them from the zoo, or mark them failed."""
+    import optuna
+
+    from ..registry.registry import Registry
+
+    reg = Registry(zoo)
+    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        pid = f"{algorithm}/{dataset}/trial-{t.number}"
+        try:
+            row = reg.resolve(pid)
+            score = row["normalized_score"]
+        except LookupError:
+            row, score = None, None
+        if row is not None and score is not None:
+            storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.COMPLETE, [score])
+        else:
+            storage.set_trial_user_attr(t._trial_id, "failure", "interrupted (sweep was killed)")
+            storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
+        report.recovered.append(t.number)
+
+
+def sweep(
+    algorithm: str,
+    dataset: str,
+    *,
+    trials: int,
+    search: str = "tpe",
+    seed: int = 0,
+    storage: str | None = None,
+    study_name: str | None = None,
+    steps: int | None = None,
+    epochs: int | None = None,
+    d3rlpy_kwargs: dict[str, Any] | None = None,
+    protocol: str | None = None,
+    zoo: str | Path | None = None,
+    progress: bool = True,
+) -> SweepReport:
+    """Run (or resume) a sweep until ``trials`` trials have finished (completed or failed).
+
+    Raises:
+        UnknownAlgorithm, DatasetNotFound, ValueError: bad input, before any trial runs.
+    """
+    import optuna
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from ..registry.publish import record_failed_run
+    from .pipeline import train_and_publish
+
+    entry = catalog.get(dataset)
+    if search not in SEARCHES:
+        raise ValueError(f"unknown search '{search}'; valid: {', '.join(SEARCHES)}")
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
+    search_spaces.params(algorithm, entry.action_space)  # UnknownAlgorithm before anything
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    sampler = (optuna.samplers.TPESampler(seed=seed) if search == "tpe"
+               else optuna.samplers.RandomSampler(seed=seed))
+    name = study_name or f"{algorithm}/{entry.dataset}/{search}"
+    rdb = optuna.storages.RDBStorage(storage or default_storage())
+    study = optuna.create_study(study_name=name, storage=rdb, sampler=sampler,
+                                direction="maximize", load_if_exists=True)
+    report = SweepReport(study_name=name)
+    _settle_stale(study, rdb, algorithm, entry.dataset, zoo, report)
+    finished_states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL)
+
+    def n_finished() -> int:
+        return len(study.get_trials(deepcopy=False, states=finished_states))
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  disable=not progress) as bar:
+        task = bar.add_task(f"sweep {name}", total=trials, completed=min(n_finished(), trials))
+        while n_finished() < trials:
+            trial = study.ask()
+            params = suggest(trial, algorithm, entry.action_space)
+            pid = f"{algorithm}/{entry.dataset}/trial-{trial.number}"
+            try:
+                _, evaluation = train_and_publish(
+                    algorithm, entry.dataset, hyperparameters=params, d3rlpy_kwargs=d3rlpy_kwargs,
+                    steps=steps, epochs=epochs, seed=seed, trial=trial.number, search=search,
+                    protocol=protocol, zoo=zoo, overwrite=True, show_progress=False)
+                score = None if evaluation is None else evaluation.get("normalized_score")
+                if score is None:
+                    raise RuntimeError("the run was not evaluated (no evaluator plugin installed)")
+                study.tell(trial, float(score))
+                report.completed.append(trial.number)
+            except (HyperparameterError, KeyboardInterrupt):
+                raise
+            except Exception as exc:  # a crashed or diverged trial is recorded; the sweep goes on
+                reason = f"{type(exc).__name__}: {exc}"
+                trial.set_user_attr("failure", reason[:2000])
+                study.tell(trial, state=optuna.trial.TrialState.FAIL)
+                record_failed_run(zoo, pid, hyperparameters=params, reason=reason,
+                                  trial=trial.number, seed=seed, search=search)
+                report.failed.append((trial.number, reason))
+            best = _best(study, algorithm, entry.dataset)
+            report.best = best
+            bar.update(task, completed=min(n_finished(), trials),
+                       description=f"sweep {name}" + (f" (best {best[1]:.3f})" if best else ""))
+    report.best = _best(study, algorithm, entry.dataset)
+    return report
+
+
+def _best(study: Any, algorithm: str, dataset: str) -> tuple[str, float] | None:
+    import optuna
+
+    done = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    if not done:
+        return None
+    top = max(done, key=lambda t: (t.value, -t.number))
+    return f"{algorithm}/{dataset}/trial-{top.number}", float(top.value)

@@ -1,0 +1,117 @@
+"""Optuna sweeps: TPE/random, stored in SQLite, resumable after a kill, failures recorded."""
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+from conftest import CONTINUOUS, DISCRETE
+
+import jumpstart_zoo as jz
+from eval_harness import Protocol, save_protocol
+from jumpstart_zoo.train.sweep import sweep
+
+
+@pytest.fixture
+def quick_protocol(tmp_path):
+    return str(save_protocol(Protocol(episodes=3, num_envs=3, name="quick"), tmp_path / "quick.json"))
+
+
+def _trials(storage, name):
+    return optuna.load_study(study_name=name, storage=storage).get_trials(deepcopy=False)
+
+
+def test_sweep_publishes_every_trial_with_its_number(minari_dir, tmp_path, quick_protocol):
+    storage = f"sqlite:///{tmp_path / 's.db'}"
+    zoo = tmp_path / "zoo"
+    report = sweep("iql", CONTINUOUS, trials=3, search="random", storage=storage, steps=2,
+                   d3rlpy_kwargs={"batch_size": 8}, protocol=quick_protocol, zoo=zoo, progress=False)
+    assert report.completed == [0, 1, 2] and not report.failed
+    df = jz.list_policies(zoo=zoo, columns=["policy_id", "trial", "search", "normalized_score",
+                                            "hp.iql.expectile"])
+    assert sorted(df["trial"]) == [0, 1, 2] and set(df["search"]) == {"random"}
+    assert df["hp.iql.expectile"].between(0.5, 0.9).all() and df["hp.iql.expectile"].nunique() == 3
+    trials = _trials(storage, report.study_name)
+    assert [t.value for t in trials] == [float(df.set_index("trial").loc[t.number, "normalized_score"]) for t in trials]
+    assert report.best[0] == f"iql/{CONTINUOUS}/trial-{max(trials, key=lambda t: t.value).number}"
+    again = sweep("iql", CONTINUOUS, trials=4, search="random", storage=storage, steps=2,
+                  d3rlpy_kwargs={"batch_size": 8}, protocol=quick_protocol, zoo=zoo, progress=False)
+    assert again.completed == [3] and len(jz.list_policies(zoo=zoo)) == 4
+
+
+def test_killed_sweep_resumes_without_duplicates_or_losses(minari_dir, tmp_path, quick_protocol):
+    storage = f"sqlite:///{tmp_path / 's.db'}"
+    zoo = tmp_path / "zoo"
+    code = (f"from jumpstart_zoo.train.sweep import sweep; sweep('bc', {CONTINUOUS!r}, trials=6, "
+            f"search='tpe', storage={storage!r}, steps=150, d3rlpy_kwargs={{'batch_size': 8}}, "
+            f"protocol={quick_protocol!r}, zoo={str(zoo)!r}, progress=False)")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 300
+    name = f"bc/{CONTINUOUS}/tpe"
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            states = [t.state for t in _trials(storage, name)]
+        except Exception:
+            states = []
+        if states.count(optuna.trial.TrialState.COMPLETE) >= 1 and states[-1] == optuna.trial.TrialState.RUNNING:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    before = _trials(storage, name)
+    assert any(t.state == optuna.trial.TrialState.RUNNING for t in before), "kill missed a running trial"
+    report = sweep("bc", CONTINUOUS, trials=6, search="tpe", storage=storage, steps=150,
+                   d3rlpy_kwargs={"batch_size": 8}, protocol=quick_protocol, zoo=zoo, progress=False)
+    assert report.recovered
+    trials = _trials(storage, name)
+    finished = [t for t in trials if t.state.is_finished()]
+    assert len(finished) == 6 and len({t.number for t in trials}) == len(trials)
+    complete = sorted(t.number for t in trials if t.state == optuna.trial.TrialState.COMPLETE)
+    published = jz.list_policies(zoo=zoo)
+    assert sorted(published["trial"].astype(int)) == complete  # every completed trial, once
+
+
+def test_failed_trial_is_recorded_and_the_sweep_goes_on(minari_dir, tmp_path, quick_protocol, monkeypatch):
+    import jumpstart_zoo.train.pipeline as pipeline
+
+    real = pipeline.train_and_publish
+    calls = []
+
+    def flaky(*a, **k):
+        calls.append(k["trial"])
+        if k["trial"] == 1:
+            raise pipeline.TrainingDiverged("loss became nan")
+        return real(*a, **k)
+
+    monkeypatch.setattr(pipeline, "train_and_publish", flaky)
+    storage = f"sqlite:///{tmp_path / 's.db'}"
+    zoo = tmp_path / "zoo"
+    report = sweep("cql", DISCRETE, trials=3, search="random", storage=storage, steps=2,
+                   d3rlpy_kwargs={"batch_size": 8}, protocol=quick_protocol, zoo=zoo, progress=False)
+    assert report.completed == [0, 2] and [n for n, _ in report.failed] == [1]
+    failed = jz.list_policies(zoo=zoo, columns=["policy_id", "status"])
+    assert len(failed) == 2  # list shows published policies only
+    reg = jz.Registry(zoo)
+    rows = reg.manifest().to_pylist()
+    [bad] = [r for r in rows if r["status"] == "failed"]
+    assert bad["policy_id"] == f"cql/{DISCRETE}/trial-1" and "nan" in bad["failure"]
+    with pytest.raises(jz.PolicyNotFound, match="failed"):
+        jz.load(f"cql/{DISCRETE}/trial-1", zoo=zoo)
+    t1 = [t for t in _trials(storage, report.study_name) if t.number == 1][0]
+    assert t1.state == optuna.trial.TrialState.FAIL and "nan" in t1.user_attrs["failure"]
+
+
+def test_bad_sweep_input(minari_dir, tmp_path):
+    from jumpstart_zoo.errors import UnknownAlgorithm
+
+    with pytest.raises(UnknownAlgorithm):
+        sweep("iql", DISCRETE, trials=2, storage=f"sqlite:///{tmp_path / 's.db'}", zoo=tmp_path / "z")
+    with pytest.raises(ValueError, match="unknown search"):
+        sweep("iql", CONTINUOUS, trials=2, search="grid", storage=f"sqlite:///{tmp_path / 's.db'}")
+    assert not (tmp_path / "z").exists()
+    r = subprocess.run([str(Path(sys.executable).with_name("jumpstart-zoo")), "sweep", "-a", "iql", "-d", CONTINUOUS,
+                        "--executor", "dask"], capture_output=True, text=True)
+    assert r.returncode == 2 and "executor" in r.stderr
