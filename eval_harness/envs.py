@@ -30,6 +30,23 @@ COLLECTION_ENV_RECIPES: dict[str, dict[str, Any]] = {
     "Atari": {"kwargs": {"repeat_action_probability": 0.0}, "max_episode_steps": 27000},
 }
 
+#: PointMaze data is collected as one continuing task (a time limit of about a million steps);
+#: evaluating on that spec would never end an episode. The recipe's limit per maze is D4RL's
+#: maze2d evaluation timeout (umaze 300, medium 600, large 800 steps; open: 300, as umaze).
+#: It applies when the stored spec's limit is missing or longer than
+#: :data:`POINTMAZE_CONTINUING_LIMIT`.
+POINTMAZE_TIME_LIMITS = {"UMaze": 300, "Medium": 600, "Large": 800, "Open": 300}
+POINTMAZE_CONTINUING_LIMIT = 10_000
+
+
+def _pointmaze_limit(env_id: str) -> int | None:
+    """The recipe's episode limit for a PointMaze env id (``PointMaze_UMazeDense-v3`` → 300)."""
+    name = env_id.split("-")[0].removeprefix("PointMaze_").removesuffix("Dense")
+    for maze, limit in POINTMAZE_TIME_LIMITS.items():
+        if name.startswith(maze):
+            return limit
+    return None
+
 
 @dataclass
 class EnvInfo:
@@ -112,6 +129,10 @@ def env_info(dataset_name: str, protocol: Protocol, dataset: Any | None = None) 
     spec_doc["kwargs"] = {**spec_doc.get("kwargs", {}), **recipe.get("kwargs", {})}
     if recipe.get("max_episode_steps"):
         spec_doc["max_episode_steps"] = recipe["max_episode_steps"]
+    if entry.domain == "PointMaze":
+        stored = spec_doc.get("max_episode_steps")
+        if stored is None or stored > POINTMAZE_CONTINUING_LIMIT:
+            spec_doc["max_episode_steps"] = _pointmaze_limit(spec_doc["id"]) or stored
     if protocol.max_episode_steps is not None:
         spec_doc["max_episode_steps"] = protocol.max_episode_steps
     register_env_packages()

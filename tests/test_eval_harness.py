@@ -161,3 +161,26 @@ def test_env_version_mismatch_raises_unless_allowed(zoo, minari_dir):
         assert any("mujoco: dataset recorded with 9.9.9" in m for m in r.requirement_mismatches)
     finally:
         path.write_text(original)
+
+
+def test_pointmaze_continuing_collection_env_gets_the_recipes_time_limit(tmp_path, monkeypatch):
+    """A tiny dataset recorded like Minari's D4RL PointMaze data (continuing task, huge limit)."""
+    import gymnasium as gym
+    import gymnasium_robotics
+    import minari
+    from minari import DataCollector
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    gym.register_envs(gymnasium_robotics)
+    env = DataCollector(gym.make("PointMaze_UMaze-v3", continuing_task=True, max_episode_steps=1_000_000))
+    env.reset(seed=0)
+    for _ in range(20):
+        env.step(env.action_space.sample())
+    env.create_dataset(dataset_id="D4RL/pointmaze/umaze-v2", algorithm_name="random (test fixture)",
+                       eval_env=gym.make("PointMaze_UMaze-v3", max_episode_steps=300).spec)
+    collection = env_info("pointmaze-umaze", Protocol())
+    assert collection.env_id == "PointMaze_UMaze-v3" and collection.max_episode_steps == 300
+    assert env_info("pointmaze-umaze", Protocol(env="eval")).max_episode_steps == 300
+    assert env_info("pointmaze-umaze", Protocol(max_episode_steps=50)).max_episode_steps == 50
+    assert json.loads(collection.spec_json)["kwargs"]["continuing_task"] is True
+    del minari

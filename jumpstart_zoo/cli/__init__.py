@@ -300,6 +300,56 @@ def sweep_cmd(
         console.print(f"best: {report.best[0]} (normalized score {report.best[1]:.3f})")
 
 
+@app.command("retrain-p95")
+def retrain_cmd(
+    algorithm: Annotated[str, typer.Option("--algorithm", "-a")],
+    dataset: Annotated[str, typer.Option("--dataset", "-d")],
+    seeds: Annotated[int, typer.Option("--seeds")] = 5,
+    steps: Annotated[int | None, typer.Option("--steps")] = None,
+    epochs: Annotated[int | None, typer.Option("--epochs")] = None,
+    protocol: Annotated[str | None, typer.Option("--protocol")] = None,
+    zoo: Annotated[str | None, typer.Option("--zoo", "-z")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Retrain the 95th-percentile trial over 5 seeds; publish seed-0..4, alias p95 and best.
+
+    Example: jumpstart-zoo retrain-p95 -a iql -d demo-invertedpendulum-expert --steps 2000
+    """
+    from ..train.baselines import retrain_p95
+
+    ids = retrain_p95(algorithm, dataset, seeds=seeds, steps=steps, epochs=epochs,
+                      protocol=protocol, zoo=zoo, show_progress=not as_json)
+    if as_json:
+        sys.stdout.write(json.dumps(ids) + "\n")
+    else:
+        for pid in ids:
+            console.print(f"published {pid}")
+
+
+@app.command("baseline")
+def baseline_cmd(
+    target: Annotated[str, typer.Argument(help="<algorithm>/<dataset>, e.g. iql/antmaze-large-play")],
+    zoo: ZooOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """The strong baseline of an algorithm on a dataset: configuration, scores, load/retrain.
+
+    Example: jumpstart-zoo baseline iql/antmaze-large-play
+    """
+    from ..train.baselines import baseline
+
+    doc = baseline(target, zoo=zoo)
+    if as_json:
+        sys.stdout.write(json.dumps(doc, indent=1) + "\n")
+        return
+    console.print(f"[bold]{doc['baseline']}[/bold] → {doc['policy_id']}")
+    mean = "—" if doc["score_mean"] is None else f"{doc['score_mean']:.3f} ± {doc['score_std']:.3f}"
+    console.print(f"  normalized score over {len(doc['seed_scores'])} seeds: {mean}")
+    console.print("  hyperparameters: " + json.dumps(doc["hyperparameters"], sort_keys=True))
+    console.print(f"  load:    {doc['load']}")
+    console.print(f"  retrain: {doc['retrain']}")
+
+
 @app.command("demo")
 def demo_cmd(
     out: Annotated[Path | None, typer.Option("--out", help="Where to write the demo's "

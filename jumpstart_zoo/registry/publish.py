@@ -37,7 +37,7 @@ from ..versions import TRACKED_PACKAGES
 from .roots import LocalRoot, ZooRoot, open_root
 
 __all__ = ["LOCK_NAME", "STAGING_DIR", "PreparedRun", "prepare_run", "publish_runs",
-           "record_failed_run"]
+           "record_failed_run", "set_alias"]
 
 STAGING_DIR = ".staging"
 LOCK_TIMEOUT_S = 600.0
@@ -355,3 +355,41 @@ def record_failed_run(zoo: str | Path | ZooRoot | None, policy_id: str, *,
         table = read_manifest(manifest_path)
         keep = pc.invert(pc.equal(table.column("policy_id"), pid.base))
         write_manifest_atomic(pa.concat_tables([table.filter(keep), new]), manifest_path)
+
+
+def set_alias(zoo: str | Path | ZooRoot | None, policy_id: str, alias: str) -> None:
+    """Point ``alias`` (``best``/``p95``) of a policy's algorithm/dataset at that policy.
+
+    Raises:
+        InvalidPolicyId: ``alias`` is not an alias.
+        PolicyNotFound: the policy is not published in the zoo.
+    """
+    from filelock import FileLock
+
+    from ..errors import PolicyNotFound
+
+    root = open_root(zoo)
+    if not isinstance(root, LocalRoot):
+        raise ZooNotFound(root.url, "hf:// zoos are read-only from this library")
+    pid = parse_policy_id(policy_id)
+    if parse_policy_id(format_policy_id(pid.algorithm, pid.dataset, alias)).kind != "alias":
+        raise InvalidPolicyId(alias, "selector", f"'{alias}' is not an alias")
+    manifest_path = root.path / MANIFEST_RELPATH
+    with FileLock(str(root.path / LOCK_NAME), timeout=LOCK_TIMEOUT_S):
+        table = read_manifest(manifest_path)
+        ids = table.column("policy_id").to_pylist()
+        if pid.base not in ids:
+            raise PolicyNotFound(pid.base, root.url)
+        algos = table.column("algorithm").to_pylist()
+        dsets = table.column("dataset").to_pylist()
+        aliases = table.column("aliases").to_pylist()
+        new = []
+        for i, al in enumerate(aliases):
+            al = [a for a in (al or []) if not (a == alias and algos[i] == pid.algorithm
+                                               and dsets[i] == pid.dataset)]
+            if ids[i] == pid.base:
+                al.append(alias)
+            new.append(al)
+        idx = table.column_names.index("aliases")
+        table = table.set_column(idx, "aliases", pa.array(new, type=pa.list_(pa.string())))
+        write_manifest_atomic(table, manifest_path)

@@ -1,0 +1,112 @@
+"""Strong baselines, the study's rule: retrain the 95th-percentile configuration over 5 seeds.
+
+After a sweep, the trials of an (algorithm, dataset) in the zoo are ranked by normalized score;
+the trial at the 95th percentile (nearest rank) is retrained with seeds ``0..n-1`` and published
+as ``seed-<k>``; ``p95`` points at ``seed-0`` and ``best`` at the top trial.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from .. import catalog, search_spaces
+from ..errors import PolicyNotFound
+from ..ids import format_policy_id, parse_policy_id
+
+__all__ = ["p95_trial", "retrain_p95", "baseline"]
+
+
+def _trials(zoo: Any, algorithm: str, dataset: str) -> list[dict[str, Any]]:
+    from ..registry.registry import Registry
+
+    reg = Registry(zoo)
+    rows = [r for r in _rows(reg, algorithm, dataset)
+            if r["selector_kind"] == "trial" and r["normalized_score"] is not None]
+    if not rows:
+        raise PolicyNotFound(f"{algorithm}/{dataset}/trial-*", reg.url,
+                             reason="no evaluated trials: run a sweep first")
+    return rows
+
+
+def _rows(reg: Any, algorithm: str, dataset: str) -> list[dict[str, Any]]:
+    from ..manifest.query import filter_table
+
+    return filter_table(reg.manifest(), algorithm=algorithm, dataset=dataset).to_pylist()
+
+
+def _split(algorithm: str, action_kind: str, recorded: dict[str, Any]) -> tuple[dict, dict]:
+    """Recorded hyperparameters → (study search-space parameters, fixed d3rlpy settings)."""
+    names = {p["name"] for p in search_spaces.params(algorithm, action_kind)}
+    return ({k: v for k, v in recorded.items() if k in names},
+            {k: v for k, v in recorded.items() if k not in names})
+
+
+def p95_trial(zoo: Any, algorithm: str, dataset: str) -> dict[str, Any]:
+    """The manifest row of the trial at the 95th percentile of normalized score (nearest rank)."""
+    rows = sorted(_trials(zoo, algorithm, dataset), key=lambda r: (r["normalized_score"], -r["trial"]))
+    rank = max(1, math.ceil(0.95 * len(rows)))
+    return rows[rank - 1]
+
+
+def retrain_p95(algorithm: str, dataset: str, *, seeds: int = 5, steps: int | None = None,
+                epochs: int | None = None, protocol: str | None = None, zoo: Any = None,
+                show_progress: bool = True) -> list[str]:
+    """Retrain the p95 configuration over ``seeds`` seeds; publish ``seed-<k>``, set aliases.
+
+    Returns:
+        The published ``seed-<k>`` ids.
+    """
+    from ..registry.publish import set_alias
+    from .pipeline import train_and_publish
+
+    entry = catalog.get(dataset)
+    row = p95_trial(zoo, algorithm, entry.dataset)
+    study, fixed = _split(algorithm, entry.action_space, json.loads(row["hyperparameters"]))
+    ids = []
+    for k in range(seeds):
+        pid, _ = train_and_publish(algorithm, entry.dataset, hyperparameters=study,
+                                   d3rlpy_kwargs=fixed or None, steps=steps, epochs=epochs, seed=k,
+                                   protocol=protocol, zoo=zoo,
+                                   policy_id=format_policy_id(algorithm, entry.dataset, f"seed-{k}"),
+                                   overwrite=True, show_progress=show_progress)
+        ids.append(pid)
+    set_alias(zoo, ids[0], "p95")
+    best = max(_trials(zoo, algorithm, entry.dataset), key=lambda r: (r["normalized_score"], -r["trial"]))
+    set_alias(zoo, best["policy_id"], "best")
+    return ids
+
+
+def baseline(target: str, zoo: Any = None) -> dict[str, Any]:
+    """The strong baseline of ``<algorithm>/<dataset>``: its configuration, scores, how to use it.
+
+    Raises:
+        InvalidPolicyId: malformed target; PolicyNotFound: no p95 baseline published.
+    """
+    from ..registry.registry import Registry
+
+    pid = parse_policy_id(f"{target.rstrip('/')}/p95" if target.count("/") == 1 else target)
+    reg = Registry(zoo)
+    p95 = reg.resolve(format_policy_id(pid.algorithm, pid.dataset, "p95"))
+    seeds = [r for r in _rows(reg, pid.algorithm, pid.dataset) if r["selector_kind"] == "seed"]
+    scores = [r["normalized_score"] for r in seeds if r["normalized_score"] is not None]
+    study, fixed = _split(pid.algorithm, catalog.get(pid.dataset).action_space,
+                          json.loads(p95["hyperparameters"]))
+    extra = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in fixed.items() if k == "batch_size")
+    return {
+        "baseline": f"{pid.algorithm}/{pid.dataset}/p95",
+        "policy_id": p95["policy_id"],
+        "hyperparameters": json.loads(p95["hyperparameters"]),
+        "seed_policies": [r["policy_id"] for r in seeds],
+        "seed_scores": scores,
+        "score_mean": float(np.mean(scores)) if scores else None,
+        "score_std": float(np.std(scores)) if scores else None,
+        "load": f'jumpstart_zoo.load("{pid.algorithm}/{pid.dataset}/p95")',
+        "retrain": (f"jumpstart-zoo train --algorithm {pid.algorithm} --dataset {pid.dataset} "
+                    f"--trial-params '{json.dumps(study)}' --seed 0 {extra}").strip(),
+    }
+
+
