@@ -2,7 +2,8 @@
 
 1. Generate the offline demo suite with Minari's ``DataCollector`` (seeded, deterministic).
 2. Train short d3rlpy runs: BC, BCP, BCQ, CQL, DT, IQL, ReBRAC on the continuous
-   InvertedPendulum expert data; the discrete BC, BCP, BCQ, CQL, DT on CartPole.
+   InvertedPendulum expert data; BC on the PointMaze U-maze planner data; the discrete BC, BCP,
+   BCQ, CQL, DT on CartPole.
 3. Publish them into the default zoo (``$JUMPSTART_ZOO_HOME/zoo``) in one atomic commit.
 4. List the zoo, load one policy by id (weights verified) and act with it in the real env.
 
@@ -37,6 +38,7 @@ DEMO_RUNS: list[tuple[str, str, int, dict, dict]] = [
                                                  "num_layers": 1}, {}),
     ("iql", "demo-invertedpendulum-expert", 500, {"batch_size": 256}, {}),
     ("rebrac", "demo-invertedpendulum-expert", 500, {"batch_size": 256}, {}),
+    ("bc", "demo-pointmaze-umaze", 2000, {"batch_size": 256}, {}),
     ("bc", "demo-cartpole-scripted", 1000, {"batch_size": 256}, {}),
     ("bcp", "demo-cartpole-scripted", 1000, {"batch_size": 256}, {"train_percentile": 50.0}),
     ("bcq", "demo-cartpole-scripted", 500, {"batch_size": 256}, {}),

@@ -61,6 +61,10 @@ DEMO = [
      "continuous", "InvertedPendulum-v5"),
     ("demo-cartpole-scripted", "jumpstart-demo/cartpole/scripted-v0", "scripted",
      "discrete", "CartPole-v1"),
+    ("demo-pointmaze-umaze", "jumpstart-demo/pointmaze/umaze-v0", "scripted", "continuous",
+     "PointMaze_UMaze-v3"),
+    ("demo-pointmaze-umaze-dense", "jumpstart-demo/pointmaze/umaze-dense-v0", "scripted",
+     "continuous", "PointMaze_UMazeDense-v3"),
     ("demo-atari-breakout", "jumpstart-demo/breakout/scripted-v0", "scripted",
      "discrete", "ALE/Breakout-v5"),
 ]

@@ -45,3 +45,35 @@ def test_unknown_and_missing(tmp_path, monkeypatch):
         load_dataset("demo-invertedpendulum-medium")
     with pytest.raises(FileNotFoundError, match="download=True"):
         load_dataset("hopper-expert")
+
+
+def test_pointmaze_planner_data_is_expert(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    ds = demo.generate("demo-pointmaze-umaze", n_episodes=3, seed=0)
+    meta = ds.storage.metadata
+    spec = json.loads(meta["env_spec"])
+    assert spec["id"] == "PointMaze_UMaze-v3" and spec["max_episode_steps"] == 300
+    assert spec["kwargs"]["continuing_task"] is True
+    returns = [float(ep.rewards.sum()) for ep in ds.iterate_episodes()]
+    assert min(returns) > 150  # the planner reaches the goal and stays there most of the 300 steps
+    from jumpstart_zoo.preprocessing import default_recipe
+
+    conv = to_mdp_dataset(ds, recipe=default_recipe("PointMaze", ds.observation_space))
+    assert conv.recipe.to_config() == {"recipe": "flatten_dict",
+                                       "params": {"keys": ["observation", "desired_goal", "achieved_goal"]}}
+    assert conv.mdp.episodes[0].observations.shape == (300, 8)
+
+
+def test_waypoint_controller_plans_around_walls():
+    import numpy as np
+
+    from jumpstart_zoo.datasets.maze_planner import WaypointController
+
+    umaze = [[1, 1, 1, 1, 1], [1, 0, 0, 0, 1], [1, 1, 1, 0, 1], [1, 0, 0, 0, 1], [1, 1, 1, 1, 1]]
+    c = WaypointController(umaze, noise=0.0)
+    v = c.values((3, 1))  # goal: bottom-left cell
+    assert v[3, 1] == 0 and v[3, 2] == -1 and v[1, 1] == -6  # around the wall, not through it
+    top_left = c.center((1, 1))
+    a = c({"observation": np.array([*top_left, 0.0, 0.0]), "desired_goal": c.center((3, 1))},
+          np.random.default_rng(0))
+    assert a[0] > 0 and abs(a[1]) < 1e-6  # first heads right (east), along the top corridor

@@ -50,6 +50,14 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+def _print_published(ids: list[str], as_json: bool) -> None:
+    if as_json:
+        sys.stdout.write(json.dumps(ids) + "\n")
+    else:
+        for pid in ids:
+            console.print(f"published {pid}")
+
+
 def _cell(v: Any, digits: int | None = None) -> str:
     """A table cell: '—' for missing values, floats to ``digits`` places."""
     if v is None or (isinstance(v, float) and v != v):
@@ -150,11 +158,7 @@ def publish_cmd(
 
     ids = publish(run_dirs, zoo=zoo, policy_id=policy_id, aliases=alias or (), overwrite=overwrite,
                   verify=not no_verify)
-    if as_json:
-        sys.stdout.write(json.dumps(ids) + "\n")
-    else:
-        for pid in ids:
-            console.print(f"published {pid}")
+    _print_published(ids, as_json)
 
 
 @app.command("import-jumpstart")
@@ -319,11 +323,7 @@ def retrain_cmd(
 
     ids = retrain_p95(algorithm, dataset, seeds=seeds, steps=steps, epochs=epochs,
                       protocol=protocol, zoo=zoo, show_progress=not as_json)
-    if as_json:
-        sys.stdout.write(json.dumps(ids) + "\n")
-    else:
-        for pid in ids:
-            console.print(f"published {pid}")
+    _print_published(ids, as_json)
 
 
 @app.command("baseline")

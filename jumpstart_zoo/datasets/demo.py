@@ -72,6 +72,13 @@ def _breakout(random_prob: float) -> Controller:
     return act
 
 
+def _pointmaze() -> Controller:
+    from .maze_planner import WaypointController
+
+    umaze = [[1, 1, 1, 1, 1], [1, 0, 0, 0, 1], [1, 1, 1, 0, 1], [1, 0, 0, 0, 1], [1, 1, 1, 1, 1]]
+    return WaypointController(umaze, scaling=1.0, noise=0.1)
+
+
 @dataclass(frozen=True)
 class DemoSpec:
     """How one demo dataset is generated.
@@ -109,6 +116,18 @@ DEMO_SPECS: dict[str, DemoSpec] = {
                  "scripted-bang-bang-controller", 20,
                  "CartPole-v1 driven by the sign of a linear function of the state, 5% random "
                  "actions."),
+        DemoSpec("demo-pointmaze-umaze", "PointMaze_UMaze-v3", _pointmaze(),
+                 "QIteration-waypoint-PD", 30,
+                 "PointMaze U-maze (sparse reward), a continuing task: a Q-iteration waypoint "
+                 "planner over the maze grid drives a PD controller to goals sampled at each "
+                 "reset; 300-step episodes.",
+                 env_kwargs=(("continuing_task", True), ("reset_target", False),
+                             ("max_episode_steps", 300))),
+        DemoSpec("demo-pointmaze-umaze-dense", "PointMaze_UMazeDense-v3", _pointmaze(),
+                 "QIteration-waypoint-PD", 30,
+                 "As demo-pointmaze-umaze with the dense reward exp(-distance to goal).",
+                 env_kwargs=(("continuing_task", True), ("reset_target", False),
+                             ("max_episode_steps", 300))),
         DemoSpec("demo-atari-breakout", "ALE/Breakout-v5", _breakout(0.2),
                  "scripted-ball-tracking-player", 3,
                  "Raw ALE/Breakout-v5 RGB frames (repeat_action_probability=0, as Minari's Atari "
@@ -166,6 +185,10 @@ def generate(name: str, *, n_episodes: int | None = None, seed: int = 0,
             import ale_py
 
             gym.register_envs(ale_py)
+        elif spec.env_id.startswith("PointMaze_"):
+            import gymnasium_robotics
+
+            gym.register_envs(gymnasium_robotics)
         kwargs = dict(spec.env_kwargs)
         if max_episode_steps is not None:
             kwargs["max_episode_steps"] = int(max_episode_steps)
@@ -182,9 +205,11 @@ def generate(name: str, *, n_episodes: int | None = None, seed: int = 0,
                     obs, _, terminated, truncated, _ = env.step(spec.controller(obs, rng))
                     done = terminated or truncated
             # Pendulum and CartPole pay 1 per step, so the best possible return is the time
-            # limit: an exact ref_max_score. Breakout has no such bound: no reference scores.
+            # limit: an exact ref_max_score. The others have no such bound: Minari then stores
+            # no reference scores (it needs a max to store a min).
             # ref_min_score is left to Minari's seeded random-policy estimate.
-            limit = env.spec.max_episode_steps if env.spec and spec.env_id != "ALE/Breakout-v5" else None
+            per_step_one = spec.env_id in ("InvertedPendulum-v5", "CartPole-v1")
+            limit = env.spec.max_episode_steps if env.spec and per_step_one else None
             dataset = env.create_dataset(
                 dataset_id=entry.minari_id,
                 eval_env=gym.make(spec.env_id, **kwargs).spec,
