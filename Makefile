@@ -21,6 +21,7 @@ demo: $(STAMP)
 	$(BIN)/jumpstart-zoo demo
 	$(BIN)/jumpstart-eval run $(DEMO_ID) --episodes 20 --mcap $(DEMO_LOG) --record
 	$(BIN)/jumpstart-eval audit $(DEMO_LOG) --replay
+	$(BIN)/jumpstart-eval run bc/demo-pointmaze-umaze/seed-0 --episodes 20 --record
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
