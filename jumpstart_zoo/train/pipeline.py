@@ -142,6 +142,8 @@ def train_and_publish(
         first = export_run(run, Path(tmp) / "unevaluated", trial=trial, search=search)
         evaluator = find_evaluator() if evaluate else None
         if evaluator is not None:
+            # Evaluate the policy rebuilt from the written artifact, not the in-memory algo:
+            # the score then belongs to exactly the weights that get published.
             config, _ = read_run(first)
             tensors = read_tensors((first / "model.safetensors").read_bytes(),
                                    (first / "config.json").read_bytes(), str(first))
