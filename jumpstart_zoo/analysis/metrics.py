@@ -1,0 +1,109 @@
+"""Aggregate metrics, stratified bootstrap intervals, rank agreement, performance profiles.
+
+Shapes follow rliable: ``scores`` is ``(num_runs, num_tasks)`` — here a "run" is one
+dataset-level score per task, usually ``(1, num_datasets)``; 1-D input is one run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+__all__ = ["iqm", "optimality_gap", "mean", "median", "stratified_bootstrap_ci", "kendall_tau",
+           "performance_profile"]
+
+Metric = Callable[[np.ndarray], float]
+
+
+def _flat(scores: np.ndarray) -> np.ndarray:
+    x = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if x.size == 0:
+        raise ValueError("no scores to aggregate")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("scores contain NaN or inf")
+    return x
+
+
+def iqm(scores: np.ndarray) -> float:
+    """Interquartile mean: the mean after cutting 25% from each end (``scipy.stats.trim_mean``)."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(_flat(scores), 0.25))
+
+
+def optimality_gap(scores: np.ndarray, gamma: float = 1.0) -> float:
+    """``mean(max(gamma − x, 0))``: how far, on average, scores fall short of ``gamma``."""
+    return float(np.mean(np.maximum(gamma - _flat(scores), 0.0)))
+
+
+def mean(scores: np.ndarray) -> float:
+    """Arithmetic mean."""
+    return float(np.mean(_flat(scores)))
+
+
+def median(scores: np.ndarray) -> float:
+    """Median."""
+    return float(np.median(_flat(scores)))
+
+
+def stratified_bootstrap_ci(scores: np.ndarray, metric: Metric, rng: np.random.Generator, *,
+                            reps: int = 2000, confidence: float = 0.95) -> tuple[float, float, float]:
+    """Point estimate and percentile bootstrap interval, resampling runs within each task.
+
+    Args:
+        scores: ``(num_runs, num_tasks)`` (or ``(num_tasks,)``, one run); with one run per task
+            the tasks themselves are resampled (the study's dataset-level bootstrap).
+        metric: aggregate over the flattened resample.
+        rng: drives every draw (same seed, same interval).
+        reps: bootstrap replicates.
+        confidence: interval mass.
+
+    Returns:
+        ``(point, low, high)``.
+    """
+    x = np.asarray(scores, dtype=np.float64)
+    if x.ndim == 1:
+        x = x[None, :]
+    _flat(x)
+    runs, tasks = x.shape
+    point = metric(x)
+    stats = np.empty(reps)
+    for b in range(reps):
+        if runs == 1:
+            sample = x[0, rng.integers(0, tasks, size=tasks)]
+        else:
+            idx = rng.integers(0, runs, size=(runs, tasks))
+            sample = np.take_along_axis(x, idx, axis=0)
+        stats[b] = metric(sample)
+    alpha = (1.0 - confidence) / 2
+    low, high = np.quantile(stats, [alpha, 1 - alpha])
+    return point, float(low), float(high)
+
+
+def kendall_tau(a: dict[str, float], b: dict[str, float]) -> float:
+    """Kendall's τ between two leaderboards (higher is better), as the study defines it.
+
+    Concordant pairs count +1, discordant −1, pairs tied in either leaderboard 0; divided by all
+    ``n(n−1)/2`` pairs of the shared items.
+
+    Raises:
+        ValueError: fewer than 2 shared items.
+    """
+    keys = sorted(set(a) & set(b))
+    n = len(keys)
+    if n < 2:
+        raise ValueError("Kendall's tau needs at least 2 shared entries")
+    total = 0.0
+    for i in range(n):
+        for j in range(i + 1, n):
+            da = np.sign(a[keys[i]] - a[keys[j]])
+            db = np.sign(b[keys[i]] - b[keys[j]])
+            total += da * db
+    return float(total / (n * (n - 1) / 2))
+
+
+def performance_profile(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """Fraction of scores above each threshold ``tau``: ``(len(taus),)``."""
+    x = _flat(scores)
+    return np.array([(x > t).mean() for t in np.asarray(taus, dtype=np.float64)])

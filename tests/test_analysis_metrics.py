@@ -1,0 +1,59 @@
+"""The study's metrics, checked against the paper's own collection-level aggregates."""
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from jumpstart_zoo.analysis.metrics import (
+    iqm,
+    kendall_tau,
+    optimality_gap,
+    performance_profile,
+    stratified_bootstrap_ci,
+)
+
+REF = Path(__file__).resolve().parents[2] / "shared" / "reference"
+
+
+def test_collection_iqm_and_optimality_gap_match_the_paper():
+    scores = pd.read_csv(REF / "paper_continuous_scores.csv")
+    agg = pd.read_csv(REF / "paper_continuous_aggregates.csv")
+    checked = 0
+    for row in agg.itertuples(index=False):
+        x = scores[(scores.collection == row.collection) & (scores.algorithm == row.algorithm)].score.to_numpy()
+        assert x.size > 0
+        value = iqm(x) if row.dataset == "IQM" else optimality_gap(x)
+        assert value == pytest.approx(row.score, abs=1e-3), (row.collection, row.algorithm, row.dataset)
+        checked += 1
+    assert checked == len(agg) == 100
+
+
+def test_bootstrap_is_seeded_and_brackets_the_point():
+    x = np.random.default_rng(1).beta(2, 3, size=20)
+    a = stratified_bootstrap_ci(x, iqm, np.random.default_rng(7), reps=500)
+    b = stratified_bootstrap_ci(x, iqm, np.random.default_rng(7), reps=500)
+    c = stratified_bootstrap_ci(x, iqm, np.random.default_rng(8), reps=500)
+    assert a == b and a != c
+    assert a[1] <= a[0] <= a[2]
+    runs = np.random.default_rng(2).normal(0.5, 0.1, size=(5, 8))
+    p, lo, hi = stratified_bootstrap_ci(runs, optimality_gap, np.random.default_rng(0), reps=300)
+    assert lo <= p <= hi
+
+
+def test_kendall_tau_counts_ties_as_zero():
+    assert kendall_tau({"a": 3, "b": 2, "c": 1}, {"a": 3, "b": 2, "c": 1}) == 1.0
+    assert kendall_tau({"a": 3, "b": 2, "c": 1}, {"a": 1, "b": 2, "c": 3}) == -1.0
+    # one tie in the second board: pairs (a,b) concordant, (a,c) concordant, (b,c) tied → 2/3
+    assert kendall_tau({"a": 3, "b": 2, "c": 1}, {"a": 3, "b": 1, "c": 1}) == pytest.approx(2 / 3)
+    with pytest.raises(ValueError):
+        kendall_tau({"a": 1}, {"a": 2})
+
+
+def test_bad_scores_and_profiles():
+    with pytest.raises(ValueError, match="NaN"):
+        iqm(np.array([0.1, np.nan]))
+    with pytest.raises(ValueError, match="no scores"):
+        optimality_gap(np.array([]))
+    assert performance_profile(np.array([0.1, 0.5, 0.9]), np.array([0.0, 0.5, 1.0])).tolist() == [1.0, 1 / 3, 0.0]
