@@ -57,3 +57,44 @@ def test_bad_scores_and_profiles():
     with pytest.raises(ValueError, match="no scores"):
         optimality_gap(np.array([]))
     assert performance_profile(np.array([0.1, 0.5, 0.9]), np.array([0.0, 0.5, 1.0])).tolist() == [1.0, 1 / 3, 0.0]
+
+
+def test_scores_file_validation_names_rows_and_columns(tmp_path):
+    from jumpstart_zoo.analysis.scores import ScoresError, read_scores
+
+    df = read_scores(REF / "paper_continuous_scores.csv")
+    assert set(df.algorithm) == {"bc", "bcp", "bcq", "cql", "dt", "iql", "rebrac", "act", "vqbet", "diffusion"}
+    assert set(df.expert_source) <= {"human", "cloned", "RL", "RL+planner", "scripted"}
+    cases = {
+        "dataset,algorithm\nhopper-expert,IQL\n": "missing column",
+        "dataset,algorithm,score\nhoper-expert,IQL,0.5\n": "row 2: unknown dataset 'hoper-expert'",
+        "dataset,algorithm,score\nhopper-expert,IQLL,0.5\n": "unknown algorithm 'IQLL'",
+        "dataset,algorithm,score\nhopper-expert,IQL,high\n": "row 2: score 'high' is not a number",
+        "dataset,algorithm,score\nhopper-expert,IQL,0.5\nhopper-expert,iql,0.6\n": "duplicate rows",
+        "dataset,algorithm,score\nhopper-expert,IQL,nan\n": "not finite",
+    }
+    for text, message in cases.items():
+        path = tmp_path / "s.csv"
+        path.write_text(text)
+        with pytest.raises(ScoresError, match=message):
+            read_scores(path)
+
+
+def test_leaderboard_by_collection_reproduces_the_paper_and_is_seeded():
+    from jumpstart_zoo.analysis.leaderboard import LEADERBOARD_COLUMNS, leaderboard
+    from jumpstart_zoo.analysis.scores import read_scores
+
+    df = read_scores(REF / "paper_continuous_scores.csv")
+    board = leaderboard(df, np.random.default_rng(0), by="collection", reps=200)
+    assert list(board.columns) == LEADERBOARD_COLUMNS and len(board) == 50
+    agg = pd.read_csv(REF / "paper_continuous_aggregates.csv")
+    names = {"BC": "bc", "BCP": "bcp", "BCQ": "bcq", "CQL": "cql", "DT": "dt", "IQL": "iql",
+             "ReBRAC": "rebrac", "ACT": "act", "VQ-BeT": "vqbet", "Diffusion": "diffusion"}
+    for r in agg.itertuples(index=False):
+        got = board[(board.group == r.collection) & (board.algorithm == names[r.algorithm])].iloc[0]
+        assert got["iqm" if r.dataset == "IQM" else "optimality_gap"] == pytest.approx(r.score, abs=1e-3)
+    assert (board.iqm_low <= board.iqm).all() and (board.iqm <= board.iqm_high).all()
+    again = leaderboard(df, np.random.default_rng(0), by="collection", reps=200)
+    pd.testing.assert_frame_equal(board, again)
+    overall = leaderboard(df, np.random.default_rng(0), by=None, reps=100)
+    assert set(overall.group) == {"all"} and overall.iloc[0]["algorithm"] == "act"  # the study's best
