@@ -1,0 +1,50 @@
+"""Subset sensitivity on the paper's 57 continuous-control datasets."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jumpstart_zoo.analysis.scores import ScoresError, read_scores
+from jumpstart_zoo.analysis.subsets import best_subset_for, subset_sensitivity
+
+REF = Path(__file__).resolve().parents[2] / "shared" / "reference" / "paper_continuous_scores.csv"
+
+
+@pytest.fixture(scope="module")
+def scores():
+    return read_scores(REF)
+
+
+def test_subset_sensitivity_shape_and_trends(scores):
+    out = subset_sensitivity(scores, [10, 25], samples=300, rng=np.random.default_rng(0))
+    assert out["full_winner"] == "act" and out["n_datasets"] == 57
+    small, large = out["sizes"]
+    assert set(small) == {"n", "mean_tau_iqm", "std_tau_iqm", "mean_tau_og", "std_tau_og",
+                          "conflicting_winner_rate"}
+    assert -1 <= small["mean_tau_iqm"] <= 1 and 0 <= small["conflicting_winner_rate"] <= 1
+    # bigger subsets agree more with the full suite, and crown another winner less often
+    assert large["mean_tau_iqm"] > small["mean_tau_iqm"] and large["std_tau_iqm"] < small["std_tau_iqm"]
+    assert large["conflicting_winner_rate"] <= small["conflicting_winner_rate"]
+    again = subset_sensitivity(scores, [10, 25], samples=300, rng=np.random.default_rng(0))
+    assert again == out
+
+
+def test_a_subset_can_crown_another_algorithm(scores):
+    found = best_subset_for(scores, "iql", 10, np.random.default_rng(0), restarts=5, steps=150)
+    assert found["first_under_both"] and len(found["datasets"]) == 10
+    sub = scores[scores.dataset.isin(found["datasets"])]
+    from scipy.stats import trim_mean
+
+    iqms = sub.groupby("algorithm").score.apply(lambda s: trim_mean(s, 0.25))
+    assert iqms.idxmax() == "iql"
+
+
+def test_bad_sizes_and_algorithms(scores):
+    with pytest.raises(ScoresError, match="subset size 60"):
+        subset_sensitivity(scores, [60], samples=10, rng=np.random.default_rng(0))
+    with pytest.raises(ScoresError, match="unknown algorithm 'sac'"):
+        best_subset_for(scores, "sac", 10, np.random.default_rng(0))
+    partial = scores[~((scores.dataset == "hopper-expert") & (scores.algorithm == "iql"))]
+    with pytest.raises(ScoresError, match="'iql' has no score on dataset 'hopper-expert'"):
+        subset_sensitivity(partial, [10], samples=10, rng=np.random.default_rng(0))
