@@ -48,3 +48,28 @@ def test_bad_sizes_and_algorithms(scores):
     partial = scores[~((scores.dataset == "hopper-expert") & (scores.algorithm == "iql"))]
     with pytest.raises(ScoresError, match="'iql' has no score on dataset 'hopper-expert'"):
         subset_sensitivity(partial, [10], samples=10, rng=np.random.default_rng(0))
+
+
+def test_analyze_cli(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    exe = str(Path(sys.executable).with_name("jumpstart-zoo"))
+    r = subprocess.run([exe, "analyze", "leaderboard", "--scores", str(REF), "--format", "csv",
+                        "--reps", "100"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    header = r.stdout.splitlines()[0].split(",")
+    assert header == ["group", "algorithm", "n_datasets", "iqm", "iqm_low", "iqm_high",
+                      "optimality_gap", "og_low", "og_high"]
+    r = subprocess.run([exe, "analyze", "leaderboard", "--scores", str(REF), "--by", "expert_source",
+                        "--format", "md", "--reps", "50"], capture_output=True, text=True)
+    assert r.returncode == 0 and "**" in r.stdout and "RL+planner" in r.stdout
+    r = subprocess.run([exe, "analyze", "subsets", "--scores", str(REF), "--sizes", "10,20",
+                        "--samples", "100", "--seed", "0"], capture_output=True, text=True)
+    out = json.loads(r.stdout)
+    assert out["full_winner"] == "act" and [s["n"] for s in out["sizes"]] == [10, 20]
+    bad = tmp_path / "bad.csv"
+    bad.write_text("dataset,algorithm,score\nhopper-expert,IQL,x\n")
+    r = subprocess.run([exe, "analyze", "leaderboard", "--scores", str(bad)], capture_output=True, text=True)
+    assert r.returncode == 2 and "row 2" in r.stderr

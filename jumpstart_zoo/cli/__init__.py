@@ -28,6 +28,12 @@ app = typer.Typer(name="jumpstart-zoo", no_args_is_help=True, add_completion=Fal
 console = Console()
 err_console = Console(stderr=True)
 
+
+def _add_subcommands() -> None:
+    from .analyze import analyze_app
+
+    app.add_typer(analyze_app, name="analyze")
+
 ZooOpt = Annotated[str | None, typer.Option("--zoo", "-z", help="Zoo folder or hf://org/name "
                                              "(default: $JUMPSTART_ZOO_HOME/zoo).")]
 RevisionOpt = Annotated[str | None, typer.Option("--revision", help="Revision of an hf:// zoo.")]
@@ -364,6 +370,9 @@ def demo_cmd(
 def main() -> None:
     """Console-script entry point: typed errors become one-line messages and exit code 2."""
     run_app(app)
+
+
+_add_subcommands()
 
 
 def run_app(typer_app: typer.Typer) -> None:
