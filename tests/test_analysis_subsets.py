@@ -62,9 +62,11 @@ def test_analyze_cli(tmp_path):
     header = r.stdout.splitlines()[0].split(",")
     assert header == ["group", "algorithm", "n_datasets", "iqm", "iqm_low", "iqm_high",
                       "optimality_gap", "og_low", "og_high"]
+    png = tmp_path / "board.png"
     r = subprocess.run([exe, "analyze", "leaderboard", "--scores", str(REF), "--by", "expert_source",
-                        "--format", "md", "--reps", "50"], capture_output=True, text=True)
-    assert r.returncode == 0 and "**" in r.stdout and "RL+planner" in r.stdout
+                        "--format", "md", "--reps", "50", "--plot", str(png)], capture_output=True, text=True)
+    assert r.returncode == 0 and "**" in r.stdout and "RL+planner" in r.stdout, r.stderr[-2000:]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     r = subprocess.run([exe, "analyze", "subsets", "--scores", str(REF), "--sizes", "10,20",
                         "--samples", "100", "--seed", "0"], capture_output=True, text=True)
     out = json.loads(r.stdout)

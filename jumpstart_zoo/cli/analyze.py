@@ -71,6 +71,7 @@ def leaderboard_cmd(
     fmt: Annotated[str, typer.Option("--format", help="md | csv | latex | json")] = "md",
     seed: Annotated[int, typer.Option("--seed")] = 0,
     reps: Annotated[int, typer.Option("--reps", help="Bootstrap replicates.")] = 2000,
+    plot: Annotated[Path | None, typer.Option("--plot", help="Also write an interval plot (PNG).")] = None,
 ) -> None:
     """IQM and optimality gap per algorithm with 95% stratified-bootstrap CIs.
 
@@ -84,6 +85,10 @@ def leaderboard_cmd(
     df = leaderboard(_scores(scores, zoo), np.random.default_rng(seed),
                      by=None if by == "none" else by, reps=reps)
     sys.stdout.write(_format(df, fmt))
+    if plot is not None:
+        from ..analysis.plots import plot_leaderboard
+
+        plot_leaderboard(df, plot)
 
 
 @analyze_app.command("subsets")
