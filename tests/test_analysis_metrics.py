@@ -98,3 +98,19 @@ def test_leaderboard_by_collection_reproduces_the_paper_and_is_seeded():
     pd.testing.assert_frame_equal(board, again)
     overall = leaderboard(df, np.random.default_rng(0), by=None, reps=100)
     assert set(overall.group) == {"all"} and overall.iloc[0]["algorithm"] == "act"  # the study's best
+
+
+def test_dataset_score_is_the_mean_of_the_top_quarter_of_trials():
+    from jumpstart_zoo.analysis.scores import ScoresError, dataset_scores
+
+    trials = pd.DataFrame({
+        "algorithm": ["iql"] * 8 + ["bc"] * 3,
+        "dataset": ["hopper-expert"] * 8 + ["hopper-expert"] * 3,
+        "normalized_score": [0.1, 0.9, 0.5, 0.3, 0.8, None, 0.2, 0.4, 0.6, 0.1, 0.2],
+    })
+    out = dataset_scores(trials).set_index("algorithm")
+    assert out.loc["iql", "score"] == pytest.approx((0.9 + 0.8) / 2)  # top 25% of 7 scored → 2
+    assert out.loc["bc", "score"] == pytest.approx(0.6) and out.loc["iql", "n_trials"] == 7
+    assert out.loc["iql", "collection"] == "MuJoCo"
+    with pytest.raises(ScoresError, match="no evaluated trials"):
+        dataset_scores(trials.assign(normalized_score=None))
