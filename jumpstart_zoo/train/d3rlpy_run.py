@@ -21,7 +21,7 @@ from ..artifacts.provenance import make_config, make_provenance
 from ..backends import backend_for
 from ..backends.d3rlpy_backend import d3rlpy_config_type
 from ..datasets.convert import ConvertedDataset, to_mdp_dataset, top_percentile_episodes
-from ..datasets.minari_io import content_sha256, load_dataset
+from ..datasets.minari_io import content_sha256, episode_returns, load_dataset
 from ..preprocessing import default_recipe
 from .hyperparameters import to_d3rlpy, validate
 
@@ -147,7 +147,7 @@ def train(
     config = make_d3rlpy_config(algorithm, entry.action_space, {**mapped.kwargs, **(d3rlpy_kwargs or {})})
     if mapped.train_percentile is not None:
         train_percentile = mapped.train_percentile
-    returns = np.array([float(np.sum(ep.rewards)) for ep in minari_ds.iterate_episodes()])
+    returns = episode_returns(minari_ds)
     hyperparameters = {**study, **{k: v for k, v in (d3rlpy_kwargs or {}).items()
                                    if isinstance(v, (int, float, str, bool))}}
     extra: dict[str, Any] = {}
