@@ -13,8 +13,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from .. import catalog
 from ..artifacts.files import write_run
 from ..artifacts.provenance import make_config, make_provenance
