@@ -31,7 +31,7 @@ import numpy as np
 def _make(env_id: str):
     import gymnasium as gym
 
-    from eval_harness.envs import register_env_packages
+    from jumpstart_zoo.env_packages import register_env_packages
 
     register_env_packages()
     return gym.make(env_id)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from jumpstart_zoo import catalog
+from jumpstart_zoo.env_packages import register_env_packages
 from jumpstart_zoo.versions import package_version
 
 from .errors import EnvMismatchError
@@ -69,17 +70,6 @@ class EnvInfo:
     max_episode_steps: int | None
     requirement_mismatches: list[str] = field(default_factory=list)
     dataset_meta: dict[str, Any] = field(default_factory=dict)
-
-
-def register_env_packages() -> None:
-    """Register the env families the study's datasets use (ALE, Gymnasium-Robotics)."""
-    import gymnasium as gym
-
-    for module in ("ale_py", "gymnasium_robotics"):
-        try:
-            gym.register_envs(__import__(module))
-        except ImportError:  # pragma: no cover - both are pinned dependencies
-            pass
 
 
 def _requirement_mismatches(requirements: list[str] | None) -> list[str]:

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from .. import catalog
+from ..env_packages import register_env_packages
 from ..errors import DatasetNotFound
 from ..versions import code_commit, package_version
 from .minari_io import content_sha256, minari_home
@@ -181,14 +182,7 @@ def generate(name: str, *, n_episodes: int | None = None, seed: int = 0,
             if not overwrite:
                 return minari.load_dataset(entry.minari_id)
             minari.delete_dataset(entry.minari_id)
-        if spec.env_id.startswith("ALE/"):
-            import ale_py
-
-            gym.register_envs(ale_py)
-        elif spec.env_id.startswith("PointMaze_"):
-            import gymnasium_robotics
-
-            gym.register_envs(gymnasium_robotics)
+        register_env_packages()
         kwargs = dict(spec.env_kwargs)
         if max_episode_steps is not None:
             kwargs["max_episode_steps"] = int(max_episode_steps)

@@ -68,12 +68,9 @@ def _action_space(entry: catalog.DatasetEntry, algo: Any, cache: dict[str, dict[
     if entry.env_id not in cache:
         import gymnasium as gym
 
-        try:
-            import gymnasium_robotics
+        from ..env_packages import register_env_packages
 
-            gym.register_envs(gymnasium_robotics)
-        except ImportError:
-            pass
+        register_env_packages()
         try:
             env = gym.make(entry.env_id)
         except Exception as exc:
