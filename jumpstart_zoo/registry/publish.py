@@ -62,6 +62,15 @@ class PreparedRun:
     aliases: list[str]
 
 
+def _writable_root(zoo: str | Path | ZooRoot | None) -> LocalRoot:
+    """The zoo as a local root, or ZooNotFound: hf:// zoos are read-only here."""
+    root = open_root(zoo)
+    if not isinstance(root, LocalRoot):
+        raise ZooNotFound(root.url, "hf:// zoos are read-only from this library: publish to a "
+                                    "local zoo, then upload that folder to the Hub")
+    return root
+
+
 def _default_selector(provenance: Mapping[str, Any]) -> str:
     if provenance.get("trial") is not None:
         return f"trial-{provenance['trial']}"
@@ -238,10 +247,7 @@ def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None =
     """
     from filelock import FileLock
 
-    root = open_root(zoo)
-    if not isinstance(root, LocalRoot):
-        raise ZooNotFound(root.url, "hf:// zoos are read-only from this library: publish to a "
-                                    "local zoo, then upload that folder to the Hub")
+    root = _writable_root(zoo)
     ids = [r.policy_id.base for r in runs]
     dupes = sorted({i for i in ids if ids.count(i) > 1})
     if dupes:
@@ -334,9 +340,7 @@ def record_failed_run(zoo: str | Path | ZooRoot | None, policy_id: str, *,
     """
     from filelock import FileLock
 
-    root = open_root(zoo)
-    if not isinstance(root, LocalRoot):
-        raise ZooNotFound(root.url, "hf:// zoos are read-only from this library")
+    root = _writable_root(zoo)
     pid = parse_policy_id(policy_id)
     entry = catalog.get(pid.dataset)
     row = {
@@ -368,9 +372,7 @@ def set_alias(zoo: str | Path | ZooRoot | None, policy_id: str, alias: str) -> N
 
     from ..errors import PolicyNotFound
 
-    root = open_root(zoo)
-    if not isinstance(root, LocalRoot):
-        raise ZooNotFound(root.url, "hf:// zoos are read-only from this library")
+    root = _writable_root(zoo)
     pid = parse_policy_id(policy_id)
     if parse_policy_id(format_policy_id(pid.algorithm, pid.dataset, alias)).kind != "alias":
         raise InvalidPolicyId(alias, "selector", f"'{alias}' is not an alias")
