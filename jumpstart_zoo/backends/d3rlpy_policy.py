@@ -36,14 +36,16 @@ class D3rlpyPolicy(Policy):
 
 
 class _History:
-    """One row's context, exactly as d3rlpy's ``StatefulTransformerWrapper`` keeps it."""
+    """One row's context, as d3rlpy's ``StatefulTransformerWrapper`` keeps it.
+
+    The wrapper also keeps past rewards, which its transformer never reads; they are left out.
+    """
 
     def __init__(self, context_size: int, target_return: float, pad_action: Any):
         self.pad_action = pad_action
         self.target_return = target_return
         self.observations: deque[np.ndarray] = deque(maxlen=context_size)
         self.actions: deque[Any] = deque([pad_action], maxlen=context_size)
-        self.rewards: deque[float] = deque(maxlen=context_size)
         self.returns_to_go: deque[float] = deque(maxlen=context_size)
         self.timesteps: deque[int] = deque(maxlen=context_size)
         self.timestep = 1
@@ -52,7 +54,6 @@ class _History:
     def reset(self) -> None:
         self.observations.clear()
         self.actions.clear()
-        self.rewards.clear()
         self.returns_to_go.clear()
         self.timesteps.clear()
         self.actions.append(self.pad_action)
@@ -139,7 +140,6 @@ class DecisionTransformerPolicy(Policy):
         for i, row in enumerate(self._rows):
             reward = float(r[i])
             row.observations.append(_as_input(obs[i]))
-            row.rewards.append(reward)
             row.returns_to_go.append(row.return_rest - reward)
             row.timesteps.append(row.timestep)
         np_obs, np_actions, np_rtg, np_timesteps, np_masks = self._context_batch()
