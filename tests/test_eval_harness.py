@@ -167,7 +167,6 @@ def test_pointmaze_continuing_collection_env_gets_the_recipes_time_limit(tmp_pat
     """A tiny dataset recorded like Minari's D4RL PointMaze data (continuing task, huge limit)."""
     import gymnasium as gym
     import gymnasium_robotics
-    import minari
     from minari import DataCollector
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
@@ -183,4 +182,3 @@ def test_pointmaze_continuing_collection_env_gets_the_recipes_time_limit(tmp_pat
     assert env_info("pointmaze-umaze", Protocol(env="eval")).max_episode_steps == 300
     assert env_info("pointmaze-umaze", Protocol(max_episode_steps=50)).max_episode_steps == 50
     assert json.loads(collection.spec_json)["kwargs"]["continuing_task"] is True
-    del minari
