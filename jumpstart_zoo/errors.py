@@ -27,6 +27,7 @@ __all__ = [
     "ReleaseImportError",
     "DependencyNotInstalled",
     "SpaceMismatchError",
+    "InvalidOption",
     "close_matches",
 ]
 
@@ -110,6 +111,25 @@ class UnknownAlgorithm(JumpStartZooError, ValueError):
         self.value = value
         self.choices = list(choices)
         super().__init__(f"{reason} '{value}'; {_hint(value, choices)}")
+
+
+class InvalidOption(JumpStartZooError, ValueError):
+    """An option (search, executor, metric, format, ...) is not one of its valid values.
+
+    Attributes:
+        option: the option's name, e.g. ``"executor"``.
+        value: the value given.
+        choices: the valid values.
+    """
+
+    def __init__(self, option: str, value: object, choices: Sequence[str], reason: str = ""):
+        self.option = option
+        self.value = value
+        self.choices = list(choices)
+        msg = f"invalid {option} {value!r}"
+        if reason:
+            msg += f" ({reason})"
+        super().__init__(msg + "; valid: " + ", ".join(f"'{c}'" for c in self.choices))
 
 
 class IntegrityError(JumpStartZooError, ValueError):

@@ -105,13 +105,41 @@ def test_failed_trial_is_recorded_and_the_sweep_goes_on(minari_dir, tmp_path, qu
 
 
 def test_bad_sweep_input(minari_dir, tmp_path):
-    from jumpstart_zoo.errors import UnknownAlgorithm
+    from jumpstart_zoo.errors import InvalidOption, UnknownAlgorithm
 
     with pytest.raises(UnknownAlgorithm):
         sweep("iql", DISCRETE, trials=2, storage=f"sqlite:///{tmp_path / 's.db'}", zoo=tmp_path / "z")
-    with pytest.raises(ValueError, match="unknown search"):
+    with pytest.raises(InvalidOption, match="invalid search .grid."):
         sweep("iql", CONTINUOUS, trials=2, search="grid", storage=f"sqlite:///{tmp_path / 's.db'}")
     assert not (tmp_path / "z").exists()
     r = subprocess.run([str(Path(sys.executable).with_name("jumpstart-zoo")), "sweep", "-a", "iql", "-d", CONTINUOUS,
                         "--executor", "dask"], capture_output=True, text=True)
-    assert r.returncode == 2 and "executor" in r.stderr
+    assert r.returncode == 2 and "invalid executor 'dask'" in r.stderr and "'ray'" in r.stderr
+
+
+@pytest.mark.slow
+def test_ray_executor_shares_the_study_and_records_failures(minari_dir, tmp_path, quick_protocol):
+    """Ray Tune + OptunaSearch on a local Ray with 2 CPUs: same study, numbering and manifest as
+    the local executor; a trial that crashes in its worker is FAIL in the study and failed in the
+    zoo, and the other trials still publish."""
+    storage = f"sqlite:///{tmp_path / 's.db'}"
+    zoo = tmp_path / "zoo"
+    name = f"bc/{CONTINUOUS}/random"
+    study = optuna.create_study(study_name=name, storage=storage, direction="maximize")
+    # An enqueued configuration outside the search space: the worker's validation rejects it.
+    study.enqueue_trial({"learning_rate": 5.0}, skip_if_exists=False)
+    report = sweep("bc", CONTINUOUS, trials=3, search="random", storage=storage, steps=20,
+                   d3rlpy_kwargs={"batch_size": 8}, protocol=quick_protocol, zoo=zoo, progress=False,
+                   executor="ray", ray_num_cpus=2)
+    assert report.completed == [1, 2] and [n for n, _ in report.failed] == [0]
+    trials = {t.number: t for t in _trials(storage, name)}
+    assert trials[0].state == optuna.trial.TrialState.FAIL
+    assert "learning_rate" in trials[0].user_attrs["failure"]
+    rows = {r["trial"]: r for r in jz.Registry(zoo).manifest().to_pylist()}
+    assert rows[0]["status"] == "failed" and "learning_rate" in rows[0]["failure"]
+    for n in (1, 2):
+        assert rows[n]["status"] != "failed" and trials[n].value == pytest.approx(rows[n]["normalized_score"])
+    # The local executor continues the same study with the next number.
+    again = sweep("bc", CONTINUOUS, trials=4, search="random", storage=storage, steps=20,
+                  d3rlpy_kwargs={"batch_size": 8}, protocol=quick_protocol, zoo=zoo, progress=False)
+    assert again.completed == [3]

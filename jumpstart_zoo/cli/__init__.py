@@ -275,7 +275,10 @@ def sweep_cmd(
     dataset: Annotated[str, typer.Option("--dataset", "-d")],
     trials: Annotated[int, typer.Option("--trials", "-n")] = 50,
     search: Annotated[str, typer.Option("--search", help="tpe | random")] = "tpe",
-    executor: Annotated[str, typer.Option("--executor", help="local (Ray: not yet)")] = "local",
+    executor: Annotated[str, typer.Option("--executor", help="local | ray (Ray Tune + OptunaSearch)")] = "local",
+    ray_address: Annotated[str | None, typer.Option("--ray-address", help="Ray cluster address "
+                                                    "(default: start a local Ray)")] = None,
+    ray_cpus: Annotated[int | None, typer.Option("--ray-cpus", help="CPUs of the local Ray")] = None,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     storage: Annotated[str | None, typer.Option("--storage", help="Optuna RDB URL (default "
                                                 "sqlite:///$JUMPSTART_ZOO_HOME/sweeps.db).")] = None,
@@ -290,12 +293,10 @@ def sweep_cmd(
 
     Example: jumpstart-zoo sweep -a cql -d demo-invertedpendulum-expert --trials 50 --search tpe
     """
-    from ..errors import UnknownAlgorithm
     from ..train.sweep import sweep
 
-    if executor != "local":
-        raise UnknownAlgorithm(executor, ["local"], reason="this version runs sweeps on executor")
     report = sweep(algorithm, dataset, trials=trials, search=search, seed=seed, storage=storage,
+                   executor=executor, ray_address=ray_address, ray_num_cpus=ray_cpus,
                    steps=steps, epochs=epochs,
                    d3rlpy_kwargs={"batch_size": batch_size} if batch_size else None,
                    protocol=protocol, zoo=zoo, progress=not as_json)

@@ -7,6 +7,9 @@ failed), and runs trials until ``trials`` have finished. Optuna assigns trial nu
 number is used twice; each finished trial is published as ``<algo>/<dataset>/trial-<number>``
 with its normalized score as the objective. A trial that crashes or diverges is recorded as
 failed in the study and in the manifest (``status="failed"``) and the sweep goes on.
+
+``executor="local"`` runs trials one after another in this process; ``executor="ray"`` runs them
+as Ray Tune trials sampled by ``OptunaSearch`` over the same study (see :mod:`.ray_sweep`).
 """
 
 from __future__ import annotations
@@ -16,12 +19,14 @@ from pathlib import Path
 from typing import Any
 
 from .. import catalog, search_spaces
+from ..errors import InvalidOption
 from ..paths import zoo_home
 from .hyperparameters import HyperparameterError
 
 __all__ = ["SweepReport", "default_storage", "suggest", "sweep"]
 
 SEARCHES = ("tpe", "random")
+EXECUTORS = ("local", "ray")
 
 
 @dataclass
@@ -65,6 +70,19 @@ def suggest(trial: Any, algorithm: str, action_kind: str) -> dict[str, Any]:
     return out
 
 
+@dataclass(frozen=True)
+class DefineByRun:
+    """Picklable define-by-run space for Ray's ``OptunaSearch``: samples the study's space and
+    passes the Optuna trial number on as the constant ``_trial_number``."""
+
+    algorithm: str
+    action_kind: str
+
+    def __call__(self, trial: Any) -> dict[str, Any]:
+        suggest(trial, self.algorithm, self.action_kind)
+        return {"_trial_number": trial.number}
+
+
 def _settle_stale(study: Any, storage: Any, algorithm: str, dataset: str, zoo: Any,
                   report: SweepReport) -> None:
     """Trials left RUNNING by a killed sweep: complete them from the zoo, or mark them failed."""
@@ -103,8 +121,16 @@ def sweep(
     protocol: str | None = None,
     zoo: str | Path | None = None,
     progress: bool = True,
+    executor: str = "local",
+    ray_address: str | None = None,
+    ray_num_cpus: int | None = None,
 ) -> SweepReport:
     """Run (or resume) a sweep until ``trials`` trials have finished (completed or failed).
+
+    Args:
+        executor: ``"local"`` (trials in this process) or ``"ray"`` (Ray Tune + OptunaSearch).
+        ray_address: Ray cluster address for ``executor="ray"``; None starts a local Ray with
+            ``ray_num_cpus`` CPUs (default: all).
 
     Raises:
         UnknownAlgorithm, DatasetNotFound, ValueError: bad input, before any trial runs.
@@ -117,7 +143,11 @@ def sweep(
 
     entry = catalog.get(dataset)
     if search not in SEARCHES:
-        raise ValueError(f"unknown search '{search}'; valid: {', '.join(SEARCHES)}")
+        raise InvalidOption("search", search, SEARCHES)
+    if executor not in EXECUTORS:
+        raise InvalidOption("executor", executor, EXECUTORS)
+    if ray_address is not None and executor != "ray":
+        raise InvalidOption("executor", executor, ["ray"], reason="a Ray address needs executor 'ray'")
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     search_spaces.params(algorithm, entry.action_space)  # UnknownAlgorithm before anything
@@ -138,7 +168,21 @@ def sweep(
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   disable=not progress) as bar:
         task = bar.add_task(f"sweep {name}", total=trials, completed=min(n_finished(), trials))
-        while n_finished() < trials:
+        if executor == "ray" and n_finished() < trials:
+            from .ray_sweep import run_ray_trials
+
+            def on_trial(number: int, score: float | None) -> None:
+                bar.advance(task)
+
+            job = {"algorithm": algorithm, "dataset": entry.dataset, "steps": steps,
+                   "epochs": epochs, "d3rlpy_kwargs": d3rlpy_kwargs, "seed": seed,
+                   "search": search, "protocol": _absolute(protocol), "zoo": _absolute(zoo)}
+            report.completed, report.failed = run_ray_trials(
+                study_name=name, storage=rdb, sampler=sampler,
+                space=DefineByRun(algorithm, entry.action_space),
+                n_trials=trials - n_finished(), job=job, address=ray_address,
+                num_cpus=ray_num_cpus, progress=on_trial)
+        while executor == "local" and n_finished() < trials:
             trial = study.ask()
             params = suggest(trial, algorithm, entry.action_space)
             pid = f"{algorithm}/{entry.dataset}/trial-{trial.number}"
@@ -167,6 +211,13 @@ def sweep(
                        description=f"sweep {name}" + (f" (best {best[1]:.3f})" if best else ""))
     report.best = _best(study, algorithm, entry.dataset)
     return report
+
+
+def _absolute(path: str | Path | None) -> str | None:
+    """A local path made absolute (Ray trials run in their own working directory)."""
+    if path is None or "://" in str(path) or not Path(path).exists():
+        return None if path is None else str(path)
+    return str(Path(path).resolve())
 
 
 def _best(study: Any, algorithm: str, dataset: str) -> tuple[str, float] | None:
