@@ -14,14 +14,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip check
 	touch $(STAMP)
 
-DEMO_ID := bc/demo-invertedpendulum-expert/seed-0
-DEMO_LOG = $${JUMPSTART_ZOO_HOME:-$$HOME/.cache/jumpstart_zoo}/audit/demo-bc.mcap
+DEMO_ID := bc/demo-invertedpendulum-expert/p95
+DEMO_HOME = $${JUMPSTART_ZOO_HOME:-$$HOME/.cache/jumpstart_zoo}
+DEMO_LOG = $(DEMO_HOME)/audit/demo-bc-p95.mcap
 
 demo: $(STAMP)
 	$(BIN)/jumpstart-zoo demo
+	$(BIN)/jumpstart-zoo analyze leaderboard --zoo $(DEMO_HOME)/zoo --by action_space --plot $(DEMO_HOME)/leaderboard.png
+	$(BIN)/jumpstart-zoo baseline $(DEMO_ID)
 	$(BIN)/jumpstart-eval run $(DEMO_ID) --episodes 20 --mcap $(DEMO_LOG) --record
 	$(BIN)/jumpstart-eval audit $(DEMO_LOG) --replay
-	$(BIN)/jumpstart-eval run bc/demo-pointmaze-umaze/seed-0 --episodes 20 --record
+	$(BIN)/jumpstart-eval run bc/demo-pointmaze-umaze/best --record
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

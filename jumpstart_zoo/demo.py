@@ -1,22 +1,34 @@
-"""The README's main job: build the embedded demo zoo from datasets the project generates.
+"""The README's main job: the study's pipeline, end to end, on datasets the project generates.
 
 1. Generate the offline demo suite with Minari's ``DataCollector`` (seeded, deterministic).
-2. Train short d3rlpy runs: BC, BCP, BCQ, CQL, DT, IQL, ReBRAC on the continuous
-   InvertedPendulum expert data; BC on the PointMaze U-maze planner data; the discrete BC, BCP,
-   BCQ, CQL, DT on CartPole.
-3. Publish them into the default zoo (``$JUMPSTART_ZOO_HOME/zoo``) in one atomic commit.
-4. List the zoo, load one policy by id (weights verified) and act with it in the real env.
+2. Run short sweeps (random search over the study's search spaces, Optuna study in
+   ``$JUMPSTART_ZOO_HOME/sweeps.db``): BC, BCP, BCQ, CQL, DT, IQL, ReBRAC on the four continuous
+   demo datasets, the discrete BC, BCP, BCQ, CQL, DT on the Atari one. Every trial is evaluated
+   by the harness (protocol ``demo``: 10 episodes; ``demo-atari``: 3 episodes of at most 600
+   steps) and published as ``<algo>/<dataset>/trial-<n>``.
+3. Retrain the 95th-percentile BC configuration on the InvertedPendulum expert data over 5 seeds
+   (``seed-0``…``seed-4``, alias ``p95``; alias ``best`` on the top trial).
+4. Print the leaderboard (IQM and optimality gap of the top-25% dataset scores, 95% CIs), check
+   the pipeline's correctness bar (best BC trial clearly above 0.5 on the scripted
+   InvertedPendulum and PointMaze data; the demo fails otherwise), and load one policy by id.
 
-``make demo`` then evaluates that policy with the harness (``jumpstart-eval run ... --mcap``) and
-audits the log (``jumpstart-eval audit``); this package never imports the harness.
+``make demo`` then evaluates ``bc/demo-invertedpendulum-expert/p95`` with the harness, writing
+an MCAP log, and audits it (``jumpstart-eval audit --replay``); this package never imports the
+harness. The budgets are tiny (hundreds to a few thousand gradient steps, not the study's 500k),
+so the scores of the slower learners mean little: the demo shows the pipeline, not the ranking.
+Scores are the study's normalization, ``R_expert`` = the dataset's mean return, so a policy that
+balances the pendulum for 1000 steps scores far above 1 on the noisy ``medium`` data (mean
+return 51).
 
-Run with ``make demo`` or ``jumpstart-zoo demo``.
+Rerunning is cheap: datasets are regenerated identically, finished sweeps are resumed (nothing
+left to run), the p95 seeds are retrained.
 """
 
 from __future__ import annotations
 
-import tempfile
+import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,27 +36,65 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from .errors import JumpStartZooError
 from .paths import default_zoo, zoo_home
 
-__all__ = ["DEMO_RUNS", "run_demo"]
+__all__ = ["DemoSweep", "DEMO_SWEEPS", "CorrectnessBarFailed", "demo_sweeps", "run_demo"]
 
-#: (algorithm, dataset, gradient steps, d3rlpy config kwargs, extra train kwargs)
-DEMO_RUNS: list[tuple[str, str, int, dict, dict]] = [
-    ("bc", "demo-invertedpendulum-expert", 1000, {"batch_size": 256}, {}),
-    ("bcp", "demo-invertedpendulum-expert", 1000, {"batch_size": 256}, {"train_percentile": 50.0}),
-    ("bcq", "demo-invertedpendulum-expert", 200, {"batch_size": 100, "n_action_samples": 10}, {}),
-    ("cql", "demo-invertedpendulum-expert", 300, {"batch_size": 256, "n_action_samples": 4}, {}),
-    ("dt", "demo-invertedpendulum-expert", 100, {"batch_size": 16, "context_size": 10,
-                                                 "num_layers": 1}, {}),
-    ("iql", "demo-invertedpendulum-expert", 500, {"batch_size": 256}, {}),
-    ("rebrac", "demo-invertedpendulum-expert", 500, {"batch_size": 256}, {}),
-    ("bc", "demo-pointmaze-umaze", 2000, {"batch_size": 256}, {}),
-    ("bc", "demo-cartpole-scripted", 1000, {"batch_size": 256}, {}),
-    ("bcp", "demo-cartpole-scripted", 1000, {"batch_size": 256}, {"train_percentile": 50.0}),
-    ("bcq", "demo-cartpole-scripted", 500, {"batch_size": 256}, {}),
-    ("cql", "demo-cartpole-scripted", 500, {"batch_size": 256}, {}),
-    ("dt", "demo-cartpole-scripted", 100, {"batch_size": 16, "context_size": 10, "num_layers": 1}, {}),
-]
+
+class CorrectnessBarFailed(JumpStartZooError, RuntimeError):
+    """The best BC trial on a scripted demo dataset did not clear a normalized score of 0.5."""
+
+
+@dataclass(frozen=True)
+class DemoSweep:
+    """One sweep of the demo: ``trials`` random-search trials of ``steps`` gradient steps."""
+
+    algorithm: str
+    dataset: str
+    trials: int
+    steps: int
+    batch_size: int
+    protocol: str
+
+
+CONTINUOUS = ("demo-invertedpendulum-expert", "demo-pointmaze-umaze",
+              "demo-invertedpendulum-medium", "demo-pointmaze-umaze-dense")
+ATARI = "demo-atari-breakout"
+#: The datasets of the correctness bar (near-deterministic scripted experts).
+BAR_DATASETS = ("demo-invertedpendulum-expert", "demo-pointmaze-umaze")
+#: algorithm → (gradient steps, batch size) on the continuous / Atari demo data.
+#: BC/BCP on the pendulum need ~3000 steps at the sampled learning rates (1000 left the first
+#: trial at 0.31); on PointMaze 1500 suffice. DT is the slowest per step and per evaluation
+#: step (a transformer over its context), so it gets one trial per dataset.
+CONTINUOUS_BUDGET = {"bc": (3000, 256), "bcp": (3000, 256), "bcq": (300, 128), "cql": (200, 64),
+                     "dt": (60, 16), "iql": (500, 256), "rebrac": (300, 256)}
+POINTMAZE_STEPS = {"bc": 1500, "bcp": 1500}
+ATARI_BUDGET = {"bc": (100, 32), "bcp": (100, 32), "bcq": (100, 32), "cql": (100, 32), "dt": (20, 8)}
+P95 = ("bc", "demo-invertedpendulum-expert")
+
+
+def demo_sweeps(quick: bool = False) -> list[DemoSweep]:
+    """The demo's sweeps: 2 trials on the correctness-bar datasets (DT: 1), 1 on the others.
+
+    ``quick`` (the test suite's smoke run) keeps BC's sweeps on the bar datasets as they are and
+    cuts every other sweep to one trial of 5 gradient steps.
+    """
+    out = []
+    for ds in CONTINUOUS:
+        for algo, (steps, batch) in CONTINUOUS_BUDGET.items():
+            trials = 2 if ds in BAR_DATASETS and algo != "dt" else 1
+            if "pointmaze" in ds:
+                steps = POINTMAZE_STEPS.get(algo, steps)
+            if quick and not (algo == "bc" and ds in BAR_DATASETS):
+                trials, steps = 1, 5
+            out.append(DemoSweep(algo, ds, trials, steps, batch, "demo"))
+    for algo, (steps, batch) in ATARI_BUDGET.items():
+        out.append(DemoSweep(algo, ATARI, 1, 5 if quick else steps, batch, "demo-atari"))
+    return out
+
+
+DEMO_SWEEPS = demo_sweeps()
 
 
 def _rollout(policy, env_id: str, seed: int) -> tuple[float, int]:
@@ -65,55 +115,92 @@ def _rollout(policy, env_id: str, seed: int) -> tuple[float, int]:
     return total, steps
 
 
-def run_demo(out: Path | None = None) -> None:
-    """Run the demo end to end (see module docstring); prints progress and a summary."""
-    import os
+def _leaderboard_table(console: Console) -> None:
+    from .analysis.leaderboard import leaderboard
+    from .analysis.scores import zoo_scores
 
+    board = leaderboard(zoo_scores(default_zoo()), np.random.default_rng(0), by="action_space",
+                        reps=1000)
+    table = Table(title="leaderboard (top-25% trial mean per dataset; IQM and optimality gap, 95% CI)")
+    for col in ("actions", "algo", "n", "IQM [95% CI]", "optimality gap [95% CI]"):
+        table.add_column(col, no_wrap=True)
+    for r in board.itertuples(index=False):
+        table.add_row(r.group, r.algorithm, str(r.n_datasets),
+                      f"{r.iqm:.2f} [{r.iqm_low:.2f}, {r.iqm_high:.2f}]",
+                      f"{r.optimality_gap:.2f} [{r.og_low:.2f}, {r.og_high:.2f}]")
+    console.print(table)
+
+
+def _check_bar(console: Console) -> None:
+    from . import api
+
+    for ds in BAR_DATASETS:
+        df = api.list_policies(algorithm="bc", dataset=ds, sort="score", top=None,
+                               columns=["policy_id", "trial", "normalized_score"])
+        df = df[df["trial"].notna()]
+        best = df.iloc[0]
+        ok = best["normalized_score"] > 0.5
+        console.print(f"correctness bar, {ds}: best BC trial {best['policy_id']} scores "
+                      f"{best['normalized_score']:.3f} ({'passes' if ok else 'FAILS'}: > 0.5)")
+        if not ok:
+            raise CorrectnessBarFailed(
+                f"best BC trial on {ds} scores {best['normalized_score']:.3f} <= 0.5: something "
+                "between data, training, preprocessing and evaluation is wrong")
+
+
+def run_demo(out: Path | None = None, *, quick: bool = False) -> None:
+    """Run the demo end to end (see module docstring); prints progress and a summary.
+
+    Raises:
+        CorrectnessBarFailed: the pipeline's correctness bar was missed.
+    """
     from . import api, catalog
     from .datasets import demo as demo_data
     from .datasets.minari_io import content_sha256
-    from .train.d3rlpy_run import export_run, train
+    from .train.baselines import retrain_p95
+    from .train.sweep import sweep
 
     if out is not None:
         os.environ["JUMPSTART_ZOO_HOME"] = str(Path(out).resolve())
     console = Console()
     t0 = time.perf_counter()
     console.rule(f"JumpStart Zoo demo — home {zoo_home()}")
+    sweeps = demo_sweeps(quick)
+    hashes = {}
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=console) as prog:
-        needed = sorted({dataset for _, dataset, *_ in DEMO_RUNS})
+        needed = sorted({s.dataset for s in sweeps})
         task = prog.add_task("generating demo datasets", total=len(needed))
-        hashes = {}
         for name in needed:
             hashes[name] = content_sha256(demo_data.generate(name, seed=0))
             prog.advance(task)
-        task = prog.add_task("training d3rlpy policies", total=len(DEMO_RUNS))
-        with tempfile.TemporaryDirectory(prefix="jumpstart-demo-") as tmp:
-            run_dirs = []
-            for i, (algo, dataset, steps, kwargs, extra) in enumerate(DEMO_RUNS):
-                prog.update(task, description=f"training {algo} on {dataset}")
-                run = train(algo, dataset, n_steps=steps, seed=0, d3rlpy_kwargs=kwargs, **extra)
-                run_dirs.append(export_run(run, Path(tmp) / f"run-{i}"))
-                prog.advance(task)
-            ids = api.publish(run_dirs, zoo=default_zoo(), overwrite=True)
+        task = prog.add_task("sweeps", total=sum(s.trials for s in sweeps))
+        for s in sweeps:
+            prog.update(task, description=f"sweep {s.algorithm} on {s.dataset}")
+            t1 = time.perf_counter()
+            report = sweep(s.algorithm, s.dataset, trials=s.trials, search="random", steps=s.steps,
+                           d3rlpy_kwargs={"batch_size": s.batch_size}, protocol=s.protocol,
+                           progress=False)
+            best = f"best {report.best[1]:.3f}" if report.best else "no completed trial"
+            failed = f", {len(report.failed)} failed" if report.failed else ""
+            prog.console.print(f"  {s.algorithm}/{s.dataset}: {s.trials} trial(s) of {s.steps} "
+                               f"steps, {best}{failed} ({time.perf_counter() - t1:.0f} s)")
+            prog.advance(task, s.trials)
+        task = prog.add_task(f"retrain p95 {P95[0]}/{P95[1]} over 5 seeds", total=1)
+        p95_steps = next(s.steps for s in sweeps if (s.algorithm, s.dataset) == P95)
+        seeds = retrain_p95(*P95, seeds=5, steps=p95_steps, protocol="demo", show_progress=False)
+        prog.advance(task)
     for name, digest in hashes.items():
         console.print(f"dataset {name}: content sha256 {digest[:16]}…")
-    console.print(f"published {len(ids)} policies into {default_zoo()}")
+    n = len(api.list_policies(top=None, sort=None))
+    console.print(f"zoo {default_zoo()}: {n} policies; p95 seeds {', '.join(seeds)}")
+    _leaderboard_table(console)
+    _check_bar(console)
 
-    listing = api.list_policies(sort="id", ascending=True,
-                                columns=["policy_id", "collection", "expert_source",
-                                                    "gradient_steps"])
-    table = Table(title="jumpstart-zoo list")
-    for col in listing.columns:
-        table.add_column(col)
-    for r in listing.itertuples(index=False):
-        table.add_row(*(str(v) for v in r))
-    console.print(table)
-
-    pid = "bc/demo-invertedpendulum-expert/seed-0"
+    pid = f"{P95[0]}/{P95[1]}/p95"
     policy = api.load(pid)
-    entry = catalog.get("demo-invertedpendulum-expert")
+    entry = catalog.get(P95[1])
     ret, steps = _rollout(policy, entry.env_id, seed=12345)
-    console.print(f"loaded {policy!r}; one {entry.env_id} episode: return {ret:.1f} in {steps} steps")
+    console.print(f"loaded {pid} → {policy!r}; one {entry.env_id} episode: return {ret:.1f} "
+                  f"in {steps} steps")
     console.print(f"demo finished in {time.perf_counter() - t0:.1f} s")
-

@@ -1,4 +1,9 @@
-"""The README's main job, end to end (slow: trains 12 short d3rlpy runs)."""
+"""The README's main job, end to end, at smoke scale (slow: ~40 short trials and 5 retrains).
+
+``jumpstart-zoo demo --quick`` runs the same code as ``make demo`` with one 5-step trial per
+sweep, except BC's sweeps on the correctness-bar datasets, which keep their real budget so the
+bar is checked here too.
+"""
 
 import json
 import subprocess
@@ -8,41 +13,55 @@ from pathlib import Path
 import pytest
 
 import jumpstart_zoo as jz
+from jumpstart_zoo.demo import demo_sweeps
 
 EXE = str(Path(sys.executable).with_name("jumpstart-zoo"))
+EV = str(Path(sys.executable).with_name("jumpstart-eval"))
+
+
+def test_demo_sweep_plan_covers_the_study_algorithms():
+    full = demo_sweeps()
+    cont = {s.algorithm for s in full if s.protocol == "demo"}
+    assert cont == {"bc", "bcp", "bcq", "cql", "dt", "iql", "rebrac"}
+    assert {s.algorithm for s in full if s.protocol == "demo-atari"} == {"bc", "bcp", "bcq", "cql", "dt"}
+    assert len({s.dataset for s in full if s.protocol == "demo"}) == 4
 
 
 @pytest.mark.slow
-def test_demo_builds_a_zoo_and_acts(tmp_path, monkeypatch):
+def test_demo_builds_a_zoo_sweeps_retrains_and_audits(tmp_path, monkeypatch):
     home = tmp_path / "demo_home"
     monkeypatch.setenv("JUMPSTART_ZOO_HOME", str(home))
-    r = subprocess.run([EXE, "demo"], capture_output=True, text=True, timeout=1200)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-    assert "published 13 policies" in r.stdout
-    assert "demo finished" in r.stdout
-    df = jz.list_policies(zoo=home / "zoo")
-    assert len(df) == 13
-    assert set(df["algorithm"]) == {"bc", "bcp", "bcq", "cql", "dt", "iql", "rebrac"}
-    # the expert-data BC policy really balances the pendulum for the whole episode
-    assert "return 1000.0 in 1000 steps" in r.stdout
-    # the Makefile's evaluation steps: run with an MCAP log, record, audit with replay
-    log = home / "audit" / "demo-bc.mcap"
-    ev = str(Path(sys.executable).with_name("jumpstart-eval"))
-    pid = "bc/demo-invertedpendulum-expert/seed-0"
-    r = subprocess.run([ev, "run", pid, "--episodes", "20", "--mcap", str(log), "--record", "--json"],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
-    result = json.loads(r.stdout)
-    assert result["normalized_score"] > 0.5  # BC copies the near-deterministic expert
-    r = subprocess.run([ev, "audit", str(log), "--replay"], capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0 and "audit passed" in r.stdout, r.stderr[-3000:]
-    # the pipeline's correctness bar on the planner-driven PointMaze data (dict observations,
-    # flatten recipe, continuing task with the recipe's time limit)
-    r = subprocess.run([ev, "run", "bc/demo-pointmaze-umaze/seed-0", "--episodes", "20", "--json"],
+    r = subprocess.run([EXE, "demo", "--quick"], capture_output=True, text=True, timeout=1500)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    sweeps = demo_sweeps(quick=True)
+    n_trials = sum(s.trials for s in sweeps)
+    df = jz.list_policies(zoo=home / "zoo", top=None,
+                          columns=["policy_id", "algorithm", "dataset", "trial", "seed", "normalized_score"])
+    assert len(df) == n_trials + 5
+    assert df["normalized_score"].notna().all()  # every trial was evaluated by the harness
+    assert set(df[df["dataset"] == "demo-atari-breakout"]["algorithm"]) == {"bc", "bcp", "bcq", "cql", "dt"}
+    assert "correctness bar, demo-pointmaze-umaze" in r.stdout and "FAILS" not in r.stdout
+    assert "leaderboard" in r.stdout and "return 1000.0 in 1000 steps" in r.stdout
+    # the Makefile's steps after the demo: baseline, evaluation with an MCAP log, audit with replay
+    r = subprocess.run([EXE, "baseline", "bc/demo-invertedpendulum-expert", "--json"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    base = json.loads(r.stdout)
+    assert len(base["seed_policies"]) == 5 and base["score_mean"] > 0.5
+    log = home / "audit" / "demo-bc-p95.mcap"
+    pid = "bc/demo-invertedpendulum-expert/p95"
+    r = subprocess.run([EV, "run", pid, "--episodes", "20", "--mcap", str(log), "--record", "--json"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert json.loads(r.stdout)["normalized_score"] > 0.5
-    # running it again is idempotent (datasets reused, policies overwritten)
-    r2 = subprocess.run([EXE, "demo"], capture_output=True, text=True, timeout=1200)
+    r = subprocess.run([EV, "audit", str(log), "--replay"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and "audit passed" in r.stdout, r.stderr[-3000:]
+    r = subprocess.run([EXE, "analyze", "leaderboard", "--zoo", str(home / "zoo"), "--by", "action_space",
+                        "--format", "json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    board = json.loads(r.stdout)
+    assert {row["group"] for row in board} == {"continuous", "discrete"}
+    # rerunning resumes the finished sweeps: nothing new is trained, the zoo keeps its size
+    r2 = subprocess.run([EXE, "demo", "--quick"], capture_output=True, text=True, timeout=1500)
     assert r2.returncode == 0, r2.stderr[-3000:]
-    assert len(jz.list_policies(zoo=home / "zoo")) == 13
+    assert len(jz.list_policies(zoo=home / "zoo", top=None)) == n_trials + 5

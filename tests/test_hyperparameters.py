@@ -29,7 +29,7 @@ def _modules(algo):
 @pytest.mark.parametrize("algorithm, kind", CASES)
 def test_every_parameter_reaches_the_model(algorithm, kind):
     params = {p["name"]: _pick(p) for p in search_spaces.params(algorithm, kind)}
-    args = to_d3rlpy(algorithm, kind, params)
+    args = to_d3rlpy(algorithm, kind, params, max_abs_return=500.0)
     assert set(args.mapped) == set(params), "a search-space parameter has no destination"
     algo = make_d3rlpy_config(algorithm, kind, args.kwargs).create(device="cpu:0")
     algo.create_impl((4,), 1 if kind == "continuous" else 3)
@@ -41,8 +41,11 @@ def test_every_parameter_reaches_the_model(algorithm, kind):
             opt = cfg.optim_factory
             assert (opt.weight_decay if name == "weight_decay" else opt.clip_grad_norm) == value
             optim = algo.impl.modules.optim.optim
-            if name == "weight_decay":
-                assert all(g["weight_decay"] == value for g in optim.param_groups)
+            if name == "weight_decay":  # decoupled (AdamW), not Adam's coupled L2
+                assert isinstance(optim, torch.optim.AdamW)
+                decays = {g["weight_decay"] for g in optim.param_groups}
+                # DT (GPTAdamW) exempts biases, norms and embeddings: a second group at 0.
+                assert decays == ({value, 0.0} if algorithm == "dt" else {value})
         elif where == "encoder_factory":
             linear = [m for mod in mods.values() for m in mod.modules() if isinstance(m, torch.nn.Linear)]
             drops = [m.p for mod in mods.values() for m in mod.modules() if isinstance(m, torch.nn.Dropout)]
@@ -54,8 +57,10 @@ def test_every_parameter_reaches_the_model(algorithm, kind):
             assert cfg.attn_dropout == cfg.resid_dropout == cfg.embed_dropout == value
             drops = [m.p for mod in mods.values() for m in mod.modules() if isinstance(m, torch.nn.Dropout)]
             assert value in drops
-        elif where == "reward_scaler":
-            assert cfg.reward_scaler.multiplier == value
+        elif where == "reward_scaler":  # a switch: 1 = scale by 1 / max |episode return|
+            assert value == 1 and cfg.reward_scaler.multiplier == pytest.approx(1 / 500)
+            off = to_d3rlpy(algorithm, kind, {**params, name: 0}, max_abs_return=500.0)
+            assert "reward_scaler" not in off.kwargs
         elif where == "trajectory filter":
             assert args.train_percentile == value
         else:

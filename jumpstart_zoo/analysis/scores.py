@@ -16,7 +16,8 @@ from .. import catalog
 from ..artifacts.model_card import ALGORITHM_NAMES as ALGORITHM_DISPLAY
 from ..errors import DatasetNotFound, JumpStartZooError
 
-__all__ = ["ScoresError", "REQUIRED_COLUMNS", "read_scores", "validate_scores", "dataset_scores"]
+__all__ = ["ScoresError", "REQUIRED_COLUMNS", "read_scores", "validate_scores", "dataset_scores",
+           "zoo_scores"]
 
 REQUIRED_COLUMNS = ("dataset", "algorithm", "score")
 
@@ -75,6 +76,7 @@ def validate_scores(df: pd.DataFrame, source: str = "scores") -> pd.DataFrame:
     if "collection" not in out.columns:
         out["collection"] = [entries[d].collection for d in out["dataset"]]
     out["expert_source"] = [entries[d].expert_source for d in out["dataset"]]
+    out["action_space"] = [entries[d].action_space for d in out["dataset"]]
     return out.reset_index(drop=True)
 
 
@@ -111,3 +113,15 @@ def dataset_scores(trials: pd.DataFrame, top_fraction: float = 0.25) -> pd.DataF
     if not rows:
         raise ScoresError("no evaluated trials to aggregate")
     return validate_scores(pd.DataFrame(rows), "trials")
+
+
+def zoo_scores(zoo: str | Path | None = None, top_fraction: float = 0.25) -> pd.DataFrame:
+    """Dataset-level scores of a zoo's sweep trials, as :func:`dataset_scores`.
+
+    Only ``trial-<n>`` rows count: retrained seeds and failed trials are left out.
+    """
+    from ..api import list_policies
+
+    trials = list_policies(zoo=zoo, columns=["algorithm", "dataset", "trial", "normalized_score"],
+                           sort=None)
+    return dataset_scores(trials[trials["trial"].notna()], top_fraction)

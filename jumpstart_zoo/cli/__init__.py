@@ -30,9 +30,12 @@ err_console = Console(stderr=True)
 
 
 def _add_subcommands() -> None:
+    from . import hparams  # noqa: F401  (registers analyze sensitivity|defaults)
     from .analyze import analyze_app
+    from .recommend import register
 
     app.add_typer(analyze_app, name="analyze")
+    register(app)
 
 ZooOpt = Annotated[str | None, typer.Option("--zoo", "-z", help="Zoo folder or hf://org/name "
                                              "(default: $JUMPSTART_ZOO_HOME/zoo).")]
@@ -275,7 +278,8 @@ def sweep_cmd(
     dataset: Annotated[str, typer.Option("--dataset", "-d")],
     trials: Annotated[int, typer.Option("--trials", "-n")] = 50,
     search: Annotated[str, typer.Option("--search", help="tpe | random")] = "tpe",
-    executor: Annotated[str, typer.Option("--executor", help="local | ray (Ray Tune + OptunaSearch)")] = "local",
+    executor: Annotated[str, typer.Option("--executor",
+                                          help="local | ray (Ray Tune + OptunaSearch)")] = "local",
     ray_address: Annotated[str | None, typer.Option("--ray-address", help="Ray cluster address "
                                                     "(default: start a local Ray)")] = None,
     ray_cpus: Annotated[int | None, typer.Option("--ray-cpus", help="CPUs of the local Ray")] = None,
@@ -361,11 +365,13 @@ def baseline_cmd(
 def demo_cmd(
     out: Annotated[Path | None, typer.Option("--out", help="Where to write the demo's "
                                              "outputs (default $JUMPSTART_ZOO_HOME).")] = None,
+    quick: Annotated[bool, typer.Option("--quick", help="Smoke run: one 5-step trial per sweep "
+                                        "except BC on the correctness-bar datasets.")] = False,
 ) -> None:
-    """Build the embedded demo zoo from self-generated datasets, list it, load a policy."""
+    """The main job: generate the demo datasets, sweep every algorithm, retrain p95, leaderboard."""
     from ..demo import run_demo
 
-    run_demo(out)
+    run_demo(out, quick=quick)
 
 
 def main() -> None:

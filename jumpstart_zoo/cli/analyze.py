@@ -1,4 +1,7 @@
-"""``jumpstart-zoo analyze``: leaderboards and ranking fragility from a scores file or a zoo."""
+"""``jumpstart-zoo analyze``: leaderboards, ranking fragility and transfer from a scores file or a zoo.
+
+The hyperparameter analyses (``sensitivity``, ``defaults``) live in :mod:`.hparams`.
+"""
 
 from __future__ import annotations
 
@@ -16,17 +19,17 @@ analyze_app = typer.Typer(no_args_is_help=True, help="The study's analyses (IQM,
                                                      "subset sensitivity).")
 
 
+BY_CHOICES = ("collection", "expert_source", "action_space", "none")
+
+
 def _scores(scores: Path | None, zoo: str | None):
-    from ..analysis.scores import ScoresError, dataset_scores, read_scores
+    from ..analysis.scores import ScoresError, read_scores, zoo_scores
 
     if (scores is None) == (zoo is None):
         raise ScoresError("give exactly one of --scores FILE or --zoo ZOO")
     if scores is not None:
         return read_scores(scores)
-    from ..api import list_policies
-
-    trials = list_policies(zoo=zoo, columns=["algorithm", "dataset", "normalized_score"], sort=None)
-    return dataset_scores(trials)
+    return zoo_scores(zoo)
 
 
 def _format(df, fmt: str) -> str:
@@ -67,7 +70,8 @@ def leaderboard_cmd(
     scores: Annotated[Path | None, typer.Option("--scores", help="Scores CSV (collection, "
                                                 "dataset, algorithm, score).")] = None,
     zoo: Annotated[str | None, typer.Option("--zoo", help="Aggregate a zoo's trials (top 25%).")] = None,
-    by: Annotated[str, typer.Option("--by", help="collection | expert_source | none")] = "collection",
+    by: Annotated[str, typer.Option("--by", help="collection | expert_source | action_space | "
+                                    "none")] = "collection",
     fmt: Annotated[str, typer.Option("--format", help="md | csv | latex | json")] = "md",
     seed: Annotated[int, typer.Option("--seed")] = 0,
     reps: Annotated[int, typer.Option("--reps", help="Bootstrap replicates.")] = 2000,
@@ -78,10 +82,10 @@ def leaderboard_cmd(
     Example: jumpstart-zoo analyze leaderboard --scores paper_continuous_scores.csv --format md
     """
     from ..analysis.leaderboard import leaderboard
-    from ..analysis.scores import ScoresError
+    from ..errors import InvalidOption
 
-    if by not in ("collection", "expert_source", "none"):
-        raise ScoresError(f"--by must be collection, expert_source or none, not '{by}'")
+    if by not in BY_CHOICES:
+        raise InvalidOption("--by", by, BY_CHOICES)
     df = leaderboard(_scores(scores, zoo), np.random.default_rng(seed),
                      by=None if by == "none" else by, reps=reps)
     sys.stdout.write(_format(df, fmt))
@@ -101,6 +105,8 @@ def subsets_cmd(
     crown: Annotated[str | None, typer.Option("--crown", help="Also search the subset that puts "
                                               "this algorithm first by the largest margin.")] = None,
     crown_size: Annotated[int, typer.Option("--crown-size")] = 10,
+    plot: Annotated[Path | None, typer.Option("--plot", help="Also plot tau and the "
+                                              "conflicting-winner rate against n (PNG).")] = None,
 ) -> None:
     """Ranking fragility: Kendall's tau to the full suite and conflicting winners per subset size.
 
@@ -118,4 +124,38 @@ def subsets_cmd(
     out = subset_sensitivity(table, size_list, samples, rng)
     if crown:
         out["crown"] = best_subset_for(table, crown, crown_size, rng)
+    if plot is not None:
+        from ..analysis.plots import plot_subsets
+
+        plot_subsets(out, plot)
+    sys.stdout.write(json.dumps(out, indent=1) + "\n")
+
+
+@analyze_app.command("transfer")
+def transfer_cmd(
+    scores: Annotated[Path | None, typer.Option("--scores")] = None,
+    zoo: Annotated[str | None, typer.Option("--zoo")] = None,
+    groups: Annotated[str, typer.Option("--groups", help="expert_source | collection | "
+                                        "action_space")] = "expert_source",
+    reps: Annotated[int, typer.Option("--reps", help="Random regroupings of the baseline.")] = 1000,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    fmt: Annotated[str, typer.Option("--format", help="json")] = "json",
+    plot: Annotated[Path | None, typer.Option("--plot", help="Also write the tau matrices (PNG).")] = None,
+) -> None:
+    """Do rankings transfer across groups? Pairwise Kendall's tau and a size-matched baseline.
+
+    Example: jumpstart-zoo analyze transfer --scores s.csv --groups expert_source --format json
+    """
+    from ..analysis.transfer import group_transfer
+    from ..errors import InvalidOption
+
+    if fmt != "json":
+        raise InvalidOption("--format", fmt, ["json"])
+    if groups not in BY_CHOICES[:-1]:
+        raise InvalidOption("--groups", groups, BY_CHOICES[:-1])
+    out = group_transfer(_scores(scores, zoo), groups, np.random.default_rng(seed), reps=reps)
+    if plot is not None:
+        from ..analysis.plots import plot_transfer
+
+        plot_transfer(out, plot)
     sys.stdout.write(json.dumps(out, indent=1) + "\n")

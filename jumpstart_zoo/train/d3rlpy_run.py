@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .. import catalog
 from ..artifacts.files import write_run
 from ..artifacts.provenance import make_config, make_provenance
@@ -138,14 +140,15 @@ def train(
     minari_ds = load_dataset(entry.dataset)
     recipe = default_recipe(entry.domain, minari_ds.observation_space)
     image = len(recipe.observation_shape(minari_ds.observation_space.sample())) == 3
-    mapped = to_d3rlpy(algorithm, entry.action_space, study, image_observations=image)
+    returns = episode_returns(minari_ds)
+    mapped = to_d3rlpy(algorithm, entry.action_space, study, image_observations=image,
+                       max_abs_return=float(np.abs(returns).max()) if returns.size else None)
     clash = sorted(set(mapped.kwargs) & set(d3rlpy_kwargs or {}))
     if clash:
         raise ValueError(f"{clash} set both by hyperparameters and by d3rlpy_kwargs")
     config = make_d3rlpy_config(algorithm, entry.action_space, {**mapped.kwargs, **(d3rlpy_kwargs or {})})
     if mapped.train_percentile is not None:
         train_percentile = mapped.train_percentile
-    returns = episode_returns(minari_ds)
     hyperparameters = {**study, **{k: v for k, v in (d3rlpy_kwargs or {}).items()
                                    if isinstance(v, (int, float, str, bool))}}
     extra: dict[str, Any] = {}

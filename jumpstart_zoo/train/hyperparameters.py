@@ -4,13 +4,20 @@ Every parameter of the study's search spaces (``manifests/search_spaces.json``) 
 
 - plain fields are renamed onto the d3rlpy config (``expectile`` → ``IQLConfig.expectile``,
   discrete BC's ``regularization`` → ``DiscreteBCConfig.beta``, ...);
-- ``weight_decay`` and ``grad_clip`` build the optimizer factory
-  (``AdamFactory(weight_decay=..., clip_grad_norm=...)``);
+- ``weight_decay`` and ``grad_clip`` build the optimizer factory: decoupled weight decay,
+  ``AdamWFactory(weight_decay=..., clip_grad_norm=...)`` (DT: ``GPTAdamWFactory``, d3rlpy's DT
+  default, which exempts biases, norms and embeddings). Not Adam's coupled L2: with Adam the
+  L2 term is divided by the gradient's running RMS, so even the range's bottom, 1e-4, shrinks
+  weights whose loss gradient is small at about the learning rate per step; BC on the demo's
+  InvertedPendulum data fell from 1.0 to 0.15 with coupled ``weight_decay=1e-4``;
 - ``hidden_units`` and ``dropout`` build the encoder factory (``VectorEncoderFactory`` with
   ``[h, h]`` for BC/BCP and ``[h, h, h]`` for DT — DT's transformer width is the encoder's
   output size —, or ``PixelEncoderFactory(feature_size=h)`` on image observations); DT's
   ``dropout`` sets its attention, residual and embedding dropout;
-- DT's ``reward_scale`` is a ``MultiplyRewardScaler(reward_scale)`` on rewards and returns-to-go;
+- DT's ``reward_scale`` ∈ {0, 1} is a switch, not a factor (a factor 0 would erase the
+  returns-to-go DT conditions on): 0 = raw rewards, 1 = rewards and returns-to-go scaled by
+  ``MultiplyRewardScaler(1 / max |episode return|)`` of the training data (stored, fitted, in
+  the artifact's config);
 - BCP's ``train_percentile`` is not a d3rlpy field: it filters the training trajectories.
 
 :func:`validate` checks names, types and ranges first, so bad input fails before training.
@@ -131,14 +138,22 @@ def validate(algorithm: str, action_kind: str, params: Mapping[str, Any]) -> dic
 
 
 def to_d3rlpy(algorithm: str, action_kind: str, params: Mapping[str, Any], *,
-              image_observations: bool = False) -> D3rlpyArgs:
+              image_observations: bool = False, max_abs_return: float | None = None) -> D3rlpyArgs:
     """Map a validated configuration onto d3rlpy config arguments (see module docstring).
+
+    Args:
+        algorithm: study algorithm.
+        action_kind: ``continuous`` or ``discrete``.
+        params: the study configuration (validated here).
+        image_observations: build a pixel encoder instead of an MLP.
+        max_abs_return: the training data's largest |episode return|, for DT's
+            ``reward_scale=1`` (None or 0: no scaling).
 
     Raises:
         HyperparameterError, UnknownAlgorithm: as :func:`validate`.
     """
     from d3rlpy.models.encoders import PixelEncoderFactory, VectorEncoderFactory
-    from d3rlpy.optimizers import AdamFactory
+    from d3rlpy.optimizers import AdamWFactory, GPTAdamWFactory
     from d3rlpy.preprocessing import MultiplyRewardScaler
 
     clean = validate(algorithm, action_kind, params)
@@ -151,8 +166,9 @@ def to_d3rlpy(algorithm: str, action_kind: str, params: Mapping[str, Any], *,
         elif name not in _COMPOSITE:  # pragma: no cover - guarded by test_every_parameter_is_mapped
             raise HyperparameterError(name, value, f"no mapping for {algorithm} yet")
     if "weight_decay" in clean or "grad_clip" in clean:
-        args.kwargs["optim_factory"] = AdamFactory(weight_decay=clean.get("weight_decay", 0.0),
-                                                   clip_grad_norm=clean.get("grad_clip"))
+        factory = GPTAdamWFactory if algorithm == "dt" else AdamWFactory
+        args.kwargs["optim_factory"] = factory(weight_decay=clean.get("weight_decay", 0.0),
+                                               clip_grad_norm=clean.get("grad_clip"))
         args.mapped.update({k: "optim_factory" for k in ("weight_decay", "grad_clip") if k in clean})
     if "hidden_units" in clean or ("dropout" in clean and algorithm != "dt"):
         width = clean.get("hidden_units", 256)
@@ -170,7 +186,8 @@ def to_d3rlpy(algorithm: str, action_kind: str, params: Mapping[str, Any], *,
             args.kwargs[f] = clean["dropout"]
         args.mapped["dropout"] = "attn_dropout,resid_dropout,embed_dropout"
     if "reward_scale" in clean:
-        args.kwargs["reward_scaler"] = MultiplyRewardScaler(multiplier=float(clean["reward_scale"]))
+        if clean["reward_scale"] == 1 and max_abs_return:
+            args.kwargs["reward_scaler"] = MultiplyRewardScaler(multiplier=1.0 / float(max_abs_return))
         args.mapped["reward_scale"] = "reward_scaler"
     if "train_percentile" in clean:
         args.train_percentile = clean["train_percentile"]

@@ -87,8 +87,10 @@ def run_ray_trials(
     """Run ``n_trials`` more trials of the study on Ray Tune.
 
     Args:
-        study_name, storage: the Optuna study (already created) that ``OptunaSearch`` loads.
+        study_name: the Optuna study (already created) that ``OptunaSearch`` loads.
+        storage: its RDB storage.
         sampler: the Optuna sampler (TPE or random).
+        n_trials: trials to run.
         space: define-by-run function ``(optuna trial) -> {"_trial_number": n}``.
         job: what every trial trains (algorithm, dataset, steps, epochs, d3rlpy_kwargs, seed,
             search, protocol, zoo).

@@ -72,8 +72,10 @@ def suggest(trial: Any, algorithm: str, action_kind: str) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class DefineByRun:
-    """Picklable define-by-run space for Ray's ``OptunaSearch``: samples the study's space and
-    passes the Optuna trial number on as the constant ``_trial_number``."""
+    """Picklable define-by-run space for Ray's ``OptunaSearch``.
+
+    Samples the study's space and passes the Optuna trial number on as ``_trial_number``.
+    """
 
     algorithm: str
     action_kind: str
@@ -128,9 +130,22 @@ def sweep(
     """Run (or resume) a sweep until ``trials`` trials have finished (completed or failed).
 
     Args:
+        algorithm: study algorithm.
+        dataset: catalog dataset.
+        trials: finished trials (completed or failed) to reach.
+        search: ``tpe`` or ``random`` (Optuna sampler, seeded with ``seed``).
+        seed: sampler seed and every trial's training seed.
+        storage: Optuna RDB URL (default :func:`default_storage`).
+        study_name: default ``<algo>/<dataset>/<search>``.
+        steps: gradient steps per trial (default: the study's budget).
+        epochs: epochs per trial instead of ``steps``.
+        d3rlpy_kwargs: fixed d3rlpy settings (e.g. ``batch_size``).
+        protocol: evaluation protocol (file, name or id; default the study's).
+        zoo: where trials are published (default zoo).
+        progress: show the sweep's progress bar.
         executor: ``"local"`` (trials in this process) or ``"ray"`` (Ray Tune + OptunaSearch).
-        ray_address: Ray cluster address for ``executor="ray"``; None starts a local Ray with
-            ``ray_num_cpus`` CPUs (default: all).
+        ray_address: Ray cluster address for ``executor="ray"``; None starts a local Ray.
+        ray_num_cpus: CPUs of that local Ray (default: all).
 
     Raises:
         UnknownAlgorithm, DatasetNotFound, ValueError: bad input, before any trial runs.
