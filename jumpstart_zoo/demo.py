@@ -78,7 +78,7 @@ def demo_sweeps(quick: bool = False) -> list[DemoSweep]:
     """The demo's sweeps: 2 trials on the correctness-bar datasets (DT: 1), 1 on the others.
 
     ``quick`` (the test suite's smoke run) keeps BC's sweeps on the bar datasets as they are and
-    cuts every other sweep to one trial of 5 gradient steps.
+    cuts every other sweep to one trial of 5 gradient steps (and the p95 retrains to 5 steps).
     """
     out = []
     for ds in CONTINUOUS:
@@ -187,7 +187,7 @@ def run_demo(out: Path | None = None, *, quick: bool = False) -> None:
                                f"steps, {best}{failed} ({time.perf_counter() - t1:.0f} s)")
             prog.advance(task, s.trials)
         task = prog.add_task(f"retrain p95 {P95[0]}/{P95[1]} over 5 seeds", total=1)
-        p95_steps = next(s.steps for s in sweeps if (s.algorithm, s.dataset) == P95)
+        p95_steps = 5 if quick else next(s.steps for s in sweeps if (s.algorithm, s.dataset) == P95)
         seeds = retrain_p95(*P95, seeds=5, steps=p95_steps, protocol="demo", show_progress=False)
         prog.advance(task)
     for name, digest in hashes.items():

@@ -23,7 +23,7 @@ __all__ = ["ALGORITHM_BACKENDS", "register_backend", "get_backend", "backend_for
 #: native implementations land.
 ALGORITHM_BACKENDS: dict[str, str] = {
     "bc": "d3rlpy", "bcp": "d3rlpy", "bcq": "d3rlpy", "cql": "d3rlpy", "dt": "d3rlpy",
-    "iql": "d3rlpy", "rebrac": "d3rlpy",
+    "iql": "d3rlpy", "rebrac": "d3rlpy", "act": "chunked",
 }
 
 _LOADERS: dict[str, Callable[[], Backend]] = {}
@@ -50,6 +50,13 @@ def _load_d3rlpy() -> Backend:
     from .d3rlpy_backend import D3rlpyBackend
 
     return D3rlpyBackend()
+
+
+@register_backend("chunked")
+def _load_chunked() -> Backend:
+    from ..chunked.backend import ChunkedBackend
+
+    return ChunkedBackend()
 
 
 def backend_names() -> list[str]:

@@ -33,7 +33,8 @@ from typing import Any
 from .. import search_spaces
 from ..errors import JumpStartZooError
 
-__all__ = ["HyperparameterError", "D3rlpyArgs", "validate", "to_d3rlpy", "RENAMES"]
+__all__ = ["HyperparameterError", "D3rlpyArgs", "validate", "check_constraints", "to_d3rlpy",
+           "RENAMES"]
 
 
 class HyperparameterError(JumpStartZooError, ValueError):
@@ -135,6 +136,26 @@ def validate(algorithm: str, action_kind: str, params: Mapping[str, Any]) -> dic
                                                    f"hyperparameter; {hint}")
         out[name] = _check_value(space[name], value)
     return out
+
+
+def check_constraints(algorithm: str, params: Mapping[str, Any]) -> None:
+    """Combinations the study's independent ranges allow but no model can run.
+
+    Raises:
+        HyperparameterError: ``action_horizon > chunk_size`` (a chunk cannot be executed for
+            more steps than it has actions) or ``inference_steps > diffusion_steps`` (DDIM cannot
+            take more denoising steps than the schedule has).
+    """
+    chunk, horizon = params.get("chunk_size"), params.get("action_horizon")
+    if chunk is not None and horizon is not None and horizon > chunk:
+        raise HyperparameterError("action_horizon", horizon,
+                                  f"must be <= chunk_size ({chunk}) for {algorithm}: a chunk of "
+                                  f"{chunk} actions cannot be executed for {horizon} steps")
+    train_steps, infer = params.get("diffusion_steps"), params.get("inference_steps")
+    if train_steps is not None and infer is not None and infer > train_steps:
+        raise HyperparameterError("inference_steps", infer,
+                                  f"must be <= diffusion_steps ({train_steps}): DDIM samples a "
+                                  "subsequence of the training schedule")
 
 
 def to_d3rlpy(algorithm: str, action_kind: str, params: Mapping[str, Any], *,

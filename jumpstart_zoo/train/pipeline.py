@@ -79,12 +79,38 @@ def find_evaluator(name: str | None = None) -> Evaluator | None:
 def _finite_weights(algo: Any) -> bool:
     import torch
 
-    for mod in algo.impl.modules.create_checkpointer("cpu:0").modules.values():
-        if isinstance(mod, torch.nn.Module):
-            for t in mod.state_dict().values():
-                if t.is_floating_point() and not torch.isfinite(t).all():
-                    return False
+    if hasattr(algo, "module"):  # a chunked model
+        modules = [algo.module]
+    else:
+        modules = [m for m in algo.impl.modules.create_checkpointer("cpu:0").modules.values()
+                   if isinstance(m, torch.nn.Module)]
+    for mod in modules:
+        for t in mod.state_dict().values():
+            if t.is_floating_point() and not torch.isfinite(t).all():
+                return False
     return True
+
+
+def train_run(algorithm: str, dataset: str, *, n_steps: int, seed: int,
+              d3rlpy_kwargs: dict[str, Any] | None, hyperparameters: dict[str, Any] | None,
+              show_progress: bool) -> Any:
+    """One training run on the algorithm's backend (d3rlpy, or the native chunked policies).
+
+    ``d3rlpy_kwargs`` are the run's fixed settings: d3rlpy config fields, or for chunked
+    policies ``batch_size`` and ``model``.
+    """
+    from ..backends import backend_for
+
+    if backend_for(algorithm).name == "chunked":
+        from ..chunked.train import train_chunked
+
+        return train_chunked(algorithm, dataset, n_steps=n_steps, seed=seed,
+                             hyperparameters=hyperparameters, fixed=d3rlpy_kwargs,
+                             show_progress=show_progress)
+    from .d3rlpy_run import train
+
+    return train(algorithm, dataset, n_steps=n_steps, seed=seed, d3rlpy_kwargs=d3rlpy_kwargs,
+                 hyperparameters=hyperparameters, show_progress=show_progress)
 
 
 def train_and_publish(
@@ -118,7 +144,7 @@ def train_and_publish(
     from ..api import publish
     from ..artifacts.files import read_run, read_tensors
     from ..backends import backend_for
-    from .d3rlpy_run import export_run, train
+    from .d3rlpy_run import export_run
 
     entry = catalog.get(dataset)
     batch_size = int((d3rlpy_kwargs or {}).get("batch_size", 256))
@@ -127,9 +153,9 @@ def train_and_publish(
     transitions = int(load_dataset(entry.dataset).total_steps)
     budget = budget_for(algorithm, entry.action_space, transitions, batch_size, steps=steps,
                         epochs=epochs)
-    run = train(algorithm, entry.dataset, n_steps=budget.gradient_steps, seed=seed,
-                d3rlpy_kwargs=d3rlpy_kwargs, hyperparameters=hyperparameters,
-                show_progress=show_progress)
+    run = train_run(algorithm, entry.dataset, n_steps=budget.gradient_steps, seed=seed,
+                    d3rlpy_kwargs=d3rlpy_kwargs, hyperparameters=hyperparameters,
+                    show_progress=show_progress)
     losses = [v for _, metrics in (run.fit_metrics or []) for k, v in metrics.items()
               if k.endswith("loss")]
     if any(not math.isfinite(v) for v in losses) or not _finite_weights(run.algo):

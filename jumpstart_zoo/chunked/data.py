@@ -1,0 +1,150 @@
+"""Training data for chunked policies: (observation, action chunk, mask) samples with
+normalization statistics that travel in the artifact.
+
+A sample starting at step ``t`` of an episode of length ``T`` is the observation ``o_t`` and the
+``chunk_size`` actions ``a_t … a_{t+H-1}``; positions past the episode's end (``t + k >= T``)
+are padded with the episode's last action and **masked** (``mask = 0``) so that the losses
+never train on them — chunks never cross into the next episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Normalizer", "ChunkData", "load_chunk_data"]
+
+
+@dataclass
+class Normalizer:
+    """Observation z-scoring and action scaling, fitted on the training data.
+
+    Attributes:
+        obs_mean, obs_std: ``(obs_dim,)``; std floored at 1e-6.
+        act_mean, act_std: ``(act_dim,)`` for z-scored actions (ACT, VQ-BeT).
+        act_min, act_max: ``(act_dim,)`` for actions scaled to [-1, 1] (Diffusion Policy).
+    """
+
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+    act_mean: np.ndarray
+    act_std: np.ndarray
+    act_min: np.ndarray
+    act_max: np.ndarray
+
+    @classmethod
+    def fit(cls, obs: np.ndarray, actions: np.ndarray) -> Normalizer:
+        """Statistics of ``obs (N, obs_dim)`` and ``actions (N, act_dim)``."""
+        return cls(obs.mean(0), np.maximum(obs.std(0), 1e-6), actions.mean(0),
+                   np.maximum(actions.std(0), 1e-6), actions.min(0), actions.max(0))
+
+    def to_dict(self) -> dict[str, list[float]]:
+        """JSON-able (stored in config.json's backend config)."""
+        return {k: np.asarray(getattr(self, k), dtype=np.float64).tolist()
+                for k in ("obs_mean", "obs_std", "act_mean", "act_std", "act_min", "act_max")}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Normalizer:
+        """Inverse of :meth:`to_dict`."""
+        return cls(**{k: np.asarray(v, dtype=np.float32) for k, v in d.items()})
+
+    def obs(self, x: np.ndarray) -> np.ndarray:
+        """Z-scored observations."""
+        return ((x - self.obs_mean) / self.obs_std).astype(np.float32)
+
+    def actions(self, a: np.ndarray, mode: str) -> np.ndarray:
+        """Actions in model space: ``"zscore"`` or ``"minmax"`` ([-1, 1])."""
+        if mode == "zscore":
+            return ((a - self.act_mean) / self.act_std).astype(np.float32)
+        span = np.maximum(self.act_max - self.act_min, 1e-6)
+        return (2.0 * (a - self.act_min) / span - 1.0).astype(np.float32)
+
+    def unactions(self, a: np.ndarray, mode: str) -> np.ndarray:
+        """Inverse of :meth:`actions`."""
+        if mode == "zscore":
+            return (a * self.act_std + self.act_mean).astype(np.float32)
+        span = np.maximum(self.act_max - self.act_min, 1e-6)
+        return ((a + 1.0) / 2.0 * span + self.act_min).astype(np.float32)
+
+
+@dataclass
+class ChunkData:
+    """Flattened episodes of a dataset, ready for chunk sampling.
+
+    Attributes:
+        obs: ``(N, obs_dim)`` float32, raw (after the preprocessing recipe).
+        actions: ``(N, act_dim)`` float32, raw.
+        episode_end: ``(N,)`` int64, index one past the last step of each step's episode.
+        normalizer: fitted on ``obs`` and ``actions``.
+        recipe: the preprocessing recipe (shared with the harness).
+        action_space: ``{"type": "box", "shape", "low", "high"}``.
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    episode_end: np.ndarray
+    normalizer: Normalizer
+    recipe: Any
+    action_space: dict[str, Any]
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+    def sample(self, rng: np.random.Generator, batch: int, chunk: int,
+               mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A batch of normalized ``obs (B, obs_dim)``, ``chunks (B, chunk, act_dim)`` and
+        ``mask (B, chunk)`` (1 inside the episode, 0 past its end)."""
+        start = rng.integers(0, len(self), size=batch)
+        return self.at(start, chunk, mode)
+
+    def at(self, start: np.ndarray, chunk: int, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`sample`, for given start indices ``(B,)``."""
+        offs = np.arange(chunk)[None, :]
+        idx = start[:, None] + offs
+        end = self.episode_end[start][:, None]
+        mask = (idx < end).astype(np.float32)
+        idx = np.minimum(idx, end - 1)  # pad with the episode's last action (masked anyway)
+        acts = self.normalizer.actions(self.actions[idx], mode)
+        return self.normalizer.obs(self.obs[start]), acts, mask
+
+
+def load_chunk_data(dataset: str) -> tuple[ChunkData, Any]:
+    """Episodes of a catalog dataset through its preprocessing recipe, and the Minari dataset.
+
+    Raises:
+        UnknownAlgorithm: the dataset's actions are discrete or its observations are images
+            (the chunked policies here are for continuous control from state).
+    """
+    from .. import catalog
+    from ..datasets.minari_io import load_dataset
+    from ..errors import UnknownAlgorithm
+    from ..preprocessing import default_recipe
+
+    entry = catalog.get(dataset)
+    if entry.action_space != "continuous":
+        raise UnknownAlgorithm(entry.dataset, [e.dataset for e in catalog.entries()
+                                               if e.action_space == "continuous"][:5],
+                               reason="chunked policies need continuous actions; not for dataset")
+    ds = load_dataset(entry.dataset)
+    recipe = default_recipe(entry.domain, ds.observation_space)
+    obs_parts, act_parts, ends = [], [], []
+    total = 0
+    for ep in ds.iterate_episodes():
+        o = np.asarray(recipe.episode(ep.observations), dtype=np.float32)[: len(ep.actions)]
+        a = np.asarray(ep.actions, dtype=np.float32).reshape(len(ep.actions), -1)
+        if o.ndim != 2:
+            raise UnknownAlgorithm(entry.dataset, [], reason="chunked policies need state "
+                                   "(vector) observations; not for dataset")
+        total += len(a)
+        obs_parts.append(o)
+        act_parts.append(a)
+        ends.append(np.full(len(a), total, dtype=np.int64))
+    obs, actions = np.concatenate(obs_parts), np.concatenate(act_parts)
+    space = ds.action_space
+    action_space = {"type": "box", "shape": list(space.shape),
+                    "low": np.asarray(space.low, dtype=np.float64).tolist(),
+                    "high": np.asarray(space.high, dtype=np.float64).tolist()}
+    return ChunkData(obs, actions, np.concatenate(ends), Normalizer.fit(obs, actions), recipe,
+                     action_space), ds

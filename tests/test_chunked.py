@@ -1,0 +1,136 @@
+"""ACT as a native chunked policy: masking, constraints, stateful queues, export → load contract."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import CONTINUOUS, DISCRETE, run_python, tree_snapshot
+
+import jumpstart_zoo as jz
+from jumpstart_zoo.chunked.act import ACT_DEMO, ACTModel
+from jumpstart_zoo.chunked.data import ChunkData, Normalizer
+from jumpstart_zoo.chunked.train import train_chunked
+from jumpstart_zoo.errors import UnknownAlgorithm
+from jumpstart_zoo.train.hyperparameters import HyperparameterError
+from jumpstart_zoo.train.pipeline import train_and_publish
+
+EXE = str(Path(sys.executable).with_name("jumpstart-zoo"))
+TINY = {"batch_size": 16, "model": {"dim_model": 32, "n_heads": 2, "dim_feedforward": 64,
+                                    "n_encoder_layers": 1, "n_vae_encoder_layers": 1, "latent_dim": 8}}
+
+
+def _data():
+    obs = np.arange(10, dtype=np.float32)[:, None].repeat(3, 1)
+    acts = np.arange(10, dtype=np.float32)[:, None]
+    ends = np.array([4] * 4 + [10] * 6)  # episodes [0, 4) and [4, 10)
+    return ChunkData(obs, acts, ends, Normalizer.fit(obs, acts), None, {})
+
+
+def test_chunks_stay_inside_their_episode_and_mask_the_rest():
+    data = _data()
+    _, chunk, mask = data.at(np.array([2, 8]), 4, "zscore")
+    raw = data.normalizer.unactions(chunk, "zscore")[..., 0]
+    assert mask.tolist() == [[1, 1, 0, 0], [1, 1, 0, 0]]
+    assert np.allclose(raw[0, :2], [2, 3]) and np.allclose(raw[1, :2], [8, 9])
+    assert np.allclose(raw[0, 2:], 3)  # padded with the episode's last action, never 4 (next episode)
+
+
+def test_masked_steps_do_not_reach_the_loss():
+    torch.manual_seed(0)
+    model = ACTModel(3, 2, 4, **ACT_DEMO).eval()  # eval: no dropout, so two calls are comparable
+    obs, chunk = torch.randn(5, 3), torch.randn(5, 4, 2)
+    mask = torch.tensor([[1, 1, 0, 0]] * 5, dtype=torch.float32)
+    garbage = chunk.clone()
+    garbage[:, 2:] = 1e3
+    torch.manual_seed(1)
+    a, _ = model.loss(obs, chunk, mask, {"kl_weight": 10.0})
+    torch.manual_seed(1)
+    b, _ = model.loss(obs, garbage, mask, {"kl_weight": 10.0})
+    assert torch.allclose(a, b)
+    torch.manual_seed(1)
+    c, _ = model.loss(obs, garbage, torch.ones(5, 4), {"kl_weight": 10.0})
+    assert c > a * 10  # unmasked, the padding would dominate
+
+
+def test_bad_chunking_and_datasets_are_refused_before_training(minari_dir, tmp_path):
+    with pytest.raises(HyperparameterError, match=r"action_horizon' = 4: must be <= chunk_size \(2\)"):
+        train_chunked("act", CONTINUOUS, n_steps=1, hyperparameters={"chunk_size": 2, "action_horizon": 4})
+    with pytest.raises(UnknownAlgorithm, match="continuous"):
+        train_chunked("act", DISCRETE, n_steps=1)
+    with pytest.raises(HyperparameterError, match="kl_weight"):
+        train_chunked("act", CONTINUOUS, n_steps=1, hyperparameters={"kl_weight": 50.0})
+    zoo = tmp_path / "zoo"
+    r = subprocess.run([EXE, "train", "-a", "act", "-d", CONTINUOUS, "--steps", "2", "--zoo", str(zoo),
+                        "--trial-params", '{"chunk_size": 2, "action_horizon": 4}'], capture_output=True, text=True)
+    assert r.returncode == 2 and "must be <= chunk_size" in r.stderr
+    assert not zoo.exists() or tree_snapshot(zoo) == {}
+
+
+def test_queue_replans_every_horizon_and_resets_per_row(minari_dir, tmp_path):
+    pid, _ = train_and_publish("act", CONTINUOUS, hyperparameters={"chunk_size": 8, "action_horizon": 4},
+                               d3rlpy_kwargs=TINY, steps=3, evaluate=False, zoo=tmp_path / "z", trial=0)
+    policy = jz.load(pid, zoo=tmp_path / "z")
+    calls = []
+    real = policy.model.predict
+    policy.model.predict = lambda x, generator=None: (calls.append(x.shape[0]), real(x, generator))[1]
+    obs = np.random.default_rng(0).normal(size=(3, 4)).astype(np.float32)
+    for _ in range(4):
+        policy.act(obs)
+    assert calls == [3]  # one plan for all rows, four actions executed from it
+    policy.reset(np.array([False, True, False]))
+    policy.act(obs)
+    assert calls == [3, 1]  # only the reset row re-plans
+    policy.act(obs)
+    policy.act(obs)
+    policy.act(obs)
+    assert calls == [3, 1, 2]  # rows 0 and 2 ran out after 4 steps
+
+
+def test_temporal_ensembling_weights_older_chunks_first(minari_dir, tmp_path):
+    pid, _ = train_and_publish("act", CONTINUOUS, hyperparameters={"chunk_size": 4, "action_horizon": 1},
+                               d3rlpy_kwargs=TINY, steps=3, evaluate=False, zoo=tmp_path / "z", trial=0)
+    plain = jz.load(pid, zoo=tmp_path / "z")
+    ens = jz.load(pid, zoo=tmp_path / "z")
+    ens.ensemble_coeff = 0.5
+    rng = np.random.default_rng(1)
+    o0, o1 = (rng.normal(size=(1, 4)).astype(np.float32) for _ in range(2))
+    c0, c1 = plain._plan(o0)[0], plain._plan(o1)[0]
+    assert np.allclose(ens.act(o0)[0], np.clip(c0[0], plain._low, plain._high))
+    w = np.exp(-0.5 * np.arange(2))
+    want = (w[0] * c0[1] + w[1] * c1[0]) / w.sum()
+    assert np.allclose(ens.act(o1)[0], np.clip(want, plain._low, plain._high), atol=1e-6)
+
+
+_FRESH = r"""
+import json, sys
+import numpy as np
+import jumpstart_zoo as jz
+obs = np.load(sys.argv[1])
+p = jz.load(sys.argv[2], zoo=sys.argv[3])
+p.reset()
+json.dump([p.act(o).tolist() for o in obs], open(sys.argv[4], "w"))
+"""
+
+
+def test_act_contract_identical_actions_after_reload_in_a_fresh_process(minari_dir, tmp_path):
+    zoo = tmp_path / "zoo"
+    pid, _ = train_and_publish("act", CONTINUOUS, hyperparameters={"chunk_size": 8, "action_horizon": 2},
+                               d3rlpy_kwargs=TINY, steps=5, evaluate=False, zoo=zoo, trial=3)
+    assert pid == f"act/{CONTINUOUS}/trial-3"
+    card = jz.info(pid, zoo=zoo)
+    bc = card.config["backend_config"]
+    assert bc["chunk_size"] == 8 and bc["action_horizon"] == 2 and set(bc["normalizer"]) >= {"obs_mean", "act_std"}
+    assert card.config["hyperparameters"]["chunk_size"] == 8
+    obs = np.random.default_rng(0).normal(size=(6, 3, 4)).astype(np.float32)  # 6 steps, batch 3
+    np.save(tmp_path / "obs.npy", obs)
+    here = jz.load(pid, zoo=zoo)
+    here.reset()
+    expected = [here.act(o) for o in obs]
+    r = run_python(_FRESH, [str(tmp_path / "obs.npy"), pid, str(zoo), str(tmp_path / "out.json")])
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.loads((tmp_path / "out.json").read_text())
+    assert all(np.array_equal(np.asarray(g, dtype=np.float32), e) for g, e in zip(got, expected, strict=True))
