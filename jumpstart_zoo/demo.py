@@ -3,9 +3,10 @@
 1. Generate the offline demo suite with Minari's ``DataCollector`` (seeded, deterministic).
 2. Run short sweeps (random search over the study's search spaces, Optuna study in
    ``$JUMPSTART_ZOO_HOME/sweeps.db``): BC, BCP, BCQ, CQL, DT, IQL, ReBRAC on the four continuous
-   demo datasets, the discrete BC, BCP, BCQ, CQL, DT on the Atari one. Every trial is evaluated
-   by the harness (protocol ``demo``: 10 episodes; ``demo-atari``: 3 episodes of at most 600
-   steps) and published as ``<algo>/<dataset>/trial-<n>``.
+   demo datasets, ACT, VQ-BeT and Diffusion Policy (native chunked policies) on the scripted
+   pendulum and PointMaze data, the discrete BC, BCP, BCQ, CQL, DT on the Atari one. Every
+   trial is evaluated by the harness (protocol ``demo``: 10 episodes; ``demo-atari``: 3
+   episodes of at most 600 steps) and published as ``<algo>/<dataset>/trial-<n>``.
 3. Retrain the 95th-percentile BC configuration on the InvertedPendulum expert data over 5 seeds
    (``seed-0``…``seed-4``, alias ``p95``; alias ``best`` on the top trial).
 4. Print the leaderboard (IQM and optimality gap of the top-25% dataset scores, 95% CIs), check
@@ -56,6 +57,12 @@ class DemoSweep:
     steps: int
     batch_size: int
     protocol: str
+    model: str | None = None
+
+    @property
+    def fixed(self) -> dict:
+        """The sweep's fixed settings (batch size; model size preset of chunked policies)."""
+        return {"batch_size": self.batch_size, **({"model": self.model} if self.model else {})}
 
 
 CONTINUOUS = ("demo-invertedpendulum-expert", "demo-pointmaze-umaze",
@@ -70,6 +77,9 @@ BAR_DATASETS = ("demo-invertedpendulum-expert", "demo-pointmaze-umaze")
 CONTINUOUS_BUDGET = {"bc": (3000, 256), "bcp": (3000, 256), "bcq": (300, 128), "cql": (200, 64),
                      "dt": (60, 16), "iql": (500, 256), "rebrac": (300, 256)}
 POINTMAZE_STEPS = {"bc": 1500, "bcp": 1500}
+#: ACT, VQ-BeT and Diffusion Policy (native chunked policies, "small" model sizes) on the
+#: correctness-bar datasets.
+CHUNKED_BUDGET = {"act": (1000, 64), "vqbet": (1500, 64), "diffusion": (1500, 64)}
 ATARI_BUDGET = {"bc": (100, 32), "bcp": (100, 32), "bcq": (100, 32), "cql": (100, 32), "dt": (20, 8)}
 P95 = ("bc", "demo-invertedpendulum-expert")
 
@@ -89,6 +99,9 @@ def demo_sweeps(quick: bool = False) -> list[DemoSweep]:
             if quick and not (algo == "bc" and ds in BAR_DATASETS):
                 trials, steps = 1, 5
             out.append(DemoSweep(algo, ds, trials, steps, batch, "demo"))
+    for ds in BAR_DATASETS:
+        for algo, (steps, batch) in CHUNKED_BUDGET.items():
+            out.append(DemoSweep(algo, ds, 1, 5 if quick else steps, batch, "demo", "small"))
     for algo, (steps, batch) in ATARI_BUDGET.items():
         out.append(DemoSweep(algo, ATARI, 1, 5 if quick else steps, batch, "demo-atari"))
     return out
@@ -179,7 +192,7 @@ def run_demo(out: Path | None = None, *, quick: bool = False) -> None:
             prog.update(task, description=f"sweep {s.algorithm} on {s.dataset}")
             t1 = time.perf_counter()
             report = sweep(s.algorithm, s.dataset, trials=s.trials, search="random", steps=s.steps,
-                           d3rlpy_kwargs={"batch_size": s.batch_size}, protocol=s.protocol,
+                           d3rlpy_kwargs=s.fixed, protocol=s.protocol,
                            progress=False)
             best = f"best {report.best[1]:.3f}" if report.best else "no completed trial"
             failed = f", {len(report.failed)} failed" if report.failed else ""

@@ -59,7 +59,7 @@ def test_masked_steps_do_not_reach_the_loss():
 def test_bad_chunking_and_datasets_are_refused_before_training(minari_dir, tmp_path):
     with pytest.raises(HyperparameterError, match=r"action_horizon' = 4: must be <= chunk_size \(2\)"):
         train_chunked("act", CONTINUOUS, n_steps=1, hyperparameters={"chunk_size": 2, "action_horizon": 4})
-    with pytest.raises(UnknownAlgorithm, match="continuous"):
+    with pytest.raises(UnknownAlgorithm, match="no discrete-action search space for .act."):
         train_chunked("act", DISCRETE, n_steps=1)
     with pytest.raises(HyperparameterError, match="kl_weight"):
         train_chunked("act", CONTINUOUS, n_steps=1, hyperparameters={"kl_weight": 50.0})
@@ -78,20 +78,20 @@ def test_queue_replans_every_horizon_and_resets_per_row(minari_dir, tmp_path):
     real = policy.model.predict
     policy.model.predict = lambda x, generator=None: (calls.append(x.shape[0]), real(x, generator))[1]
     obs = np.random.default_rng(0).normal(size=(3, 4)).astype(np.float32)
-    for _ in range(4):
-        policy.act(obs)
-    assert calls == [3]  # one plan for all rows, four actions executed from it
+    policy.act(obs)
+    policy.act(obs)
+    assert calls == [3]  # one plan for all rows, executed for up to 4 steps
     policy.reset(np.array([False, True, False]))
     policy.act(obs)
     assert calls == [3, 1]  # only the reset row re-plans
     policy.act(obs)
+    assert calls == [3, 1]  # rows 0 and 2 execute their 4th planned action
     policy.act(obs)
-    policy.act(obs)
-    assert calls == [3, 1, 2]  # rows 0 and 2 ran out after 4 steps
+    assert calls == [3, 1, 2]  # and re-plan together; row 1 still has actions queued
 
 
 def test_temporal_ensembling_weights_older_chunks_first(minari_dir, tmp_path):
-    pid, _ = train_and_publish("act", CONTINUOUS, hyperparameters={"chunk_size": 4, "action_horizon": 1},
+    pid, _ = train_and_publish("act", CONTINUOUS, hyperparameters={"chunk_size": 2, "action_horizon": 1},
                                d3rlpy_kwargs=TINY, steps=3, evaluate=False, zoo=tmp_path / "z", trial=0)
     plain = jz.load(pid, zoo=tmp_path / "z")
     ens = jz.load(pid, zoo=tmp_path / "z")
@@ -118,12 +118,12 @@ json.dump([p.act(o).tolist() for o in obs], open(sys.argv[4], "w"))
 
 def test_act_contract_identical_actions_after_reload_in_a_fresh_process(minari_dir, tmp_path):
     zoo = tmp_path / "zoo"
-    pid, _ = train_and_publish("act", CONTINUOUS, hyperparameters={"chunk_size": 8, "action_horizon": 2},
+    pid, _ = train_and_publish("act", CONTINUOUS, hyperparameters={"chunk_size": 8, "action_horizon": 4},
                                d3rlpy_kwargs=TINY, steps=5, evaluate=False, zoo=zoo, trial=3)
     assert pid == f"act/{CONTINUOUS}/trial-3"
     card = jz.info(pid, zoo=zoo)
     bc = card.config["backend_config"]
-    assert bc["chunk_size"] == 8 and bc["action_horizon"] == 2 and set(bc["normalizer"]) >= {"obs_mean", "act_std"}
+    assert bc["chunk_size"] == 8 and bc["action_horizon"] == 4 and set(bc["normalizer"]) >= {"obs_mean", "act_std"}
     assert card.config["hyperparameters"]["chunk_size"] == 8
     obs = np.random.default_rng(0).normal(size=(6, 3, 4)).astype(np.float32)  # 6 steps, batch 3
     np.save(tmp_path / "obs.npy", obs)
@@ -131,6 +131,102 @@ def test_act_contract_identical_actions_after_reload_in_a_fresh_process(minari_d
     here.reset()
     expected = [here.act(o) for o in obs]
     r = run_python(_FRESH, [str(tmp_path / "obs.npy"), pid, str(zoo), str(tmp_path / "out.json")])
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.loads((tmp_path / "out.json").read_text())
+    assert all(np.array_equal(np.asarray(g, dtype=np.float32), e) for g, e in zip(got, expected, strict=True))
+
+
+def test_diffusion_acts_with_its_saved_ema_and_refuses_too_many_inference_steps(minari_dir, tmp_path):
+    from jumpstart_zoo.chunked.diffusion import EMA
+
+    with pytest.raises(HyperparameterError, match=r"inference_steps' = 80: must be <= diffusion_steps \(50\)"):
+        train_chunked("diffusion", CONTINUOUS, n_steps=1,
+                      hyperparameters={"diffusion_steps": 50, "inference_steps": 80})
+    lin = torch.nn.Linear(2, 2)
+    ema = EMA(lin)
+    before = ema.model.weight.clone()
+    with torch.no_grad():
+        lin.weight.add_(1.0)
+    ema.update(lin)
+    decay = 1 - 2 ** -0.75
+    assert torch.allclose(ema.model.weight, decay * before + (1 - decay) * lin.weight)
+    small = {"batch_size": 16, "model": {"down_dims": [16, 32], "step_embed_dim": 16}}
+    hp = {"chunk_size": 8, "action_horizon": 4, "diffusion_steps": 50, "inference_steps": 20}
+    run = train_chunked("diffusion", CONTINUOUS, n_steps=20, hyperparameters=hp, fixed=small)
+    assert run.extra["ema"]["updates"] == 20
+    zoo = tmp_path / "zoo"
+    pid, _ = train_and_publish("diffusion", CONTINUOUS, hyperparameters=hp, d3rlpy_kwargs=small, steps=20,
+                               evaluate=False, zoo=zoo, trial=0)
+    from jumpstart_zoo.backends import backend_for
+
+    exported = backend_for("diffusion").export(run.algo, algorithm="diffusion", action_space={})
+    assert all(torch.equal(v, run.algo.module.state_dict()[k]) for k, v in exported.tensors.items())
+    # the artifact is trained with the same seed, so it holds the same EMA weights
+    loaded = jz.load(pid, zoo=zoo)
+    for k, v in loaded.model.state_dict().items():
+        assert torch.equal(v, exported.tensors[k]), k
+    obs = np.random.default_rng(0).normal(size=(2, 3, 4)).astype(np.float32)
+    np.save(tmp_path / "obs.npy", obs)
+    loaded.seed(7)
+    loaded.reset()
+    expected = [loaded.act(o) for o in obs]
+    code = _FRESH.replace("p.reset()", "p.seed(7); p.reset()")
+    r = run_python(code, [str(tmp_path / "obs.npy"), pid, str(zoo), str(tmp_path / "out.json")])
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.loads((tmp_path / "out.json").read_text())
+    assert all(np.array_equal(np.asarray(g, dtype=np.float32), e) for g, e in zip(got, expected, strict=True))
+
+
+def test_vqbet_codebooks_learn_in_stage_one(minari_dir):
+    from jumpstart_zoo.chunked.data import load_chunk_data
+    from jumpstart_zoo.chunked.vqbet import VQBET_DEMO, VQBeTModel, focal_loss
+
+    data, _ = load_chunk_data(CONTINUOUS)
+    torch.manual_seed(0)
+    model = VQBeTModel(4, 1, 8, **VQBET_DEMO).train()
+    book0 = model.codebooks.clone()
+    opt = torch.optim.AdamW([*model.encoder.parameters(), *model.decoder.parameters()], lr=1e-3)
+    rng = np.random.default_rng(0)
+    fixed = [torch.as_tensor(x) for x in data.at(np.arange(0, len(data), 3), 8, "zscore")]
+
+    def recon():
+        model.eval()
+        with torch.no_grad():
+            r = model.vae_loss(fixed[1], fixed[2], {})[1]["recon"]
+        model.train()
+        return r
+
+    start = recon()
+    for _ in range(300):
+        _, chunk, mask = (torch.as_tensor(x) for x in data.sample(rng, 64, 8, "zscore"))
+        loss, _ = model.loss(None, chunk, mask, {"commitment_weight": 0.25}, stage="vqvae")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert (model.codebooks - book0).abs().max() > 0.05  # the codebook vectors moved (EMA k-means)
+    assert recon() < 0.5 * start  # and the reconstruction error fell
+    logits = torch.tensor([[4.0, 0.0], [0.0, 4.0]])
+    target = torch.tensor([0, 0])
+    ce = torch.nn.functional.cross_entropy(logits, target)
+    assert focal_loss(logits, target, 0.0) == pytest.approx(float(ce))
+    assert focal_loss(logits, target, 2.0) < focal_loss(logits, target, 0.0)  # easy examples down-weighted
+
+
+@pytest.mark.parametrize("algorithm", ["vqbet", "diffusion"])
+def test_other_chunked_algorithms_train_publish_and_reload(minari_dir, tmp_path, algorithm):
+    zoo = tmp_path / "zoo"
+    fixed = {"batch_size": 16, "model": "small"}
+    pid, _ = train_and_publish(algorithm, CONTINUOUS, d3rlpy_kwargs=fixed, steps=6, evaluate=False, zoo=zoo, trial=1)
+    p = jz.load(pid, zoo=zoo)
+    assert jz.info(pid, zoo=zoo).config["backend"] == "chunked"
+    obs = np.random.default_rng(2).normal(size=(5, 2, 4)).astype(np.float32)
+    np.save(tmp_path / "obs.npy", obs)
+    p.seed(3)
+    p.reset()
+    expected = [p.act(o) for o in obs]
+    assert expected[0].shape == (2, 1) and np.isfinite(np.stack(expected)).all()
+    code = _FRESH.replace("p.reset()", "p.seed(3); p.reset()")
+    r = run_python(code, [str(tmp_path / "obs.npy"), pid, str(zoo), str(tmp_path / "out.json")])
     assert r.returncode == 0, r.stderr[-2000:]
     got = json.loads((tmp_path / "out.json").read_text())
     assert all(np.array_equal(np.asarray(g, dtype=np.float32), e) for g, e in zip(got, expected, strict=True))

@@ -23,7 +23,8 @@ __all__ = ["ALGORITHM_BACKENDS", "register_backend", "get_backend", "backend_for
 #: native implementations land.
 ALGORITHM_BACKENDS: dict[str, str] = {
     "bc": "d3rlpy", "bcp": "d3rlpy", "bcq": "d3rlpy", "cql": "d3rlpy", "dt": "d3rlpy",
-    "iql": "d3rlpy", "rebrac": "d3rlpy", "act": "chunked",
+    "iql": "d3rlpy", "rebrac": "d3rlpy", "act": "chunked", "diffusion": "chunked",
+    "vqbet": "chunked",
 }
 
 _LOADERS: dict[str, Callable[[], Backend]] = {}

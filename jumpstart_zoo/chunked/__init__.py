@@ -1,2 +1,6 @@
-"""Chunked policies (ACT; VQ-BeT and Diffusion Policy to follow) implemented in torch for state
-observations: data chunking with episode masks, models, training loop, backend, stateful policy."""
+"""Chunked policies implemented in torch for state observations.
+
+ACT, VQ-BeT and Diffusion Policy: data chunking with episode masks (``data``), the models
+(``act``, ``vqbet``, ``diffusion``, table in ``base_models``), the training loop (``train``), the
+backend (``backend``) and the stateful queue policy (``policy``).
+"""

@@ -100,7 +100,7 @@ class ACTModel(nn.Module):
         return self.head(out)
 
     def loss(self, obs: torch.Tensor, chunk: torch.Tensor, mask: torch.Tensor,
-             hp: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+             hp: dict[str, Any], stage: str = "train") -> tuple[torch.Tensor, dict[str, float]]:
         """Masked L1 + ``kl_weight`` × KL; returns ``(loss, {"l1", "kl"})``."""
         mu, logvar = self.posterior(obs, chunk, mask)
         z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)

@@ -11,11 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from ..backends.base import Backend, Exported
 from ..errors import ArtifactError, UnknownAlgorithm
 from ..policy import Policy
 from .base_models import MODELS, build_model
 from .policy import ChunkedPolicy
-from ..backends.base import Backend, Exported
 
 __all__ = ["ChunkedBackend", "ChunkedTrained"]
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 from typing import Any
 
 from .act import ACT_DEFAULTS, ACT_DEMO, ACTModel
+from .diffusion import DIFFUSION_DEFAULTS, DIFFUSION_DEMO, DiffusionModel
+from .vqbet import VQBET_DEFAULTS, VQBET_DEMO, VQBeTModel
 
 __all__ = ["MODELS", "build_model", "model_sizes"]
 
@@ -14,6 +16,20 @@ MODELS: dict[str, dict[str, Any]] = {
     "act": {"cls": ACTModel, "default": ACT_DEFAULTS, "small": ACT_DEMO, "action_mode": "zscore",
             "hyperparameters": {"learning_rate": 1e-4, "kl_weight": 10.0, "chunk_size": 8,
                                 "action_horizon": 1, "weight_decay": 1e-4, "grad_clip": 1.0}},
+    "diffusion": {"cls": DiffusionModel, "default": DIFFUSION_DEFAULTS, "small": DIFFUSION_DEMO,
+                  "action_mode": "minmax", "ema": True,
+                  "model_fields": ("diffusion_steps", "inference_steps"),
+                  "hyperparameters": {"learning_rate": 1e-4, "diffusion_steps": 100,
+                                      "inference_steps": 20, "chunk_size": 16, "action_horizon": 4,
+                                      "weight_decay": 1e-6, "grad_clip": 1.0}},
+    "vqbet": {"cls": VQBeTModel, "default": VQBET_DEFAULTS, "small": VQBET_DEMO,
+              "action_mode": "zscore",
+              "hyperparameters": {"learning_rate": 1e-3, "offset_learning_rate": 1e-3, "chunk_size": 8,
+                                  "action_horizon": 1, "vqvae_step_ratio": 0.25,
+                                  "commitment_weight": 0.25, "focal_gamma": 2.0,
+                                  "offset_loss_weight": 1.0, "primary_code_weight": 5.0,
+                                  "secondary_code_weight": 0.5, "weight_decay": 1e-4,
+                                  "grad_clip": 1.0}},
 }
 
 
@@ -37,8 +53,11 @@ def model_sizes(algorithm: str, model: str | dict[str, Any] | None) -> dict[str,
 
 
 def build_model(bc: dict[str, Any]) -> Any:
-    """An untrained model from a backend config (``algorithm``, ``obs_dim``, ``act_dim``,
-    ``chunk_size``, ``model``, plus algorithm-specific fields)."""
+    """An untrained model from a backend config.
+
+    Uses ``algorithm``, ``obs_dim``, ``act_dim``, ``chunk_size``, ``model`` and the algorithm's
+    ``model_fields``.
+    """
     spec = MODELS[bc["algorithm"]]
     extra = {k: bc[k] for k in spec.get("model_fields", ())}
     return spec["cls"](int(bc["obs_dim"]), int(bc["act_dim"]), int(bc["chunk_size"]), **bc["model"], **extra)

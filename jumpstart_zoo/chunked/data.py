@@ -1,5 +1,6 @@
-"""Training data for chunked policies: (observation, action chunk, mask) samples with
-normalization statistics that travel in the artifact.
+"""Training data for chunked policies: (observation, action chunk, mask) samples.
+
+The normalization statistics are fitted here and travel in the artifact.
 
 A sample starting at step ``t`` of an episode of length ``T`` is the observation ``o_t`` and the
 ``chunk_size`` actions ``a_t … a_{t+H-1}``; positions past the episode's end (``t + k >= T``)
@@ -94,8 +95,10 @@ class ChunkData:
 
     def sample(self, rng: np.random.Generator, batch: int, chunk: int,
                mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """A batch of normalized ``obs (B, obs_dim)``, ``chunks (B, chunk, act_dim)`` and
-        ``mask (B, chunk)`` (1 inside the episode, 0 past its end)."""
+        """A random batch: normalized ``obs (B, obs_dim)``, ``chunks (B, chunk, act_dim)``, ``mask``.
+
+        ``mask (B, chunk)`` is 1 inside the episode and 0 past its end.
+        """
         start = rng.integers(0, len(self), size=batch)
         return self.at(start, chunk, mode)
 

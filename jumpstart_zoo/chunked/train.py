@@ -22,6 +22,7 @@ from ..errors import UnknownAlgorithm
 from .backend import ChunkedTrained
 from .base_models import MODELS, build_model, model_sizes
 from .data import load_chunk_data
+from .diffusion import EMA
 
 __all__ = ["train_chunked", "CHUNKED_FIXED"]
 
@@ -32,10 +33,14 @@ CHUNKED_FIXED = ("batch_size", "model")
 def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
                   hyperparameters: dict[str, Any] | None = None,
                   fixed: dict[str, Any] | None = None, show_progress: bool = False) -> Any:
-    """Train ``algorithm`` (``act``) on a continuous-action, state-observation dataset.
+    """Train a chunked algorithm on a continuous-action, state-observation dataset.
 
     Args:
+        algorithm: ``act``, ``vqbet`` or ``diffusion``.
+        dataset: catalog dataset (continuous actions, vector observations).
         n_steps: gradient steps.
+        seed: seeds torch and the batch sampler.
+        show_progress: a tqdm bar over gradient steps.
         hyperparameters: study hyperparameters (defaults from the model table fill the rest).
         fixed: ``batch_size`` (default 256) and ``model`` (``"default"`` = LeRobot's sizes,
             ``"small"``, or a dict of sizes).
@@ -78,39 +83,56 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = build_model(bc).train()
-    opt = torch.optim.AdamW(net.parameters(), lr=float(params["learning_rate"]),
-                            weight_decay=float(params["weight_decay"]))
+    ema = EMA(net) if spec.get("ema") else None
+    # One stage (all parameters, learning_rate) unless the model defines its own (VQ-BeT).
+    stages = (net.stages(params, n_steps) if hasattr(net, "stages") else
+              [("train", n_steps, [{"params": list(net.parameters()),
+                                    "lr": float(params["learning_rate"])}])])
     metrics: list[tuple[int, dict[str, float]]] = []
     every = max(1, n_steps // 20)
     t0 = time.perf_counter()
     bar = _bar(show_progress, n_steps, f"{algorithm} on {entry.dataset}")
-    for step in range(1, n_steps + 1):
-        obs, chunk, mask = (torch.as_tensor(x) for x in data.sample(rng, batch, bc["chunk_size"],
-                                                                       bc["action_mode"]))
-        loss, parts = net.loss(obs, chunk, mask, params)
-        if not math.isfinite(float(loss)):
-            metrics.append((step, {"loss": float(loss), **parts}))
+    step, diverged = 0, False
+    for name, k, groups in stages:
+        opt = torch.optim.AdamW(groups, weight_decay=float(params["weight_decay"]))
+        trained = [p for g in groups for p in g["params"]]
+        for _ in range(k):
+            step += 1
+            obs, chunk, mask = (torch.as_tensor(x) for x in data.sample(rng, batch, bc["chunk_size"],
+                                                                           bc["action_mode"]))
+            loss, parts = net.loss(obs, chunk, mask, params, stage=name)
+            if not math.isfinite(float(loss.detach())):
+                metrics.append((step, {"loss": float(loss.detach()), **parts}))
+                diverged = True
+                break
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(trained, float(params["grad_clip"]))
+            opt.step()
+            if ema is not None:
+                ema.update(net)
+            if step % every == 0 or step == n_steps:
+                metrics.append((step, {"loss": float(loss.detach()), "stage": name, **parts}))
+            if bar is not None:
+                bar.update(1)
+        if diverged:
             break
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), float(params["grad_clip"]))
-        opt.step()
-        if step % every == 0 or step == n_steps:
-            metrics.append((step, {"loss": float(loss), **parts}))
-        if bar is not None:
-            bar.update(1)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t0
     net.eval()
+    extra: dict[str, Any] = {"model_sizes": sizes}
+    if ema is not None:  # the EMA weights are exported, evaluated and loaded
+        extra["ema"] = {"power": ema.power, "max_decay": ema.max_decay, "updates": ema.step}
     meta = minari_ds.storage.metadata
     hp = {**params, "batch_size": batch, **({"model": fixed["model"]} if "model" in fixed else {})}
     return TrainedRun(algorithm=algorithm, dataset=entry.dataset,
-                      algo=ChunkedTrained(algorithm, net, bc), data=data, hyperparameters=hp,
+                      algo=ChunkedTrained(algorithm, ema.model if ema else net, bc), data=data,
+                      hyperparameters=hp,
                       seed=seed, gradient_steps=n_steps, wall_time_s=wall,
                       dataset_sha256=content_sha256(minari_ds), env_spec=meta.get("env_spec"),
                       eval_env_spec=meta.get("eval_env_spec"),
-                      extra={"model_sizes": sizes}, fit_metrics=metrics)
+                      extra=extra, fit_metrics=metrics)
 
 
 def _bar(show: bool, total: int, desc: str) -> Any:

@@ -204,6 +204,16 @@ def import_cmd(
         console.print("ignored tables: " + ", ".join(report.ignored_tables))
 
 
+def _fixed(batch_size: int | None, model: str | None) -> dict[str, Any] | None:
+    """The run's fixed settings from ``--batch-size`` and ``--model``."""
+    from ..errors import InvalidOption
+
+    if model is not None and model not in ("default", "small"):
+        raise InvalidOption("--model", model, ["default", "small"])
+    out = {k: v for k, v in (("batch_size", batch_size), ("model", model)) if v}
+    return out or None
+
+
 def _load_params(config: Path | None, trial_params: str | None, algorithm: str) -> dict[str, Any]:
     """Hyperparameters from ``--config FILE`` (JSON or YAML) or ``--trial-params JSON``."""
     from ..errors import ArtifactError
@@ -243,6 +253,8 @@ def train_cmd(
                                               "study's budget).")] = None,
     epochs: Annotated[int | None, typer.Option("--epochs")] = None,
     batch_size: Annotated[int | None, typer.Option("--batch-size")] = None,
+    model: Annotated[str | None, typer.Option("--model", help="ACT/VQ-BeT/Diffusion model size: "
+                                              "default (LeRobot's) | small (CPU)")] = None,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     trial: Annotated[int | None, typer.Option("--trial", help="Publish as trial-<n> (default: "
                                               "seed-<seed>).")] = None,
@@ -260,7 +272,7 @@ def train_cmd(
     from ..train.pipeline import train_and_publish
 
     params = _load_params(config, trial_params, algorithm)
-    kwargs = {"batch_size": batch_size} if batch_size else None
+    kwargs = _fixed(batch_size, model)
     pid, evaluation = train_and_publish(
         algorithm, dataset, hyperparameters=params, d3rlpy_kwargs=kwargs, steps=steps,
         epochs=epochs, seed=seed, trial=trial, protocol=protocol, evaluate=not no_eval, zoo=zoo,
@@ -289,6 +301,8 @@ def sweep_cmd(
     steps: Annotated[int | None, typer.Option("--steps")] = None,
     epochs: Annotated[int | None, typer.Option("--epochs")] = None,
     batch_size: Annotated[int | None, typer.Option("--batch-size")] = None,
+    model: Annotated[str | None, typer.Option("--model", help="ACT/VQ-BeT/Diffusion model size: "
+                                              "default (LeRobot's) | small (CPU)")] = None,
     protocol: Annotated[str | None, typer.Option("--protocol")] = None,
     zoo: Annotated[str | None, typer.Option("--zoo", "-z")] = None,
     as_json: JsonOpt = False,
@@ -302,7 +316,7 @@ def sweep_cmd(
     report = sweep(algorithm, dataset, trials=trials, search=search, seed=seed, storage=storage,
                    executor=executor, ray_address=ray_address, ray_num_cpus=ray_cpus,
                    steps=steps, epochs=epochs,
-                   d3rlpy_kwargs={"batch_size": batch_size} if batch_size else None,
+                   d3rlpy_kwargs=_fixed(batch_size, model),
                    protocol=protocol, zoo=zoo, progress=not as_json)
     doc = {"study": report.study_name, "completed": report.completed, "failed": report.failed,
            "recovered": report.recovered, "best": report.best}

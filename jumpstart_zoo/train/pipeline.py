@@ -109,6 +109,11 @@ def train_run(algorithm: str, dataset: str, *, n_steps: int, seed: int,
                              show_progress=show_progress)
     from .d3rlpy_run import train
 
+    if "model" in (d3rlpy_kwargs or {}):
+        from ..errors import InvalidOption
+
+        raise InvalidOption("model", d3rlpy_kwargs["model"], ["act", "vqbet", "diffusion"],
+                            reason=f"model size presets are for the chunked algorithms, not {algorithm}")
     return train(algorithm, dataset, n_steps=n_steps, seed=seed, d3rlpy_kwargs=d3rlpy_kwargs,
                  hyperparameters=hyperparameters, show_progress=show_progress)
 

@@ -1,0 +1,188 @@
+"""Diffusion Policy (Chi et al. 2023), U-Net variant, for state observations.
+
+- A 1-D temporal convolutional U-Net over the action chunk ``(B, A, H)``: per level two
+  residual blocks (conv k=5 → GroupNorm → Mish, twice) whose first half is modulated by FiLM
+  (per-channel scale and bias from the conditioning vector), then a stride-2 down-sampling
+  conv; a middle of two residual blocks; the mirror up path with skip connections.
+- Conditioning: the z-scored observation concatenated with a sinusoidal embedding of the
+  diffusion step (through an MLP), as LeRobot's ``DiffusionConditionalUnet1d``.
+- Training: epsilon prediction, MSE over unmasked chunk steps; the ``squaredcos_cap_v2``
+  (cosine) schedule with ``diffusion_steps`` steps; actions scaled to [-1, 1].
+- Sampling: DDIM (η = 0) on ``inference_steps`` evenly spaced steps of the schedule, the
+  predicted clean chunk clipped to [-1, 1], the noise drawn from the policy's seeded generator.
+
+The training loop keeps an EMA of the weights (:class:`EMA`); the EMA weights are what is
+exported, evaluated and loaded.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+import torch
+from torch import nn
+
+__all__ = ["DiffusionModel", "DIFFUSION_DEFAULTS", "DIFFUSION_DEMO", "EMA", "cosine_alphas_cumprod"]
+
+#: LeRobot's Diffusion Policy defaults (the study's model size).
+DIFFUSION_DEFAULTS = {"down_dims": [512, 1024, 2048], "kernel_size": 5, "n_groups": 8,
+                      "step_embed_dim": 128}
+#: A small model for the demo and tests on CPU.
+DIFFUSION_DEMO = {"down_dims": [64, 128], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 32}
+
+
+def cosine_alphas_cumprod(steps: int, max_beta: float = 0.999) -> torch.Tensor:
+    """ᾱ_t of the ``squaredcos_cap_v2`` schedule (Nichol & Dhariwal), ``(steps,)`` float64."""
+    def f(t: float) -> float:
+        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    betas = [min(1 - f((i + 1) / steps) / f(i / steps), max_beta) for i in range(steps)]
+    return torch.cumprod(1.0 - torch.tensor(betas, dtype=torch.float64), dim=0)
+
+
+class _StepEmbedding(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        freq = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / (half - 1))
+        arg = t.float()[:, None] * freq[None]
+        return self.mlp(torch.cat([arg.sin(), arg.cos()], dim=-1))
+
+
+def _conv_block(cin: int, cout: int, k: int, groups: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv1d(cin, cout, k, padding=k // 2), nn.GroupNorm(groups, cout), nn.Mish())
+
+
+class _ResBlock(nn.Module):
+    """Two conv blocks; FiLM (scale, bias from the conditioning) after the first."""
+
+    def __init__(self, cin: int, cout: int, cond_dim: int, k: int, groups: int):
+        super().__init__()
+        self.block1 = _conv_block(cin, cout, k, groups)
+        self.block2 = _conv_block(cout, cout, k, groups)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
+        self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        scale, bias = self.film(cond)[..., None].chunk(2, dim=1)
+        h = self.block1(x) * scale + bias
+        return self.block2(h) + self.skip(x)
+
+
+class DiffusionModel(nn.Module):
+    """Conditional 1-D U-Net + the noise schedule; shapes as in ACT (``(B, H, A)`` chunks).
+
+    Args:
+        obs_dim, act_dim, chunk_size: sizes; ``chunk_size`` must divide by 2^(levels-1).
+        down_dims: channels per U-Net level.
+        kernel_size, n_groups, step_embed_dim: conv kernel, GroupNorm groups, step embedding.
+        diffusion_steps: training schedule length T.
+        inference_steps: DDIM steps at inference (<= T).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, chunk_size: int, *, down_dims: list[int],
+                 kernel_size: int, n_groups: int, step_embed_dim: int, diffusion_steps: int,
+                 inference_steps: int):
+        super().__init__()
+        if chunk_size % (2 ** (len(down_dims) - 1)):
+            raise ValueError(f"chunk_size {chunk_size} must divide by 2^{len(down_dims) - 1} "
+                             f"for a {len(down_dims)}-level U-Net")
+        if inference_steps > diffusion_steps:
+            raise ValueError(f"inference_steps {inference_steps} > diffusion_steps {diffusion_steps}")
+        self.act_dim, self.chunk_size = act_dim, chunk_size
+        self.diffusion_steps, self.inference_steps = diffusion_steps, inference_steps
+        self.step_embed = _StepEmbedding(step_embed_dim)
+        cond = step_embed_dim + obs_dim
+        k, g = kernel_size, n_groups
+        dims = [act_dim, *down_dims]
+        self.down = nn.ModuleList()
+        for i, (cin, cout) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+            last = i == len(down_dims) - 1
+            self.down.append(nn.ModuleList([_ResBlock(cin, cout, cond, k, g),
+                                            _ResBlock(cout, cout, cond, k, g),
+                                            nn.Identity() if last else nn.Conv1d(cout, cout, 3, 2, 1)]))
+        mid = down_dims[-1]
+        self.mid = nn.ModuleList([_ResBlock(mid, mid, cond, k, g), _ResBlock(mid, mid, cond, k, g)])
+        self.up = nn.ModuleList()
+        rev = list(reversed(down_dims))
+        for cin, cout in zip(rev[:-1], rev[1:], strict=True):
+            self.up.append(nn.ModuleList([_ResBlock(2 * cin, cout, cond, k, g),
+                                          _ResBlock(cout, cout, cond, k, g),
+                                          nn.ConvTranspose1d(cout, cout, 4, 2, 1)]))
+        self.final = nn.Sequential(_conv_block(down_dims[0], down_dims[0], k, g),
+                                   nn.Conv1d(down_dims[0], act_dim, 1))
+        self.register_buffer("alphas_cumprod", cosine_alphas_cumprod(diffusion_steps).float(),
+                             persistent=False)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Predicted noise ``(B, H, A)`` for noisy chunks ``x (B, H, A)`` at steps ``t (B,)``."""
+        cond = torch.cat([self.step_embed(t), obs], dim=-1)
+        h = x.transpose(1, 2)
+        skips = []
+        for r1, r2, down in self.down:
+            h = r2(r1(h, cond), cond)
+            skips.append(h)
+            h = down(h)
+        for r in self.mid:
+            h = r(h, cond)
+        for r1, r2, up in self.up:
+            h = r2(r1(torch.cat([h, skips.pop()], dim=1), cond), cond)
+            h = up(h)
+        return self.final(h).transpose(1, 2)
+
+    def loss(self, obs: torch.Tensor, chunk: torch.Tensor, mask: torch.Tensor,
+             hp: dict[str, Any], stage: str = "train") -> tuple[torch.Tensor, dict[str, float]]:
+        """Masked epsilon-prediction MSE; returns ``(loss, {"mse"})``."""
+        b = obs.shape[0]
+        t = torch.randint(0, self.diffusion_steps, (b,))
+        noise = torch.randn_like(chunk)
+        ab = self.alphas_cumprod[t][:, None, None]
+        noisy = ab.sqrt() * chunk + (1 - ab).sqrt() * noise
+        m = mask[..., None]
+        mse = (((self(noisy, t, obs) - noise) ** 2) * m).sum() / (m.sum() * chunk.shape[-1]).clamp_min(1.0)
+        return mse, {"mse": float(mse.detach())}
+
+    @torch.no_grad()
+    def predict(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """DDIM (η = 0) samples ``(B, H, A)`` in [-1, 1]."""
+        b = obs.shape[0]
+        ratio = self.diffusion_steps // self.inference_steps
+        steps = (torch.arange(self.inference_steps) * ratio).flip(0)
+        x = torch.randn(b, self.chunk_size, self.act_dim, generator=generator)
+        for t in steps.tolist():
+            eps = self(x, torch.full((b,), t, dtype=torch.long), obs)
+            ab = self.alphas_cumprod[t]
+            prev = t - ratio
+            ab_prev = self.alphas_cumprod[prev] if prev >= 0 else torch.tensor(1.0)
+            x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
+            x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
+        return x
+
+
+class EMA:
+    """Exponential moving average of a model's weights.
+
+    LeRobot's warm-up schedule: ``decay = min(1 − (1 + step)^−0.75, 0.9999)``.
+    """
+
+    def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999):
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.power, self.max_decay, self.step = power, max_decay, 0
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        """Blend the current weights in; buffers are copied."""
+        self.step += 1
+        decay = min(1 - (1 + self.step) ** -self.power, self.max_decay)
+        for e, p in zip(self.model.parameters(), model.parameters(), strict=True):
+            e.mul_(decay).add_(p.detach(), alpha=1 - decay)
+        for e, b in zip(self.model.buffers(), model.buffers(), strict=True):
+            e.copy_(b)

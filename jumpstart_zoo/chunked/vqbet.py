@@ -1,0 +1,164 @@
+"""VQ-BeT (Lee et al. 2024), for state observations, in two stages.
+
+**Stage 1** (the first ``vqvae_step_ratio`` of the budget): a residual VQ-VAE over action chunks.
+An MLP encodes the flattened chunk; ``n_levels`` codebooks of ``n_codes`` vectors quantize it
+residually (level 1 the *primary* code, level 2 the *secondary*); an MLP decodes the sum. The
+codebooks learn by EMA k-means updates (decay 0.99, Laplace-smoothed counts), the encoder by the
+straight-through estimator and the commitment loss (``commitment_weight``); reconstruction is
+MSE over unmasked chunk steps.
+
+**Stage 2**: the VQ-VAE is frozen. An MLP over the current observation predicts a code per level
+(focal loss with ``focal_gamma``, weighted ``primary_code_weight`` / ``secondary_code_weight``)
+and a continuous offset added to the decoded chunk (L1 to the residual the codes leave,
+``offset_loss_weight``); the offset head trains with its own ``offset_learning_rate``.
+
+Inference: the most likely code per level, decoded, plus the offset.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["VQBeTModel", "VQBET_DEFAULTS", "VQBET_DEMO", "focal_loss"]
+
+#: LeRobot-like sizes (16 codes per level, 2 levels); the observation model is an MLP.
+VQBET_DEFAULTS = {"n_codes": 16, "n_levels": 2, "embed_dim": 256, "vae_hidden": 128,
+                  "obs_hidden": 512, "decay": 0.99}
+VQBET_DEMO = {"n_codes": 16, "n_levels": 2, "embed_dim": 32, "vae_hidden": 128,
+              "obs_hidden": 128, "decay": 0.99}
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        layers.append(nn.Linear(a, b))
+        if i < len(sizes) - 2:
+            layers.append(nn.GELU())
+    return nn.Sequential(*layers)
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Mean focal loss ``−(1 − p_t)^γ log p_t`` over a batch of class logits ``(B, K)``."""
+    logp = F.log_softmax(logits, dim=-1).gather(1, target[:, None])[:, 0]
+    return (-((1 - logp.exp()) ** gamma) * logp).mean()
+
+
+class VQBeTModel(nn.Module):
+    """Residual VQ-VAE + observation model; chunks ``(B, H, A)``, observations ``(B, D)``.
+
+    Args:
+        obs_dim, act_dim, chunk_size: sizes.
+        n_codes, n_levels, embed_dim, vae_hidden, obs_hidden, decay: model sizes
+            (:data:`VQBET_DEFAULTS`); ``decay`` of the codebooks' EMA.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, chunk_size: int, *, n_codes: int, n_levels: int,
+                 embed_dim: int, vae_hidden: int, obs_hidden: int, decay: float):
+        super().__init__()
+        flat = chunk_size * act_dim
+        self.chunk_size, self.act_dim, self.n_levels, self.decay = chunk_size, act_dim, n_levels, decay
+        self.encoder = _mlp([flat, vae_hidden, vae_hidden, embed_dim])
+        self.decoder = _mlp([embed_dim, vae_hidden, vae_hidden, flat])
+        self.register_buffer("codebooks", torch.randn(n_levels, n_codes, embed_dim) * 0.1)
+        self.register_buffer("cluster_size", torch.ones(n_levels, n_codes))
+        self.register_buffer("embed_sum", self.codebooks.clone())
+        self.obs_net = _mlp([obs_dim, obs_hidden, obs_hidden])
+        self.code_heads = nn.ModuleList([nn.Linear(obs_hidden, n_codes) for _ in range(n_levels)])
+        self.offset_head = _mlp([obs_hidden + n_levels * n_codes, obs_hidden, flat])
+
+    # -- stage 1 -------------------------------------------------------------------------
+    def quantize(self, z: torch.Tensor, update: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Residual quantization of ``z (B, E)``: ``(quantized sum, codes (B, L), commit loss)``."""
+        residual, total, codes, commit = z, torch.zeros_like(z), [], z.new_zeros(())
+        for lvl in range(self.n_levels):
+            book = self.codebooks[lvl]
+            idx = torch.cdist(residual.detach(), book).argmin(dim=-1)
+            q = book[idx]
+            commit = commit + F.mse_loss(residual, q.detach())
+            if update:
+                self._ema_update(lvl, residual.detach(), idx)
+            codes.append(idx)
+            total = total + q
+            residual = residual - q.detach()
+        return total, torch.stack(codes, dim=1), commit
+
+    @torch.no_grad()
+    def _ema_update(self, lvl: int, x: torch.Tensor, idx: torch.Tensor) -> None:
+        onehot = F.one_hot(idx, self.codebooks.shape[1]).type_as(x)
+        self.cluster_size[lvl].mul_(self.decay).add_(onehot.sum(0), alpha=1 - self.decay)
+        self.embed_sum[lvl].mul_(self.decay).add_(onehot.t() @ x, alpha=1 - self.decay)
+        n = self.cluster_size[lvl].sum()
+        size = (self.cluster_size[lvl] + 1e-5) / (n + self.codebooks.shape[1] * 1e-5) * n
+        self.codebooks[lvl].copy_(self.embed_sum[lvl] / size[:, None])
+
+    def decode_codes(self, codes: torch.Tensor) -> torch.Tensor:
+        """Chunks ``(B, H, A)`` decoded from codes ``(B, L)``."""
+        q = sum(self.codebooks[lvl][codes[:, lvl]] for lvl in range(self.n_levels))
+        return self.decoder(q).view(-1, self.chunk_size, self.act_dim)
+
+    def vae_loss(self, chunk: torch.Tensor, mask: torch.Tensor,
+                 hp: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Masked reconstruction MSE + ``commitment_weight`` × commitment; EMA-updates codebooks."""
+        z = self.encoder(chunk.flatten(1))
+        q, _, commit = self.quantize(z, update=self.training)
+        z_q = z + (q - z).detach()  # straight-through
+        recon = self.decoder(z_q).view_as(chunk)
+        m = mask[..., None]
+        mse = (((recon - chunk) ** 2) * m).sum() / (m.sum() * chunk.shape[-1]).clamp_min(1.0)
+        loss = mse + float(hp.get("commitment_weight", 0.25)) * commit
+        return loss, {"recon": float(mse.detach()), "commit": float(commit.detach())}
+
+    # -- stage 2 -------------------------------------------------------------------------
+    def _heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        h = self.obs_net(obs)
+        return h, [head(h) for head in self.code_heads]
+
+    def _offset(self, h: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+        onehots = [F.one_hot(codes[:, lvl], self.codebooks.shape[1]).float() for lvl in range(self.n_levels)]
+        return self.offset_head(torch.cat([h, *onehots], dim=-1)).view(-1, self.chunk_size, self.act_dim)
+
+    def prior_loss(self, obs: torch.Tensor, chunk: torch.Tensor, mask: torch.Tensor,
+                   hp: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Focal losses on the codes + ``offset_loss_weight`` × masked L1 on the offset."""
+        with torch.no_grad():
+            _, codes, _ = self.quantize(self.encoder(chunk.flatten(1)), update=False)
+            residual = chunk - self.decode_codes(codes)
+        h, logits = self._heads(obs)
+        gamma = float(hp.get("focal_gamma", 2.0))
+        weights = [float(hp.get("primary_code_weight", 5.0)), float(hp.get("secondary_code_weight", 0.5))]
+        code_loss = sum(weights[min(lvl, 1)] * focal_loss(logits[lvl], codes[:, lvl], gamma)
+                        for lvl in range(self.n_levels))
+        m = mask[..., None]
+        err = (self._offset(h, codes) - residual).abs() * m
+        l1 = err.sum() / (m.sum() * chunk.shape[-1]).clamp_min(1.0)
+        loss = code_loss + float(hp.get("offset_loss_weight", 1.0)) * l1
+        return loss, {"code": float(code_loss.detach()), "offset_l1": float(l1.detach())}
+
+    # -- the trainer's interface ---------------------------------------------------------
+    def stages(self, hp: dict[str, Any], n_steps: int) -> list[tuple[str, int, list[dict[str, Any]]]]:
+        """``[(name, steps, optimizer param groups)]``: the VQ-VAE, then the observation model."""
+        first = max(1, int(round(float(hp.get("vqvae_step_ratio", 0.25)) * n_steps)))
+        first = min(first, n_steps - 1) if n_steps > 1 else 1
+        vae = [*self.encoder.parameters(), *self.decoder.parameters()]
+        prior = [*self.obs_net.parameters(), *self.code_heads.parameters()]
+        return [("vqvae", first, [{"params": vae, "lr": float(hp["learning_rate"])}]),
+                ("prior", n_steps - first, [
+                    {"params": prior, "lr": float(hp["learning_rate"])},
+                    {"params": list(self.offset_head.parameters()),
+                     "lr": float(hp.get("offset_learning_rate", hp["learning_rate"]))}])]
+
+    def loss(self, obs: torch.Tensor, chunk: torch.Tensor, mask: torch.Tensor, hp: dict[str, Any],
+             stage: str = "prior") -> tuple[torch.Tensor, dict[str, float]]:
+        """The loss of a training stage."""
+        return self.vae_loss(chunk, mask, hp) if stage == "vqvae" else self.prior_loss(obs, chunk, mask, hp)
+
+    @torch.no_grad()
+    def predict(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Chunks ``(B, H, A)``: the most likely code per level, decoded, plus the offset."""
+        h, logits = self._heads(obs)
+        codes = torch.stack([lg.argmax(dim=-1) for lg in logits], dim=1)
+        return self.decode_codes(codes) + self._offset(h, codes)
