@@ -22,7 +22,9 @@ EV = str(Path(sys.executable).with_name("jumpstart-eval"))
 def test_demo_sweep_plan_covers_the_study_algorithms():
     full = demo_sweeps()
     cont = {s.algorithm for s in full if s.protocol == "demo"}
-    assert cont == {"bc", "bcp", "bcq", "cql", "dt", "iql", "rebrac"}
+    assert cont == {"bc", "bcp", "bcq", "cql", "dt", "iql", "rebrac", "act", "vqbet", "diffusion"}
+    chunked = {(s.algorithm, s.dataset) for s in full if s.model == "small"}
+    assert {a for a, _ in chunked} == {"act", "vqbet", "diffusion"} and len(chunked) == 6
     assert {s.algorithm for s in full if s.protocol == "demo-atari"} == {"bc", "bcp", "bcq", "cql", "dt"}
     assert len({s.dataset for s in full if s.protocol == "demo"}) == 4
 
@@ -40,6 +42,7 @@ def test_demo_builds_a_zoo_sweeps_retrains_and_audits(tmp_path, monkeypatch):
     assert len(df) == n_trials + 5
     assert df["normalized_score"].notna().all()  # every trial was evaluated by the harness
     assert set(df[df["dataset"] == "demo-atari-breakout"]["algorithm"]) == {"bc", "bcp", "bcq", "cql", "dt"}
+    assert {"act", "vqbet", "diffusion"} <= set(df["algorithm"])
     assert "correctness bar, demo-pointmaze-umaze" in r.stdout and "FAILS" not in r.stdout
     assert "leaderboard" in r.stdout and "return 1000.0 in 1000 steps" in r.stdout
     # the Makefile's steps after the demo: baseline, evaluation with an MCAP log, audit with replay
