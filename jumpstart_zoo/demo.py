@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +60,7 @@ class DemoSweep:
     batch_size: int
     protocol: str
     model: str | None = None
+    initial: dict | None = None
 
     @property
     def fixed(self) -> dict:
@@ -79,7 +82,15 @@ CONTINUOUS_BUDGET = {"bc": (3000, 256), "bcp": (3000, 256), "bcq": (300, 128), "
 POINTMAZE_STEPS = {"bc": 1500, "bcp": 1500}
 #: ACT, VQ-BeT and Diffusion Policy (native chunked policies, "small" model sizes) on the
 #: correctness-bar datasets.
-CHUNKED_BUDGET = {"act": (1000, 64), "vqbet": (1500, 64), "diffusion": (1500, 64)}
+CHUNKED_BUDGET = {"act": (1500, 64), "vqbet": (1500, 64), "diffusion": (1500, 64)}
+#: Their sweeps start from these configurations (inside the study's space; one trial each, so a
+#: random draw such as ACT's first, learning rate 4e-4, would leave them under-trained here).
+CHUNKED_INITIAL = {
+    "act": {"learning_rate": 1e-3, "kl_weight": 10.0, "chunk_size": 8, "action_horizon": 4},
+    "vqbet": {"learning_rate": 1e-3, "offset_learning_rate": 1e-3, "chunk_size": 8, "action_horizon": 1},
+    "diffusion": {"learning_rate": 1e-3, "diffusion_steps": 50, "inference_steps": 20, "chunk_size": 8,
+                  "action_horizon": 4},
+}
 ATARI_BUDGET = {"bc": (100, 32), "bcp": (100, 32), "bcq": (100, 32), "cql": (100, 32), "dt": (20, 8)}
 P95 = ("bc", "demo-invertedpendulum-expert")
 
@@ -101,7 +112,8 @@ def demo_sweeps(quick: bool = False) -> list[DemoSweep]:
             out.append(DemoSweep(algo, ds, trials, steps, batch, "demo"))
     for ds in BAR_DATASETS:
         for algo, (steps, batch) in CHUNKED_BUDGET.items():
-            out.append(DemoSweep(algo, ds, 1, 5 if quick else steps, batch, "demo", "small"))
+            out.append(DemoSweep(algo, ds, 1, 5 if quick else steps, batch, "demo", "small",
+                                 CHUNKED_INITIAL[algo]))
     for algo, (steps, batch) in ATARI_BUDGET.items():
         out.append(DemoSweep(algo, ATARI, 1, 5 if quick else steps, batch, "demo-atari"))
     return out
@@ -161,8 +173,35 @@ def _check_bar(console: Console) -> None:
                 "between data, training, preprocessing and evaluation is wrong")
 
 
-def run_demo(out: Path | None = None, *, quick: bool = False) -> None:
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    """Worker processes for the sweeps (spawned: each imports torch afresh, one thread each)."""
+    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                               initializer=_init_worker)
+
+
+def _run_sweep(s: DemoSweep) -> tuple[float | None, int, float]:
+    """One demo sweep in a worker: ``(best score, failed trials, seconds)``."""
+    from .train.sweep import sweep
+
+    t0 = time.perf_counter()
+    report = sweep(s.algorithm, s.dataset, trials=s.trials, search="random", steps=s.steps,
+                   d3rlpy_kwargs=s.fixed, protocol=s.protocol,
+                   initial=[s.initial] if s.initial else None, progress=False)
+    return (report.best[1] if report.best else None), len(report.failed), time.perf_counter() - t0
+
+
+def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | None = None) -> None:
     """Run the demo end to end (see module docstring); prints progress and a summary.
+
+    Sweeps of different (algorithm, dataset) pairs run side by side in ``workers`` processes
+    (default: the CPU count), each with one torch thread; trials publish into the one zoo
+    (atomic, locked) and their Optuna studies share one SQLite file.
 
     Raises:
         CorrectnessBarFailed: the pipeline's correctness bar was missed.
@@ -171,7 +210,6 @@ def run_demo(out: Path | None = None, *, quick: bool = False) -> None:
     from .datasets import demo as demo_data
     from .datasets.minari_io import content_sha256
     from .train.baselines import retrain_p95
-    from .train.sweep import sweep
 
     if out is not None:
         os.environ["JUMPSTART_ZOO_HOME"] = str(Path(out).resolve())
@@ -179,6 +217,7 @@ def run_demo(out: Path | None = None, *, quick: bool = False) -> None:
     t0 = time.perf_counter()
     console.rule(f"JumpStart Zoo demo — home {zoo_home()}")
     sweeps = demo_sweeps(quick)
+    workers = max(1, workers or os.cpu_count() or 1)
     hashes = {}
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=console) as prog:
@@ -187,18 +226,17 @@ def run_demo(out: Path | None = None, *, quick: bool = False) -> None:
         for name in needed:
             hashes[name] = content_sha256(demo_data.generate(name, seed=0))
             prog.advance(task)
-        task = prog.add_task("sweeps", total=sum(s.trials for s in sweeps))
-        for s in sweeps:
-            prog.update(task, description=f"sweep {s.algorithm} on {s.dataset}")
-            t1 = time.perf_counter()
-            report = sweep(s.algorithm, s.dataset, trials=s.trials, search="random", steps=s.steps,
-                           d3rlpy_kwargs=s.fixed, protocol=s.protocol,
-                           progress=False)
-            best = f"best {report.best[1]:.3f}" if report.best else "no completed trial"
-            failed = f", {len(report.failed)} failed" if report.failed else ""
-            prog.console.print(f"  {s.algorithm}/{s.dataset}: {s.trials} trial(s) of {s.steps} "
-                               f"steps, {best}{failed} ({time.perf_counter() - t1:.0f} s)")
-            prog.advance(task, s.trials)
+        task = prog.add_task(f"sweeps ({workers} worker processes)", total=sum(s.trials for s in sweeps))
+        with _pool(workers) as pool:
+            futures = {pool.submit(_run_sweep, s): s for s in sweeps}
+            for fut in as_completed(futures):
+                s = futures[fut]
+                best, n_failed, seconds = fut.result()
+                text = f"best {best:.3f}" if best is not None else "no completed trial"
+                failed = f", {n_failed} failed" if n_failed else ""
+                prog.console.print(f"  {s.algorithm}/{s.dataset}: {s.trials} trial(s) of {s.steps} "
+                                   f"steps, {text}{failed} ({seconds:.0f} s)")
+                prog.advance(task, s.trials)
         task = prog.add_task(f"retrain p95 {P95[0]}/{P95[1]} over 5 seeds", total=1)
         p95_steps = 5 if quick else next(s.steps for s in sweeps if (s.algorithm, s.dataset) == P95)
         seeds = retrain_p95(*P95, seeds=5, steps=p95_steps, protocol="demo", show_progress=False)

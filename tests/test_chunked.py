@@ -230,3 +230,35 @@ def test_other_chunked_algorithms_train_publish_and_reload(minari_dir, tmp_path,
     assert r.returncode == 0, r.stderr[-2000:]
     got = json.loads((tmp_path / "out.json").read_text())
     assert all(np.array_equal(np.asarray(g, dtype=np.float32), e) for g, e in zip(got, expected, strict=True))
+
+
+_BAR = r"""
+import json, sys
+from jumpstart_zoo.datasets import demo
+from jumpstart_zoo.demo import CHUNKED_BUDGET, CHUNKED_INITIAL
+from jumpstart_zoo.train.pipeline import train_and_publish
+algo, ds = sys.argv[1], sys.argv[2]
+demo.generate(ds, seed=0)
+steps, batch = CHUNKED_BUDGET[algo]
+_, ev = train_and_publish(algo, ds, hyperparameters=CHUNKED_INITIAL[algo], steps=steps, protocol="demo",
+                          d3rlpy_kwargs={"batch_size": batch, "model": "small"}, show_progress=False, trial=0)
+print(json.dumps({"score": ev["normalized_score"]}))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algorithm, dataset", [
+    ("act", "demo-invertedpendulum-expert"), ("act", "demo-pointmaze-umaze"),
+    ("vqbet", "demo-invertedpendulum-expert"), ("vqbet", "demo-pointmaze-umaze"),
+    ("diffusion", "demo-pointmaze-umaze"),
+    pytest.param("diffusion", "demo-invertedpendulum-expert", marks=pytest.mark.xfail(
+        strict=True, reason="known: Diffusion Policy balances the pendulum for ~100-300 steps at "
+                            "this CPU budget (score ~0.06-0.10); see the issue-6 note")),
+])
+def test_correctness_bar_on_the_scripted_demo_data(tmp_path, algorithm, dataset):
+    """With the demo's small budget, each chunked policy copies the near-deterministic experts."""
+    env = {"MINARI_DATASETS_PATH": str(tmp_path / "minari"), "JUMPSTART_ZOO_HOME": str(tmp_path / "home")}
+    r = run_python(_BAR, [algorithm, dataset], env=env, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    score = json.loads(r.stdout.strip().splitlines()[-1])["score"]
+    assert score > 0.5, f"{algorithm} on {dataset}: normalized score {score:.3f}"

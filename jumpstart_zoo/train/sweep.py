@@ -24,7 +24,7 @@ from typing import Any
 from .. import catalog, search_spaces
 from ..errors import InvalidOption
 from ..paths import zoo_home
-from .hyperparameters import HyperparameterError, check_constraints
+from .hyperparameters import HyperparameterError, check_constraints, validate
 
 __all__ = ["SweepReport", "default_storage", "suggest", "sweep"]
 
@@ -129,6 +129,7 @@ def sweep(
     zoo: str | Path | None = None,
     progress: bool = True,
     executor: str = "local",
+    initial: list[dict[str, Any]] | None = None,
     ray_address: str | None = None,
     ray_num_cpus: int | None = None,
 ) -> SweepReport:
@@ -151,6 +152,8 @@ def sweep(
         executor: ``"local"`` (trials in this process) or ``"ray"`` (Ray Tune + OptunaSearch).
         ray_address: Ray cluster address for ``executor="ray"``; None starts a local Ray.
         ray_num_cpus: CPUs of that local Ray (default: all).
+        initial: configurations to evaluate first (Optuna ``enqueue_trial``, only while the
+            study has no trials), e.g. a known-good default; validated before anything runs.
 
     Raises:
         UnknownAlgorithm, DatasetNotFound, ValueError: bad input, before any trial runs.
@@ -175,11 +178,18 @@ def sweep(
     sampler = (optuna.samplers.TPESampler(seed=seed) if search == "tpe"
                else optuna.samplers.RandomSampler(seed=seed))
     name = study_name or f"{algorithm}/{entry.dataset}/{search}"
-    rdb = optuna.storages.RDBStorage(storage or default_storage())
+    url = storage or default_storage()
+    # SQLite: wait for other writers (parallel sweeps share one file) instead of failing at 5 s.
+    engine = {"connect_args": {"timeout": 120}} if url.startswith("sqlite") else None
+    rdb = optuna.storages.RDBStorage(url, engine_kwargs=engine)
     study = optuna.create_study(study_name=name, storage=rdb, sampler=sampler,
                                 direction="maximize", load_if_exists=True)
     report = SweepReport(study_name=name)
     _settle_stale(study, rdb, algorithm, entry.dataset, zoo, report)
+    if initial and not study.get_trials(deepcopy=False):
+        for params in initial:
+            validate(algorithm, entry.action_space, params)
+            study.enqueue_trial(params)
     finished_states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL)
 
     def n_finished() -> int:

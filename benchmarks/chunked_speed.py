@@ -1,0 +1,98 @@
+"""Chunked policies on CPU: training gradient steps/s and harness inference cost, beside BC.
+
+1. Training: gradient steps/s of ACT, VQ-BeT and Diffusion Policy at the study's default model
+   sizes (LeRobot's) and at the demo's ``small`` sizes, on the demo InvertedPendulum expert data
+   (batch 64, chunk 8), measured over ``--steps`` steps after 3 warm-up steps; BC (d3rlpy,
+   batch 64) in the same run for scale.
+2. Inference: milliseconds per environment step of ``policy.act`` at batch 100 (the harness's
+   vectorized batch) for ``action_horizon`` 1 and 4, averaged over ``--act-steps`` steps from
+   fresh queues, with BC's cost in the same run. With horizon 4 a chunked policy re-plans every
+   fourth step, so its per-step cost is about a quarter of horizon 1's.
+
+Usage: python benchmarks/chunked_speed.py [--steps 20] [--act-steps 40]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--act-steps", type=int, default=40)
+    args = parser.parse_args()
+    import torch
+
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ.setdefault("JUMPSTART_ZOO_HOME", str(Path(tmp) / "home"))
+        from jumpstart_zoo.chunked.train import train_chunked
+        from jumpstart_zoo.datasets import demo
+        from jumpstart_zoo.train.d3rlpy_run import export_run, quiet_d3rlpy, train
+        from jumpstart_zoo.train.pipeline import train_and_publish
+
+        import jumpstart_zoo as jz
+
+        quiet_d3rlpy()
+        name = "demo-invertedpendulum-expert"
+        demo.generate(name)
+        rows = []
+        t0 = time.perf_counter()
+        train("bc", name, n_steps=3, seed=0, d3rlpy_kwargs={"batch_size": 64})
+        t1 = time.perf_counter()
+        train("bc", name, n_steps=3 + args.steps, seed=0, d3rlpy_kwargs={"batch_size": 64})
+        t2 = time.perf_counter()
+        rows.append({"algorithm": "bc", "size": "d3rlpy default",
+                     "steps_per_s": args.steps / max((t2 - t1) - (t1 - t0), 1e-9)})
+        hps = {"act": {"chunk_size": 8}, "vqbet": {"chunk_size": 8},
+               "diffusion": {"chunk_size": 8, "diffusion_steps": 100, "inference_steps": 20}}
+        for algo, hp in hps.items():
+            for size in ("default", "small"):
+                fixed = {"batch_size": 64, "model": size}
+                warm = train_chunked(algo, name, n_steps=3, hyperparameters=hp, fixed=fixed)
+                full = train_chunked(algo, name, n_steps=3 + args.steps, hyperparameters=hp, fixed=fixed)
+                rate = args.steps / max(full.wall_time_s - warm.wall_time_s, 1e-9)
+                rows.append({"algorithm": algo, "size": size, "steps_per_s": rate})
+        print(json.dumps({"training": rows}, indent=1))
+
+        torch.set_num_threads(1)  # as in the harness
+        obs = np.random.default_rng(0).normal(size=(100, 4)).astype(np.float32)
+        zoo = Path(tmp) / "zoo"
+        bc_run = train("bc", name, n_steps=3, seed=0, d3rlpy_kwargs={"batch_size": 64})
+        jz.publish(export_run(bc_run, Path(tmp) / "bc-run"), zoo=zoo)
+        timing = [{"algorithm": "bc", "action_horizon": None,
+                   "ms_per_step": _act_ms(jz.load(f"bc/{name}/seed-0", zoo=zoo), obs, args.act_steps)}]
+        for algo, hp in hps.items():
+            for horizon in (1, 4):
+                pid, _ = train_and_publish(algo, name, hyperparameters={**hp, "action_horizon": horizon},
+                                           d3rlpy_kwargs={"batch_size": 64, "model": "default"},
+                                           steps=2, evaluate=False, zoo=zoo, trial=horizon,
+                                           show_progress=False)
+                timing.append({"algorithm": algo, "action_horizon": horizon, "model": "default",
+                               "ms_per_step": _act_ms(jz.load(pid, zoo=zoo), obs, args.act_steps)})
+        base = timing[0]["ms_per_step"]
+        for t in timing:
+            t["vs_bc"] = t["ms_per_step"] / base
+        print(json.dumps({"inference_batch_100": timing}, indent=1))
+
+
+def _act_ms(policy, obs: np.ndarray, steps: int) -> float:
+    policy.reset()
+    policy.act(obs)  # warm-up (and first plan)
+    policy.reset()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        policy.act(obs)
+    return (time.perf_counter() - t0) / steps * 1000
+
+
+if __name__ == "__main__":
+    main()
