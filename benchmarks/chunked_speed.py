@@ -34,12 +34,11 @@ def main() -> None:
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     with tempfile.TemporaryDirectory() as tmp:
         os.environ.setdefault("JUMPSTART_ZOO_HOME", str(Path(tmp) / "home"))
+        import jumpstart_zoo as jz
         from jumpstart_zoo.chunked.train import train_chunked
         from jumpstart_zoo.datasets import demo
         from jumpstart_zoo.train.d3rlpy_run import export_run, quiet_d3rlpy, train
         from jumpstart_zoo.train.pipeline import train_and_publish
-
-        import jumpstart_zoo as jz
 
         quiet_d3rlpy()
         name = "demo-invertedpendulum-expert"

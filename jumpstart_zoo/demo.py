@@ -227,7 +227,11 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
             hashes[name] = content_sha256(demo_data.generate(name, seed=0))
             prog.advance(task)
         task = prog.add_task(f"sweeps ({workers} worker processes)", total=sum(s.trials for s in sweeps))
-        with _pool(workers) as pool:
+        from .train.sweep import default_storage, open_storage
+
+        open_storage(default_storage())  # create the schema once, before the workers race on it
+        pool = _pool(workers)
+        try:
             futures = {pool.submit(_run_sweep, s): s for s in sweeps}
             for fut in as_completed(futures):
                 s = futures[fut]
@@ -237,6 +241,11 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
                 prog.console.print(f"  {s.algorithm}/{s.dataset}: {s.trials} trial(s) of {s.steps} "
                                    f"steps, {text}{failed} ({seconds:.0f} s)")
                 prog.advance(task, s.trials)
+                prog.console.file.flush()
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)  # stop queued sweeps; running ones end
+            raise
+        pool.shutdown(wait=True)
         task = prog.add_task(f"retrain p95 {P95[0]}/{P95[1]} over 5 seeds", total=1)
         p95_steps = 5 if quick else next(s.steps for s in sweeps if (s.algorithm, s.dataset) == P95)
         seeds = retrain_p95(*P95, seeds=5, steps=p95_steps, protocol="demo", show_progress=False)

@@ -26,7 +26,7 @@ from ..errors import InvalidOption
 from ..paths import zoo_home
 from .hyperparameters import HyperparameterError, check_constraints, validate
 
-__all__ = ["SweepReport", "default_storage", "suggest", "sweep"]
+__all__ = ["SweepReport", "default_storage", "open_storage", "suggest", "sweep"]
 
 SEARCHES = ("tpe", "random")
 #: Consecutive sampled configurations that violate a constraint before the sweep gives up.
@@ -58,6 +58,20 @@ def default_storage() -> str:
     path = zoo_home() / "sweeps.db"
     path.parent.mkdir(parents=True, exist_ok=True)
     return f"sqlite:///{path}"
+
+
+def open_storage(url: str, engine_kwargs: dict[str, Any] | None = None) -> Any:
+    """An Optuna RDB storage, tolerating another process that creates the schema at the same time.
+
+    Two sweeps started together on a fresh SQLite file race on Optuna's version table.
+    """
+    import optuna
+    import sqlalchemy.exc
+
+    try:
+        return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
+    except sqlalchemy.exc.IntegrityError:  # the other process won: the schema exists now
+        return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
 
 
 def suggest(trial: Any, algorithm: str, action_kind: str) -> dict[str, Any]:
@@ -181,7 +195,7 @@ def sweep(
     url = storage or default_storage()
     # SQLite: wait for other writers (parallel sweeps share one file) instead of failing at 5 s.
     engine = {"connect_args": {"timeout": 120}} if url.startswith("sqlite") else None
-    rdb = optuna.storages.RDBStorage(url, engine_kwargs=engine)
+    rdb = open_storage(url, engine)
     study = optuna.create_study(study_name=name, storage=rdb, sampler=sampler,
                                 direction="maximize", load_if_exists=True)
     report = SweepReport(study_name=name)
