@@ -257,7 +257,8 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
     _leaderboard_table(console)
     _check_bar(console)
 
-    pid = f"{P95[0]}/{P95[1]}/p95"
+    # --quick retrains p95 for 5 steps only: roll out the best trial there instead
+    pid = f"{P95[0]}/{P95[1]}/{'best' if quick else 'p95'}"
     policy = api.load(pid)
     entry = catalog.get(P95[1])
     ret, steps = _rollout(policy, entry.env_id, seed=12345)
