@@ -2,11 +2,12 @@
 
 1. Training: gradient steps/s of ACT, VQ-BeT and Diffusion Policy at the study's default model
    sizes (LeRobot's) and at the demo's ``small`` sizes, on the demo InvertedPendulum expert data
-   (batch 64, chunk 8), measured over ``--steps`` steps after 3 warm-up steps; BC (d3rlpy,
-   batch 64) in the same run for scale.
+   (batch 64, chunk 8), measured over ``--steps`` steps after 3 warm-up steps (BC's rate:
+   ``benchmarks/train_overhead.py``).
 2. Inference: milliseconds per environment step of ``policy.act`` at batch 100 (the harness's
    vectorized batch) for ``action_horizon`` 1 and 4, averaged over ``--act-steps`` steps from
-   fresh queues, with BC's cost in the same run. With horizon 4 a chunked policy re-plans every
+   fresh queues, one torch thread (as in the harness), ``small`` models (Diffusion: 20 DDIM
+   steps), with BC's cost in the same run. With horizon 4 a chunked policy re-plans every
    fourth step, so its per-step cost is about a quarter of horizon 1's.
 
 Usage: python benchmarks/chunked_speed.py [--steps 20] [--act-steps 40]
@@ -44,13 +45,8 @@ def main() -> None:
         name = "demo-invertedpendulum-expert"
         demo.generate(name)
         rows = []
-        t0 = time.perf_counter()
-        train("bc", name, n_steps=3, seed=0, d3rlpy_kwargs={"batch_size": 64})
-        t1 = time.perf_counter()
-        train("bc", name, n_steps=3 + args.steps, seed=0, d3rlpy_kwargs={"batch_size": 64})
-        t2 = time.perf_counter()
-        rows.append({"algorithm": "bc", "size": "d3rlpy default",
-                     "steps_per_s": args.steps / max((t2 - t1) - (t1 - t0), 1e-9)})
+        # BC's training rate is measured by benchmarks/train_overhead.py (a warm/full difference
+        # of d3rlpy's fit times is below timer resolution at these step counts).
         hps = {"act": {"chunk_size": 8}, "vqbet": {"chunk_size": 8},
                "diffusion": {"chunk_size": 8, "diffusion_steps": 100, "inference_steps": 20}}
         for algo, hp in hps.items():
@@ -72,10 +68,10 @@ def main() -> None:
         for algo, hp in hps.items():
             for horizon in (1, 4):
                 pid, _ = train_and_publish(algo, name, hyperparameters={**hp, "action_horizon": horizon},
-                                           d3rlpy_kwargs={"batch_size": 64, "model": "default"},
+                                           d3rlpy_kwargs={"batch_size": 64, "model": "small"},
                                            steps=2, evaluate=False, zoo=zoo, trial=horizon,
                                            show_progress=False)
-                timing.append({"algorithm": algo, "action_horizon": horizon, "model": "default",
+                timing.append({"algorithm": algo, "action_horizon": horizon, "model": "small",
                                "ms_per_step": _act_ms(jz.load(pid, zoo=zoo), obs, args.act_steps)})
         base = timing[0]["ms_per_step"]
         for t in timing:
