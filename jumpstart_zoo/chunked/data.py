@@ -121,6 +121,7 @@ def load_chunk_data(dataset: str) -> tuple[ChunkData, Any]:
             (the chunked policies here are for continuous control from state).
     """
     from .. import catalog
+    from ..datasets.convert import action_space_doc
     from ..datasets.minari_io import load_dataset
     from ..errors import UnknownAlgorithm
     from ..preprocessing import default_recipe
@@ -145,9 +146,5 @@ def load_chunk_data(dataset: str) -> tuple[ChunkData, Any]:
         act_parts.append(a)
         ends.append(np.full(len(a), total, dtype=np.int64))
     obs, actions = np.concatenate(obs_parts), np.concatenate(act_parts)
-    space = ds.action_space
-    action_space = {"type": "box", "shape": list(space.shape),
-                    "low": np.asarray(space.low, dtype=np.float64).tolist(),
-                    "high": np.asarray(space.high, dtype=np.float64).tolist()}
     return ChunkData(obs, actions, np.concatenate(ends), Normalizer.fit(obs, actions), recipe,
-                     action_space), ds
+                     action_space_doc(ds.action_space)), ds

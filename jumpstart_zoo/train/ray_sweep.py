@@ -38,21 +38,16 @@ def _ray_trial(config: dict[str, Any], *, job: dict[str, Any]) -> None:
     from ray import tune
 
     from ..registry.publish import record_failed_run
-    from .pipeline import train_and_publish
+    from .sweep import run_trial
 
     torch.set_num_threads(1)
     params = dict(config)
     number = int(params.pop(TRIAL_NUMBER_KEY))
     algorithm, dataset = job["algorithm"], job["dataset"]
     try:
-        _, evaluation = train_and_publish(
-            algorithm, dataset, hyperparameters=params, d3rlpy_kwargs=job["d3rlpy_kwargs"],
-            steps=job["steps"], epochs=job["epochs"], seed=job["seed"], trial=number,
-            search=job["search"], protocol=job["protocol"], zoo=job["zoo"], overwrite=True,
-            show_progress=False)
-        score = None if evaluation is None else evaluation.get("normalized_score")
-        if score is None:
-            raise RuntimeError("the run was not evaluated (no evaluator plugin installed)")
+        score = run_trial(algorithm, dataset, params, number, steps=job["steps"],
+                          epochs=job["epochs"], d3rlpy_kwargs=job["d3rlpy_kwargs"], seed=job["seed"],
+                          search=job["search"], protocol=job["protocol"], zoo=job["zoo"])
     except Exception as exc:
         reason = f"{type(exc).__name__}: {exc}"
         record_failed_run(job["zoo"], f"{algorithm}/{dataset}/trial-{number}", hyperparameters=params,

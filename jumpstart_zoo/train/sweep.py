@@ -26,7 +26,7 @@ from ..errors import InvalidOption
 from ..paths import zoo_home
 from .hyperparameters import HyperparameterError, check_constraints, validate
 
-__all__ = ["SweepReport", "default_storage", "open_storage", "suggest", "sweep"]
+__all__ = ["SweepReport", "default_storage", "open_storage", "run_trial", "suggest", "sweep"]
 
 SEARCHES = ("tpe", "random")
 #: Consecutive sampled configurations that violate a constraint before the sweep gives up.
@@ -104,6 +104,28 @@ class DefineByRun:
         return {"_trial_number": trial.number}
 
 
+def run_trial(algorithm: str, dataset: str, params: dict[str, Any], number: int, *,
+              steps: int | None, epochs: int | None, d3rlpy_kwargs: dict[str, Any] | None,
+              seed: int, search: str, protocol: str | None, zoo: str | Path | None) -> float:
+    """Train, evaluate and publish trial ``number`` as ``<algo>/<dataset>/trial-<number>``.
+
+    Both executors run a trial through here. Returns its normalized score.
+
+    Raises:
+        RuntimeError: no evaluator plugin scored the run; whatever training raises.
+    """
+    from .pipeline import train_and_publish
+
+    _, evaluation = train_and_publish(
+        algorithm, dataset, hyperparameters=params, d3rlpy_kwargs=d3rlpy_kwargs, steps=steps,
+        epochs=epochs, seed=seed, trial=number, search=search, protocol=protocol, zoo=zoo,
+        overwrite=True, show_progress=False)
+    score = None if evaluation is None else evaluation.get("normalized_score")
+    if score is None:
+        raise RuntimeError("the run was not evaluated (no evaluator plugin installed)")
+    return float(score)
+
+
 def _settle_stale(study: Any, storage: Any, algorithm: str, dataset: str, zoo: Any,
                   report: SweepReport) -> None:
     """Trials left RUNNING by a killed sweep: complete them from the zoo, or mark them failed."""
@@ -176,7 +198,6 @@ def sweep(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from ..registry.publish import record_failed_run
-    from .pipeline import train_and_publish
 
     entry = catalog.get(dataset)
     if search not in SEARCHES:
@@ -242,14 +263,10 @@ def sweep(
             invalid = 0
             pid = f"{algorithm}/{entry.dataset}/trial-{trial.number}"
             try:
-                _, evaluation = train_and_publish(
-                    algorithm, entry.dataset, hyperparameters=params, d3rlpy_kwargs=d3rlpy_kwargs,
-                    steps=steps, epochs=epochs, seed=seed, trial=trial.number, search=search,
-                    protocol=protocol, zoo=zoo, overwrite=True, show_progress=False)
-                score = None if evaluation is None else evaluation.get("normalized_score")
-                if score is None:
-                    raise RuntimeError("the run was not evaluated (no evaluator plugin installed)")
-                study.tell(trial, float(score))
+                score = run_trial(algorithm, entry.dataset, params, trial.number, steps=steps,
+                                  epochs=epochs, d3rlpy_kwargs=d3rlpy_kwargs, seed=seed,
+                                  search=search, protocol=protocol, zoo=zoo)
+                study.tell(trial, score)
                 report.completed.append(trial.number)
             except (HyperparameterError, KeyboardInterrupt):
                 raise
