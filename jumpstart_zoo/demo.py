@@ -88,8 +88,11 @@ CHUNKED_BUDGET = {"act": (1500, 64), "vqbet": (1500, 64), "diffusion": (1500, 64
 CHUNKED_INITIAL = {
     "act": {"learning_rate": 1e-3, "kl_weight": 10.0, "chunk_size": 8, "action_horizon": 4},
     "vqbet": {"learning_rate": 1e-3, "offset_learning_rate": 1e-3, "chunk_size": 8, "action_horizon": 1},
+    # Horizon 1: the pendulum expert's later chunk actions are mostly its noise (a_{t+1} given
+    # s_t has std 0.090 against 0.094 unconditioned); a sampler that executes 4 of them plays
+    # that noise open-loop (0.48 against 0.78 at horizon 1, 1500 steps).
     "diffusion": {"learning_rate": 1e-3, "diffusion_steps": 50, "inference_steps": 20, "chunk_size": 8,
-                  "action_horizon": 4},
+                  "action_horizon": 1},
 }
 ATARI_BUDGET = {"bc": (100, 32), "bcp": (100, 32), "bcq": (100, 32), "cql": (100, 32), "dt": (20, 8)}
 P95 = ("bc", "demo-invertedpendulum-expert")

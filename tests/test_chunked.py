@@ -39,6 +39,26 @@ def test_chunks_stay_inside_their_episode_and_mask_the_rest():
     assert np.allclose(raw[0, 2:], 3)  # padded with the episode's last action, never 4 (next episode)
 
 
+def test_observation_scaling_follows_the_model_and_travels_in_the_artifact(minari_dir):
+    data = _data()
+    norm = data.normalizer
+    obs, _, _ = data.at(np.array([0, 9]), 2, "zscore", "minmax")
+    assert np.allclose(obs, [[-1, -1, -1], [1, 1, 1]])  # the data's range maps onto [-1, 1]
+    z, _, _ = data.at(np.array([0]), 2, "zscore")
+    assert np.allclose(z, (0 - 4.5) / np.arange(10).std())
+    # artifacts written before obs_min/obs_max were stored still load (and were z-scored)
+    old = {k: v for k, v in norm.to_dict().items() if k not in ("obs_min", "obs_max")}
+    assert np.allclose(Normalizer.from_dict(old).obs(np.zeros((1, 3))), norm.obs(np.zeros((1, 3))))
+    with pytest.raises(ValueError, match="no observation range"):
+        Normalizer.from_dict(old).obs(np.zeros((1, 3)), "minmax")
+    small = {"batch_size": 16, "model": {"down_dims": [16, 32], "step_embed_dim": 16}}
+    hp = {"chunk_size": 8, "action_horizon": 1, "diffusion_steps": 50, "inference_steps": 20}
+    bc = train_chunked("diffusion", CONTINUOUS, n_steps=1, hyperparameters=hp, fixed=small).algo.backend_config
+    assert bc["obs_mode"] == "minmax" and len(bc["normalizer"]["obs_min"]) == bc["obs_dim"]
+    act = train_chunked("act", CONTINUOUS, n_steps=1, fixed=TINY).algo.backend_config
+    assert act["obs_mode"] == "zscore"
+
+
 def test_masked_steps_do_not_reach_the_loss():
     torch.manual_seed(0)
     model = ACTModel(3, 2, 4, **ACT_DEMO).eval()  # eval: no dropout, so two calls are comparable
@@ -250,10 +270,7 @@ print(json.dumps({"score": ev["normalized_score"]}))
 @pytest.mark.parametrize("algorithm, dataset", [
     ("act", "demo-invertedpendulum-expert"), ("act", "demo-pointmaze-umaze"),
     ("vqbet", "demo-invertedpendulum-expert"), ("vqbet", "demo-pointmaze-umaze"),
-    ("diffusion", "demo-pointmaze-umaze"),
-    pytest.param("diffusion", "demo-invertedpendulum-expert", marks=pytest.mark.xfail(
-        strict=True, reason="known: Diffusion Policy balances the pendulum for ~100-300 steps at "
-                            "this CPU budget (score ~0.06-0.10); see the issue-6 note")),
+    ("diffusion", "demo-invertedpendulum-expert"), ("diffusion", "demo-pointmaze-umaze"),
 ])
 def test_correctness_bar_on_the_scripted_demo_data(tmp_path, algorithm, dataset):
     """With the demo's small budget, each chunked policy copies the near-deterministic experts."""

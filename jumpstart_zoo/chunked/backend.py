@@ -2,7 +2,7 @@
 
 ``backend_config`` (in config.json) holds everything that rebuilds the module and its
 inputs/outputs: the algorithm, the model sizes, ``obs_dim``/``act_dim``, ``chunk_size``,
-``action_horizon``, the action normalization mode and the fitted normalizer. Tensors are the
+``action_horizon``, the observation and action normalization modes and the fitted normalizer. Tensors are the
 module's ``state_dict`` (for Diffusion Policy: the EMA weights it acts with).
 """
 

@@ -11,19 +11,21 @@ from .vqbet import VQBET_DEFAULTS, VQBET_DEMO, VQBeTModel
 __all__ = ["MODELS", "build_model", "model_sizes"]
 
 #: algorithm → model class, the study's sizes (``default``), CPU-demo sizes (``small``), the
-#: action normalization the model works in, and hyperparameters used when a run gives none.
+#: observation and action normalizations the model works in (LeRobot's mappings: ACT mean/std;
+#: Diffusion Policy min/max for both), and hyperparameters used when a run gives none.
 MODELS: dict[str, dict[str, Any]] = {
-    "act": {"cls": ACTModel, "default": ACT_DEFAULTS, "small": ACT_DEMO, "action_mode": "zscore",
+    "act": {"cls": ACTModel, "default": ACT_DEFAULTS, "small": ACT_DEMO, "obs_mode": "zscore",
+            "action_mode": "zscore",
             "hyperparameters": {"learning_rate": 1e-4, "kl_weight": 10.0, "chunk_size": 8,
                                 "action_horizon": 1, "weight_decay": 1e-4, "grad_clip": 1.0}},
     "diffusion": {"cls": DiffusionModel, "default": DIFFUSION_DEFAULTS, "small": DIFFUSION_DEMO,
-                  "action_mode": "minmax", "ema": True,
+                  "obs_mode": "minmax", "action_mode": "minmax", "ema": True,
                   "model_fields": ("diffusion_steps", "inference_steps"),
                   "hyperparameters": {"learning_rate": 1e-4, "diffusion_steps": 100,
                                       "inference_steps": 20, "chunk_size": 16, "action_horizon": 4,
                                       "weight_decay": 1e-6, "grad_clip": 1.0}},
     "vqbet": {"cls": VQBeTModel, "default": VQBET_DEFAULTS, "small": VQBET_DEMO,
-              "action_mode": "zscore",
+              "obs_mode": "zscore", "action_mode": "zscore",
               "hyperparameters": {"learning_rate": 1e-3, "offset_learning_rate": 1e-3, "chunk_size": 8,
                                   "action_horizon": 1, "vqvae_step_ratio": 0.25,
                                   "commitment_weight": 0.25, "focal_gamma": 2.0,

@@ -20,12 +20,19 @@ __all__ = ["Normalizer", "ChunkData", "load_chunk_data"]
 
 @dataclass
 class Normalizer:
-    """Observation z-scoring and action scaling, fitted on the training data.
+    """Observation and action scaling, fitted on the training data.
+
+    Each model states its modes (``obs_mode``, ``action_mode`` in the model table), as LeRobot's
+    normalization mappings do: ``"zscore"`` (mean/std; ACT, VQ-BeT) or ``"minmax"`` (to [-1, 1];
+    Diffusion Policy, whose FiLM layers apply Mish to the observation: z-scores reach Mish's
+    saturated, non-monotonic region below -1.2 and lose the sign of the state there).
 
     Attributes:
         obs_mean, obs_std: ``(obs_dim,)``; std floored at 1e-6.
-        act_mean, act_std: ``(act_dim,)`` for z-scored actions (ACT, VQ-BeT).
-        act_min, act_max: ``(act_dim,)`` for actions scaled to [-1, 1] (Diffusion Policy).
+        act_mean, act_std: ``(act_dim,)``.
+        act_min, act_max: ``(act_dim,)``.
+        obs_min, obs_max: ``(obs_dim,)``; ``None`` in artifacts written before they were stored
+            (those were all ``zscore``).
     """
 
     obs_mean: np.ndarray
@@ -34,33 +41,41 @@ class Normalizer:
     act_std: np.ndarray
     act_min: np.ndarray
     act_max: np.ndarray
+    obs_min: np.ndarray | None = None
+    obs_max: np.ndarray | None = None
+
+    _KEYS = ("obs_mean", "obs_std", "act_mean", "act_std", "act_min", "act_max", "obs_min", "obs_max")
 
     @classmethod
     def fit(cls, obs: np.ndarray, actions: np.ndarray) -> Normalizer:
         """Statistics of ``obs (N, obs_dim)`` and ``actions (N, act_dim)``."""
         return cls(obs.mean(0), np.maximum(obs.std(0), 1e-6), actions.mean(0),
-                   np.maximum(actions.std(0), 1e-6), actions.min(0), actions.max(0))
+                   np.maximum(actions.std(0), 1e-6), actions.min(0), actions.max(0),
+                   obs.min(0), obs.max(0))
 
     def to_dict(self) -> dict[str, list[float]]:
         """JSON-able (stored in config.json's backend config)."""
         return {k: np.asarray(getattr(self, k), dtype=np.float64).tolist()
-                for k in ("obs_mean", "obs_std", "act_mean", "act_std", "act_min", "act_max")}
+                for k in self._KEYS if getattr(self, k) is not None}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Normalizer:
         """Inverse of :meth:`to_dict`."""
         return cls(**{k: np.asarray(v, dtype=np.float32) for k, v in d.items()})
 
-    def obs(self, x: np.ndarray) -> np.ndarray:
-        """Z-scored observations."""
-        return ((x - self.obs_mean) / self.obs_std).astype(np.float32)
+    def obs(self, x: np.ndarray, mode: str = "zscore") -> np.ndarray:
+        """Observations in model space: ``"zscore"`` or ``"minmax"`` ([-1, 1] on the data's range)."""
+        if mode == "zscore":
+            return ((x - self.obs_mean) / self.obs_std).astype(np.float32)
+        if self.obs_min is None or self.obs_max is None:
+            raise ValueError("this normalizer has no observation range (obs_min/obs_max)")
+        return _to_unit(x, self.obs_min, self.obs_max)
 
     def actions(self, a: np.ndarray, mode: str) -> np.ndarray:
         """Actions in model space: ``"zscore"`` or ``"minmax"`` ([-1, 1])."""
         if mode == "zscore":
             return ((a - self.act_mean) / self.act_std).astype(np.float32)
-        span = np.maximum(self.act_max - self.act_min, 1e-6)
-        return (2.0 * (a - self.act_min) / span - 1.0).astype(np.float32)
+        return _to_unit(a, self.act_min, self.act_max)
 
     def unactions(self, a: np.ndarray, mode: str) -> np.ndarray:
         """Inverse of :meth:`actions`."""
@@ -68,6 +83,12 @@ class Normalizer:
             return (a * self.act_std + self.act_mean).astype(np.float32)
         span = np.maximum(self.act_max - self.act_min, 1e-6)
         return ((a + 1.0) / 2.0 * span + self.act_min).astype(np.float32)
+
+
+def _to_unit(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """``x`` mapped from [low, high] to [-1, 1] (a constant dimension maps to -1)."""
+    span = np.maximum(high - low, 1e-6)
+    return (2.0 * (x - low) / span - 1.0).astype(np.float32)
 
 
 @dataclass
@@ -93,16 +114,18 @@ class ChunkData:
     def __len__(self) -> int:
         return int(self.obs.shape[0])
 
-    def sample(self, rng: np.random.Generator, batch: int, chunk: int,
-               mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def sample(self, rng: np.random.Generator, batch: int, chunk: int, mode: str,
+               obs_mode: str = "zscore") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A random batch: normalized ``obs (B, obs_dim)``, ``chunks (B, chunk, act_dim)``, ``mask``.
 
-        ``mask (B, chunk)`` is 1 inside the episode and 0 past its end.
+        ``mode``/``obs_mode`` are the action/observation normalizations. ``mask (B, chunk)`` is 1
+        inside the episode and 0 past its end.
         """
         start = rng.integers(0, len(self), size=batch)
-        return self.at(start, chunk, mode)
+        return self.at(start, chunk, mode, obs_mode)
 
-    def at(self, start: np.ndarray, chunk: int, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def at(self, start: np.ndarray, chunk: int, mode: str,
+           obs_mode: str = "zscore") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """As :meth:`sample`, for given start indices ``(B,)``."""
         offs = np.arange(chunk)[None, :]
         idx = start[:, None] + offs
@@ -110,7 +133,7 @@ class ChunkData:
         mask = (idx < end).astype(np.float32)
         idx = np.minimum(idx, end - 1)  # pad with the episode's last action (masked anyway)
         acts = self.normalizer.actions(self.actions[idx], mode)
-        return self.normalizer.obs(self.obs[start]), acts, mask
+        return self.normalizer.obs(self.obs[start], obs_mode), acts, mask
 
 
 def load_chunk_data(dataset: str) -> tuple[ChunkData, Any]:

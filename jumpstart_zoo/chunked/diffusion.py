@@ -4,8 +4,12 @@
   residual blocks (conv k=5 → GroupNorm → Mish, twice) whose first half is modulated by FiLM
   (per-channel scale and bias from the conditioning vector), then a stride-2 down-sampling
   conv; a middle of two residual blocks; the mirror up path with skip connections.
-- Conditioning: the z-scored observation concatenated with a sinusoidal embedding of the
-  diffusion step (through an MLP), as LeRobot's ``DiffusionConditionalUnet1d``.
+- Conditioning: the observation scaled to [-1, 1] on the data's range (LeRobot's min/max
+  mapping) concatenated with a sinusoidal embedding of the diffusion step (through an MLP), as
+  LeRobot's ``DiffusionConditionalUnet1d``. The scaling matters: FiLM applies Mish to this
+  vector, and Mish is monotonic only above -1.2. With z-scored states the U-Net could not
+  fit the pendulum expert's state → first-action map (RMS error of the sampled mean 0.037
+  against 0.018 with [-1, 1] states, 1500 steps; the expert's state-driven action std is 0.08).
 - Training: epsilon prediction, MSE over unmasked chunk steps; the ``squaredcos_cap_v2``
   (cosine) schedule with ``diffusion_steps`` steps; actions scaled to [-1, 1].
 - Sampling: DDIM (η = 0) on ``inference_steps`` evenly spaced steps of the schedule, the

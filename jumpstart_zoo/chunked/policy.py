@@ -45,6 +45,7 @@ class ChunkedPolicy(Policy):
         self.model = model
         self.normalizer = Normalizer.from_dict(bc["normalizer"])
         self.action_mode = bc["action_mode"]
+        self.obs_mode = bc.get("obs_mode", "zscore")  # artifacts before obs_mode were all z-scored
         self.chunk_size = int(bc["chunk_size"])
         inference = config.get("inference") or {}
         self.action_horizon = int(inference.get("action_horizon", bc["action_horizon"]))
@@ -79,7 +80,7 @@ class ChunkedPolicy(Policy):
         """Chunks ``(B, H, A)`` in action units for raw observations ``(B, D)``."""
         import torch
 
-        x = torch.as_tensor(self.normalizer.obs(obs.reshape(obs.shape[0], -1)))
+        x = torch.as_tensor(self.normalizer.obs(obs.reshape(obs.shape[0], -1), self.obs_mode))
         with torch.no_grad():
             out = self.model.predict(x, generator=self._generator).cpu().numpy()
         return self.normalizer.unactions(out, self.action_mode)

@@ -77,7 +77,7 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
     spec = MODELS[algorithm]
     bc = {"algorithm": algorithm, "obs_dim": int(data.obs.shape[1]), "act_dim": int(data.actions.shape[1]),
           "chunk_size": int(params["chunk_size"]), "action_horizon": int(params["action_horizon"]),
-          "action_mode": spec["action_mode"], "model": sizes,
+          "obs_mode": spec["obs_mode"], "action_mode": spec["action_mode"], "model": sizes,
           "normalizer": data.normalizer.to_dict(),
           **{k: params[k] for k in spec.get("model_fields", ())}}
     torch.manual_seed(seed)
@@ -98,8 +98,8 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
         trained = [p for g in groups for p in g["params"]]
         for _ in range(k):
             step += 1
-            obs, chunk, mask = (torch.as_tensor(x) for x in data.sample(rng, batch, bc["chunk_size"],
-                                                                           bc["action_mode"]))
+            obs, chunk, mask = (torch.as_tensor(x) for x in data.sample(
+                rng, batch, bc["chunk_size"], bc["action_mode"], bc["obs_mode"]))
             loss, parts = net.loss(obs, chunk, mask, params, stage=name)
             if not math.isfinite(float(loss.detach())):
                 metrics.append((step, {"loss": float(loss.detach()), **parts}))
