@@ -59,6 +59,33 @@ def test_observation_scaling_follows_the_model_and_travels_in_the_artifact(minar
     assert act["obs_mode"] == "zscore"
 
 
+def test_observation_histories_stay_in_their_episode_in_training_and_inference(minari_dir, tmp_path):
+    data = _data()
+    obs, _, _ = data.at(np.array([0, 5, 9]), 2, "zscore", "zscore", obs_steps=3)
+    raw = obs[..., 0] * data.normalizer.obs_std[0] + data.normalizer.obs_mean[0]
+    assert np.allclose(raw, [[0, 0, 0], [4, 4, 5], [7, 8, 9]])  # never step 3 of the previous episode
+    small = {"batch_size": 16, "model": "small"}
+    pid, _ = train_and_publish("vqbet", CONTINUOUS, hyperparameters={"chunk_size": 2, "action_horizon": 1},
+                               d3rlpy_kwargs=small, steps=4, evaluate=False, zoo=tmp_path / "z", trial=0)
+    policy = jz.load(pid, zoo=tmp_path / "z")
+    assert policy.obs_steps == 3 and policy.model.obs_steps == 3
+    seen = []
+    plan = policy._plan
+    policy._plan = lambda x: (seen.append(x.copy()), plan(x))[1]
+    steps = [np.full((2, 4), float(k), dtype=np.float32) for k in range(4)]
+    policy.reset()
+    for k, o in enumerate(steps):
+        if k == 2:
+            policy.reset(np.array([True, False]))  # row 0's episode ends
+        policy.act(o)
+    norm = [policy.normalizer.obs(o)[0] for o in steps]
+    assert np.allclose(seen[0][0], [norm[0]] * 3)  # an episode starts with its first observation repeated
+    assert np.allclose(seen[1][1], [norm[0], norm[0], norm[1]])
+    assert np.allclose(seen[2][0], [norm[2]] * 3)  # row 0 after its reset
+    assert np.allclose(seen[3][1], [norm[1], norm[2], norm[3]])
+    assert policy.act(steps[0]).shape == (2, 1)
+
+
 def test_masked_steps_do_not_reach_the_loss():
     torch.manual_seed(0)
     model = ACTModel(3, 2, 4, **ACT_DEMO).eval()  # eval: no dropout, so two calls are comparable
@@ -118,7 +145,7 @@ def test_temporal_ensembling_weights_older_chunks_first(minari_dir, tmp_path):
     ens.ensemble_coeff = 0.5
     rng = np.random.default_rng(1)
     o0, o1 = (rng.normal(size=(1, 4)).astype(np.float32) for _ in range(2))
-    c0, c1 = plain._plan(o0)[0], plain._plan(o1)[0]
+    c0, c1 = plain._plan(plain._observe(o0))[0], plain._plan(plain._observe(o1))[0]
     assert np.allclose(ens.act(o0)[0], np.clip(c0[0], plain._low, plain._high))
     w = np.exp(-0.5 * np.arange(2))
     want = (w[0] * c0[1] + w[1] * c1[0]) / w.sum()

@@ -11,11 +11,12 @@ never train on them — chunks never cross into the next episode.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 
-__all__ = ["Normalizer", "ChunkData", "load_chunk_data"]
+__all__ = ["Normalizer", "ChunkData", "episode_starts", "load_chunk_data"]
 
 
 @dataclass
@@ -85,6 +86,13 @@ class Normalizer:
         return ((a + 1.0) / 2.0 * span + self.act_min).astype(np.float32)
 
 
+def episode_starts(episode_end: np.ndarray) -> np.ndarray:
+    """``(N,)`` index of the first step of each step's episode, from ``episode_end`` (sorted)."""
+    ends = np.unique(episode_end)
+    firsts = np.r_[0, ends[:-1]]
+    return firsts[np.searchsorted(ends, episode_end)]
+
+
 def _to_unit(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """``x`` mapped from [low, high] to [-1, 1] (a constant dimension maps to -1)."""
     span = np.maximum(high - low, 1e-6)
@@ -114,26 +122,40 @@ class ChunkData:
     def __len__(self) -> int:
         return int(self.obs.shape[0])
 
-    def sample(self, rng: np.random.Generator, batch: int, chunk: int, mode: str,
-               obs_mode: str = "zscore") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """A random batch: normalized ``obs (B, obs_dim)``, ``chunks (B, chunk, act_dim)``, ``mask``.
+    @cached_property
+    def episode_start(self) -> np.ndarray:
+        """``(N,)`` int64, index of the first step of each step's episode."""
+        return episode_starts(self.episode_end)
 
-        ``mode``/``obs_mode`` are the action/observation normalizations. ``mask (B, chunk)`` is 1
-        inside the episode and 0 past its end.
+    def sample(self, rng: np.random.Generator, batch: int, chunk: int, mode: str,
+               obs_mode: str = "zscore", obs_steps: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A random batch: normalized ``obs``, ``chunks (B, chunk, act_dim)`` and ``mask (B, chunk)``.
+
+        ``mode``/``obs_mode`` are the action/observation normalizations. ``obs`` is
+        ``(B, obs_dim)`` for ``obs_steps`` 1, else the history ``(B, obs_steps, obs_dim)``
+        ending at the chunk's first step. ``mask`` is 1 inside the episode and 0 past its end.
         """
         start = rng.integers(0, len(self), size=batch)
-        return self.at(start, chunk, mode, obs_mode)
+        return self.at(start, chunk, mode, obs_mode, obs_steps)
 
-    def at(self, start: np.ndarray, chunk: int, mode: str,
-           obs_mode: str = "zscore") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """As :meth:`sample`, for given start indices ``(B,)``."""
+    def at(self, start: np.ndarray, chunk: int, mode: str, obs_mode: str = "zscore",
+           obs_steps: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`sample`, for given start indices ``(B,)``.
+
+        A history reaching back before its episode's first step repeats that first observation
+        (as the policy does at the start of an episode), never the previous episode's.
+        """
         offs = np.arange(chunk)[None, :]
         idx = start[:, None] + offs
         end = self.episode_end[start][:, None]
         mask = (idx < end).astype(np.float32)
         idx = np.minimum(idx, end - 1)  # pad with the episode's last action (masked anyway)
         acts = self.normalizer.actions(self.actions[idx], mode)
-        return self.normalizer.obs(self.obs[start], obs_mode), acts, mask
+        if obs_steps == 1:
+            return self.normalizer.obs(self.obs[start], obs_mode), acts, mask
+        first = self.episode_start[start][:, None]
+        hist = np.maximum(start[:, None] + np.arange(1 - obs_steps, 1)[None, :], first)
+        return self.normalizer.obs(self.obs[hist], obs_mode), acts, mask
 
 
 def load_chunk_data(dataset: str) -> tuple[ChunkData, Any]:

@@ -6,6 +6,10 @@ A row whose queue is empty is re-planned — all such rows in one forward pass �
 ``reset(mask)`` empties the queues of the rows whose episode ended, so a new episode always starts
 with a fresh plan.
 
+A model that reads an observation history (``model.obs_steps`` > 1: VQ-BeT's GPT) gets, per row,
+the last ``obs_steps`` normalized observations, updated on every ``act``; at the start of an
+episode the first observation is repeated, exactly as the training sampler pads histories.
+
 ACT's optional *temporal ensembling* (``inference.temporal_ensemble_coeff`` = m, with
 ``action_horizon`` 1): every step each row predicts a new chunk, and the action executed at
 time t averages every earlier chunk's prediction for t with weights ``exp(-m·i)``, i = 0 for the
@@ -59,6 +63,8 @@ class ChunkedPolicy(Policy):
         self._queues: list[deque[np.ndarray]] = []
         self._history: list[list[tuple[int, np.ndarray]]] = []
         self._t: list[int] = []
+        self.obs_steps = int(getattr(model, "obs_steps", 1))
+        self._obs_hist: list[deque[np.ndarray]] = []
         self._generator = torch.Generator().manual_seed(0)
 
     def seed(self, seed: int) -> None:
@@ -68,19 +74,32 @@ class ChunkedPolicy(Policy):
     def reset(self, mask: Any = None) -> None:
         """Forget the plans of all rows, or of the rows where ``mask`` is True."""
         if mask is None:
-            self._queues, self._history, self._t = [], [], []
+            self._queues, self._history, self._t, self._obs_hist = [], [], [], []
             return
         for i, flag in enumerate(np.asarray(mask, dtype=bool).reshape(-1)):
             if flag and i < len(self._queues):
                 self._queues[i].clear()
                 self._history[i] = []
                 self._t[i] = 0
+                self._obs_hist[i].clear()
 
-    def _plan(self, obs: np.ndarray) -> np.ndarray:
-        """Chunks ``(B, H, A)`` in action units for raw observations ``(B, D)``."""
+    def _observe(self, obs: np.ndarray) -> np.ndarray:
+        """Model-space inputs of every row: ``(B, D)``, or ``(B, obs_steps, D)`` histories."""
+        x = self.normalizer.obs(obs.reshape(obs.shape[0], -1), self.obs_mode)
+        if self.obs_steps == 1:
+            return x
+        for hist, row in zip(self._obs_hist, x, strict=True):
+            if not hist:
+                hist.extend([row] * self.obs_steps)
+            else:
+                hist.append(row)
+        return np.stack([np.stack(h) for h in self._obs_hist])
+
+    def _plan(self, x: np.ndarray) -> np.ndarray:
+        """Chunks ``(B, H, A)`` in action units for model-space inputs (see :meth:`_observe`)."""
         import torch
 
-        x = torch.as_tensor(self.normalizer.obs(obs.reshape(obs.shape[0], -1), self.obs_mode))
+        x = torch.as_tensor(x)
         with torch.no_grad():
             out = self.model.predict(x, generator=self._generator).cpu().numpy()
         return self.normalizer.unactions(out, self.action_mode)
@@ -91,22 +110,24 @@ class ChunkedPolicy(Policy):
             self._queues = [deque() for _ in range(b)]
             self._history = [[] for _ in range(b)]
             self._t = [0] * b
+            self._obs_hist = [deque(maxlen=self.obs_steps) for _ in range(b)]
         elif len(self._queues) != b:
             raise SpaceMismatchError(len(self._queues), b,
                                      "batch size changed mid-episode; call reset() first")
+        x = self._observe(obs)
         if self.ensemble_coeff is not None:
-            return self._act_ensembled(obs)
+            return self._act_ensembled(x)
         need = [i for i in range(b) if not self._queues[i]]
         if need:
-            chunks = self._plan(obs[need])
+            chunks = self._plan(x[need])
             for row, chunk in zip(need, chunks, strict=True):
                 self._queues[row].extend(chunk[: self.action_horizon])
         out = np.stack([q.popleft() for q in self._queues])
         return np.clip(out, self._low, self._high).astype(np.float32)
 
-    def _act_ensembled(self, obs: np.ndarray) -> np.ndarray:
-        chunks = self._plan(obs)
-        out = np.empty((obs.shape[0], chunks.shape[-1]), dtype=np.float32)
+    def _act_ensembled(self, x: np.ndarray) -> np.ndarray:
+        chunks = self._plan(x)
+        out = np.empty((x.shape[0], chunks.shape[-1]), dtype=np.float32)
         m = float(self.ensemble_coeff)
         for i, chunk in enumerate(chunks):
             t = self._t[i]

@@ -83,6 +83,7 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = build_model(bc).train()
+    obs_steps = int(getattr(net, "obs_steps", 1))  # VQ-BeT's GPT reads a history
     ema = EMA(net) if spec.get("ema") else None
     # One stage (all parameters, learning_rate) unless the model defines its own (VQ-BeT).
     stages = (net.stages(params, n_steps) if hasattr(net, "stages") else
@@ -99,7 +100,7 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
         for _ in range(k):
             step += 1
             obs, chunk, mask = (torch.as_tensor(x) for x in data.sample(
-                rng, batch, bc["chunk_size"], bc["action_mode"], bc["obs_mode"]))
+                rng, batch, bc["chunk_size"], bc["action_mode"], bc["obs_mode"], obs_steps))
             loss, parts = net.loss(obs, chunk, mask, params, stage=name)
             if not math.isfinite(float(loss.detach())):
                 metrics.append((step, {"loss": float(loss.detach()), **parts}))

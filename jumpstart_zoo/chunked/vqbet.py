@@ -7,7 +7,9 @@ codebooks learn by EMA k-means updates (decay 0.99, Laplace-smoothed counts), th
 straight-through estimator and the commitment loss (``commitment_weight``); reconstruction is
 MSE over unmasked chunk steps.
 
-**Stage 2**: the VQ-VAE is frozen. An MLP over the current observation predicts a code per level
+**Stage 2**: the VQ-VAE is frozen. The observation model — a small GPT (pre-norm causal
+transformer) over the last ``n_obs_steps`` observations, as LeRobot's, whose last step's output is
+used; or, with ``obs_model="mlp"``, an MLP over the current observation — predicts a code per level
 (focal loss with ``focal_gamma``, weighted ``primary_code_weight`` / ``secondary_code_weight``)
 and a continuous offset added to the decoded chunk (L1 to the residual the codes leave,
 ``offset_loss_weight``); the offset head trains with its own ``offset_learning_rate``.
@@ -25,11 +27,14 @@ from torch import nn
 
 __all__ = ["VQBeTModel", "VQBET_DEFAULTS", "VQBET_DEMO", "focal_loss"]
 
-#: LeRobot-like sizes (16 codes per level, 2 levels); the observation model is an MLP.
+#: LeRobot-like sizes: 16 codes per level, 2 levels; a GPT of 8 layers, 8 heads, 512 wide over
+#: 5 observations.
 VQBET_DEFAULTS = {"n_codes": 16, "n_levels": 2, "embed_dim": 256, "vae_hidden": 128,
-                  "obs_hidden": 512, "decay": 0.99}
+                  "obs_hidden": 512, "decay": 0.99, "obs_model": "gpt", "n_obs_steps": 5,
+                  "gpt_layers": 8, "gpt_heads": 8}
 VQBET_DEMO = {"n_codes": 16, "n_levels": 2, "embed_dim": 32, "vae_hidden": 128,
-              "obs_hidden": 128, "decay": 0.99}
+              "obs_hidden": 128, "decay": 0.99, "obs_model": "gpt", "n_obs_steps": 3,
+              "gpt_layers": 2, "gpt_heads": 4}
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
@@ -47,18 +52,53 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float) -> torc
     return (-((1 - logp.exp()) ** gamma) * logp).mean()
 
 
+class ObsGPT(nn.Module):
+    """Causal transformer over an observation history ``(B, T, D)`` → last step's features ``(B, dim)``.
+
+    Linear token embedding plus a learned position embedding, ``layers`` pre-norm blocks
+    (``heads`` heads, 4× MLP, GELU, dropout 0.1) under a causal mask, a final LayerNorm.
+    """
+
+    def __init__(self, obs_dim: int, steps: int, dim: int, layers: int, heads: int):
+        super().__init__()
+        self.embed = nn.Linear(obs_dim, dim)
+        self.pos = nn.Parameter(torch.zeros(1, steps, dim))
+        block = nn.TransformerEncoderLayer(dim, heads, 4 * dim, 0.1, activation="gelu",
+                                           batch_first=True, norm_first=True)
+        self.blocks = nn.TransformerEncoder(block, layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(dim)
+        self.register_buffer("causal", torch.triu(torch.full((steps, steps), float("-inf")), 1),
+                             persistent=False)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        t = obs.shape[1]
+        h = self.embed(obs) + self.pos[:, :t]
+        return self.norm(self.blocks(h, mask=self.causal[:t, :t])[:, -1])
+
+
 class VQBeTModel(nn.Module):
-    """Residual VQ-VAE + observation model; chunks ``(B, H, A)``, observations ``(B, D)``.
+    """Residual VQ-VAE + observation model; chunks ``(B, H, A)``, observations ``(B, T, D)`` or ``(B, D)``.
 
     Args:
         obs_dim, act_dim, chunk_size: sizes.
         n_codes, n_levels, embed_dim, vae_hidden, obs_hidden, decay: model sizes
             (:data:`VQBET_DEFAULTS`); ``decay`` of the codebooks' EMA.
+        obs_model: ``"gpt"`` (observations ``(B, n_obs_steps, D)``) or ``"mlp"`` (``(B, D)``,
+            ``n_obs_steps`` 1; the model of artifacts written before the GPT existed).
+        n_obs_steps, gpt_layers, gpt_heads: the GPT's history length, depth and heads (width
+            ``obs_hidden``).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, chunk_size: int, *, n_codes: int, n_levels: int,
-                 embed_dim: int, vae_hidden: int, obs_hidden: int, decay: float):
+                 embed_dim: int, vae_hidden: int, obs_hidden: int, decay: float,
+                 obs_model: str = "mlp", n_obs_steps: int = 1, gpt_layers: int = 2, gpt_heads: int = 4):
         super().__init__()
+        if obs_model not in ("gpt", "mlp") or n_obs_steps < 1 or (obs_model == "mlp" and n_obs_steps != 1):
+            raise ValueError(f"obs_model {obs_model!r} with n_obs_steps {n_obs_steps}: valid are "
+                             "'gpt' with n_obs_steps >= 1 or 'mlp' with n_obs_steps 1")
+        #: observation history length the policy and the sampler feed (1: ``(B, D)`` input).
+        self.obs_steps = n_obs_steps if obs_model == "gpt" else 1
+        self.obs_model = obs_model
         flat = chunk_size * act_dim
         self.chunk_size, self.act_dim, self.n_levels, self.decay = chunk_size, act_dim, n_levels, decay
         self.encoder = _mlp([flat, vae_hidden, vae_hidden, embed_dim])
@@ -66,7 +106,8 @@ class VQBeTModel(nn.Module):
         self.register_buffer("codebooks", torch.randn(n_levels, n_codes, embed_dim) * 0.1)
         self.register_buffer("cluster_size", torch.ones(n_levels, n_codes))
         self.register_buffer("embed_sum", self.codebooks.clone())
-        self.obs_net = _mlp([obs_dim, obs_hidden, obs_hidden])
+        self.obs_net = (ObsGPT(obs_dim, n_obs_steps, obs_hidden, gpt_layers, gpt_heads)
+                        if obs_model == "gpt" else _mlp([obs_dim, obs_hidden, obs_hidden]))
         self.code_heads = nn.ModuleList([nn.Linear(obs_hidden, n_codes) for _ in range(n_levels)])
         self.offset_head = _mlp([obs_hidden + n_levels * n_codes, obs_hidden, flat])
 
@@ -114,6 +155,9 @@ class VQBeTModel(nn.Module):
 
     # -- stage 2 -------------------------------------------------------------------------
     def _heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        if self.obs_model == "gpt" and obs.dim() == 2:
+            # one observation: the history an episode starts with (that observation repeated)
+            obs = obs[:, None].expand(-1, self.obs_steps, -1)
         h = self.obs_net(obs)
         return h, [head(h) for head in self.code_heads]
 
