@@ -1,4 +1,5 @@
-"""ACT as a native chunked policy: masking, constraints, stateful queues, export → load contract."""
+"""ACT, VQ-BeT, Diffusion Policy as native chunked policies: masking, scaling, histories,
+constraints, stateful queues, EMA, codebooks, export → load contract, correctness bars."""
 
 import json
 import subprocess

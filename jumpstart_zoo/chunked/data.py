@@ -82,8 +82,7 @@ class Normalizer:
         """Inverse of :meth:`actions`."""
         if mode == "zscore":
             return (a * self.act_std + self.act_mean).astype(np.float32)
-        span = np.maximum(self.act_max - self.act_min, 1e-6)
-        return ((a + 1.0) / 2.0 * span + self.act_min).astype(np.float32)
+        return _from_unit(a, self.act_min, self.act_max)
 
 
 def episode_starts(episode_end: np.ndarray) -> np.ndarray:
@@ -97,6 +96,12 @@ def _to_unit(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """``x`` mapped from [low, high] to [-1, 1] (a constant dimension maps to -1)."""
     span = np.maximum(high - low, 1e-6)
     return (2.0 * (x - low) / span - 1.0).astype(np.float32)
+
+
+def _from_unit(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`_to_unit`."""
+    span = np.maximum(high - low, 1e-6)
+    return ((x + 1.0) / 2.0 * span + low).astype(np.float32)
 
 
 @dataclass

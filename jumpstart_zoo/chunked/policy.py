@@ -31,7 +31,9 @@ __all__ = ["ChunkedPolicy"]
 
 
 class ChunkedPolicy(Policy):
-    """Wraps a chunked model (``predict(obs (B, D), generator) -> (B, H, A)`` in model space).
+    """Wraps a chunked model: ``predict(obs, generator) -> (B, H, A)`` in model space.
+
+    ``obs`` is ``(B, D)``, or ``(B, model.obs_steps, D)`` for a model that reads a history.
 
     Args:
         model: the built model, in eval mode.

@@ -97,7 +97,7 @@ class VQBeTModel(nn.Module):
             raise ValueError(f"obs_model {obs_model!r} with n_obs_steps {n_obs_steps}: valid are "
                              "'gpt' with n_obs_steps >= 1 or 'mlp' with n_obs_steps 1")
         #: observation history length the policy and the sampler feed (1: ``(B, D)`` input).
-        self.obs_steps = n_obs_steps if obs_model == "gpt" else 1
+        self.obs_steps = n_obs_steps
         self.obs_model = obs_model
         flat = chunk_size * act_dim
         self.chunk_size, self.act_dim, self.n_levels, self.decay = chunk_size, act_dim, n_levels, decay
