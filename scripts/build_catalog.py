@@ -1,8 +1,10 @@
 """Regenerate manifests/datasets.csv from the study's dataset list.
 
-Usage: python scripts/build_catalog.py [--reference ../shared/reference/datasets.csv]
+Usage: python scripts/build_catalog.py [--source DIR] [--reference FILE] [--out FILE]
 
-The study's 114 datasets come from the reference file; this script adds what the reference
+The study's 114 datasets come from the reference file, by default the copy the project ships,
+``manifests/reference/datasets.csv`` (``--source DIR`` reads ``DIR/datasets.csv`` instead,
+``--reference FILE`` names the file itself); this script adds what the reference
 does not carry (the Gymnasium env id each Minari dataset was collected on, and the normalized
 `filtered` flag) and appends the project's own demo datasets (collection `Demo`), which are
 generated offline by `jumpstart_zoo.datasets.demo`. The env id here is the catalog's
@@ -108,12 +110,15 @@ def env_id_for(minari_id: str, collection: str, ale_env: str) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--reference", type=Path,
-                        default=ROOT.parent / "shared" / "reference" / "datasets.csv")
+    parser.add_argument("--source", type=Path, default=ROOT / "manifests" / "reference",
+                        help="folder holding the study's datasets.csv (default: the shipped copy)")
+    parser.add_argument("--reference", type=Path, default=None,
+                        help="the study's dataset list itself (default: SOURCE/datasets.csv)")
     parser.add_argument("--out", type=Path, default=ROOT / "manifests" / "datasets.csv")
     args = parser.parse_args()
+    reference = args.reference or args.source / "datasets.csv"
     rows = []
-    with args.reference.open(newline="") as f:
+    with reference.open(newline="") as f:
         for r in csv.DictReader(f):
             rows.append({
                 "dataset": r["dataset"],

@@ -2,7 +2,8 @@
 
 Usage: python scripts/build_search_spaces.py
 
-Transcribed from ../shared/reference/search_spaces.md. Parameter names are the snake_case names
+Transcribed by hand from manifests/reference/search_spaces.md (the paper's tables, shipped with
+the project); this script reads no file. Parameter names are the snake_case names
 the training tables map onto d3rlpy (and the chunked-policy) configs. `tests/test_search_spaces.py`
 checks this file against the reference tables, row by row.
 """

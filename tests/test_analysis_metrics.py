@@ -14,7 +14,7 @@ from jumpstart_zoo.analysis.metrics import (
     stratified_bootstrap_ci,
 )
 
-REF = Path(__file__).resolve().parents[2] / "shared" / "reference"
+REF = Path(__file__).resolve().parents[1] / "manifests" / "reference"
 
 
 def test_collection_iqm_and_optimality_gap_match_the_paper():

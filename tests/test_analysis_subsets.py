@@ -8,7 +8,7 @@ import pytest
 from jumpstart_zoo.analysis.scores import ScoresError, read_scores
 from jumpstart_zoo.analysis.subsets import best_subset_for, subset_sensitivity
 
-REF = Path(__file__).resolve().parents[2] / "shared" / "reference" / "paper_continuous_scores.csv"
+REF = Path(__file__).resolve().parents[1] / "manifests" / "reference" / "paper_continuous_scores.csv"
 
 
 @pytest.fixture(scope="module")
@@ -75,3 +75,38 @@ def test_analyze_cli(tmp_path):
     bad.write_text("dataset,algorithm,score\nhopper-expert,IQL,x\n")
     r = subprocess.run([exe, "analyze", "leaderboard", "--scores", str(bad)], capture_output=True, text=True)
     assert r.returncode == 2 and "row 2" in r.stderr
+
+
+def test_scores_paper_is_the_shipped_table(tmp_path, monkeypatch, scores):
+    import subprocess
+    import sys
+
+    import pandas as pd
+
+    from jumpstart_zoo.analysis.scores import PAPER, paper_scores_path
+
+    assert PAPER == "paper" and paper_scores_path() == REF
+    paper = read_scores("paper")
+    pd.testing.assert_frame_equal(paper, scores)
+    assert len(paper) == 570 and paper.dataset.nunique() == 57 and paper.algorithm.nunique() == 10
+    # only the plain string is the shorthand: a file named `paper` is still read as a file
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "paper").write_text("dataset,algorithm,score\nhopper-expert,IQL,0.5\n")
+    assert len(read_scores(Path("paper"))) == 1 and len(read_scores("./paper")) == 1
+    assert len(read_scores("paper")) == 570
+
+    exe = str(Path(sys.executable).with_name("jumpstart-zoo"))
+
+    def run(*args):
+        r = subprocess.run([exe, *args], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return r.stdout
+
+    by_name = run("analyze", "leaderboard", "--scores", "paper", "--format", "csv", "--reps", "50")
+    assert by_name == run("analyze", "leaderboard", "--scores", str(REF), "--format", "csv", "--reps", "50")
+    assert len(by_name.splitlines()) == 1 + 5 * 10  # header + 5 collections x 10 algorithms
+    local = run("analyze", "leaderboard", "--scores", "./paper", "--format", "csv", "--by", "none",
+                "--reps", "10").splitlines()
+    assert len(local) == 2 and local[1].startswith("all,iql,1,")
+    rec = run("recommend", "--dataset", "hopper-medium", "--scores", "paper", "--json")
+    assert '"method": "ensemble"' in rec

@@ -9,7 +9,7 @@ import pytest
 from jumpstart_zoo.analysis.scores import ScoresError, read_scores, validate_scores
 from jumpstart_zoo.analysis.transfer import group_transfer
 
-REF = Path(__file__).resolve().parents[2] / "shared" / "reference" / "paper_continuous_scores.csv"
+REF = Path(__file__).resolve().parents[1] / "manifests" / "reference" / "paper_continuous_scores.csv"
 
 
 def test_transfer_on_the_paper_scores_by_expert_source():

@@ -6,7 +6,7 @@ import pytest
 from jumpstart_zoo import catalog
 from jumpstart_zoo.errors import DatasetNotFound
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "datasets.csv"
+REFERENCE = Path(__file__).resolve().parents[1] / "manifests" / "reference" / "datasets.csv"
 
 
 def test_catalog_holds_the_studys_114_datasets_exactly():

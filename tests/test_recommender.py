@@ -27,7 +27,7 @@ from jumpstart_zoo.analysis.recommender import (
 )
 from jumpstart_zoo.analysis.scores import read_scores
 
-REF = Path(__file__).resolve().parents[2] / "shared" / "reference" / "paper_continuous_scores.csv"
+REF = Path(__file__).resolve().parents[1] / "manifests" / "reference" / "paper_continuous_scores.csv"
 EXE = str(Path(sys.executable).with_name("jumpstart-zoo"))
 
 

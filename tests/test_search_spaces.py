@@ -6,7 +6,7 @@ from pathlib import Path
 from jumpstart_zoo import search_spaces
 from jumpstart_zoo.manifest.schema import hp_column, schema
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "search_spaces.md"
+REFERENCE = Path(__file__).resolve().parents[1] / "manifests" / "reference" / "search_spaces.md"
 ALGO = {"BC": "bc", "BCP": "bcp", "BCQ": "bcq", "CQL": "cql", "DT": "dt", "IQL": "iql",
         "ReBRAC": "rebrac", "ACT": "act", "VQ-BeT": "vqbet", "Diffusion": "diffusion"}
 

@@ -1,8 +1,10 @@
 """Dataset-level score tables: read and validate, or build from a zoo's trials.
 
-The format is the one of ``../shared/reference/paper_continuous_scores.csv``: columns
-``collection, dataset, algorithm, score`` (+ optional ``ci95_halfwidth``). Grouping columns
-missing from a file (``collection``, ``expert_source``) are filled from the dataset catalog.
+The format is the one of the paper's table, shipped as
+``manifests/reference/paper_continuous_scores.csv``: columns ``collection, dataset, algorithm,
+score`` (+ optional ``ci95_halfwidth``). Grouping columns missing from a file (``collection``,
+``expert_source``) are filled from the dataset catalog. The name ``"paper"`` (:data:`PAPER`)
+stands for that shipped table wherever a scores file is read (``--scores paper``).
 """
 
 from __future__ import annotations
@@ -13,13 +15,22 @@ import numpy as np
 import pandas as pd
 
 from .. import catalog
+from .._resources import manifests_dir
 from ..artifacts.model_card import ALGORITHM_NAMES as ALGORITHM_DISPLAY
 from ..errors import DatasetNotFound, JumpStartZooError
 
-__all__ = ["ScoresError", "REQUIRED_COLUMNS", "read_scores", "validate_scores", "dataset_scores",
-           "zoo_scores"]
+__all__ = ["ScoresError", "REQUIRED_COLUMNS", "PAPER", "paper_scores_path", "read_scores",
+           "validate_scores", "dataset_scores", "zoo_scores"]
 
 REQUIRED_COLUMNS = ("dataset", "algorithm", "score")
+
+PAPER = "paper"
+"""The name that :func:`read_scores` (and every ``--scores`` option) reads as the paper's table."""
+
+
+def paper_scores_path() -> Path:
+    """The shipped copy of the paper's continuous-control score table (see its folder's README)."""
+    return manifests_dir() / "reference" / "paper_continuous_scores.csv"
 
 
 class ScoresError(JumpStartZooError, ValueError):
@@ -83,9 +94,16 @@ def validate_scores(df: pd.DataFrame, source: str = "scores") -> pd.DataFrame:
 def read_scores(path: str | Path) -> pd.DataFrame:
     """Read and validate a scores CSV.
 
+    Args:
+        path: a CSV file, or the string ``"paper"`` (:data:`PAPER`) for the paper's table shipped
+            with the project. Only the plain string is special: a file that is named ``paper``
+            is read as ``./paper`` or as a :class:`~pathlib.Path`.
+
     Raises:
         ScoresError: unreadable file or any :func:`validate_scores` problem.
     """
+    if isinstance(path, str) and path == PAPER:
+        path = paper_scores_path()
     try:
         df = pd.read_csv(path)
     except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:

@@ -1,5 +1,7 @@
 """``jumpstart-zoo analyze``: leaderboards, ranking fragility and transfer from a scores file or a zoo.
 
+``--scores paper`` reads the paper's table shipped with the project (``manifests/reference/``).
+
 The hyperparameter analyses (``sensitivity``, ``defaults``) live in :mod:`.hparams`.
 """
 
@@ -22,11 +24,15 @@ analyze_app = typer.Typer(no_args_is_help=True, help="The study's analyses (IQM,
 BY_CHOICES = ("collection", "expert_source", "action_space", "none")
 
 
-def _scores(scores: Path | None, zoo: str | None):
+SCORES_HELP = ("Scores CSV (collection, dataset, algorithm, score), or 'paper' for the paper's "
+               "table shipped in manifests/reference/.")
+
+
+def _scores(scores: str | None, zoo: str | None):
     from ..analysis.scores import ScoresError, read_scores, zoo_scores
 
     if (scores is None) == (zoo is None):
-        raise ScoresError("give exactly one of --scores FILE or --zoo ZOO")
+        raise ScoresError("give exactly one of --scores FILE|paper or --zoo ZOO")
     if scores is not None:
         return read_scores(scores)
     return zoo_scores(zoo)
@@ -67,8 +73,7 @@ def _format(df, fmt: str) -> str:
 
 @analyze_app.command("leaderboard")
 def leaderboard_cmd(
-    scores: Annotated[Path | None, typer.Option("--scores", help="Scores CSV (collection, "
-                                                "dataset, algorithm, score).")] = None,
+    scores: Annotated[str | None, typer.Option("--scores", help=SCORES_HELP)] = None,
     zoo: Annotated[str | None, typer.Option("--zoo", help="Aggregate a zoo's trials (top 25%).")] = None,
     by: Annotated[str, typer.Option("--by", help="collection | expert_source | action_space | "
                                     "none")] = "collection",
@@ -79,7 +84,7 @@ def leaderboard_cmd(
 ) -> None:
     """IQM and optimality gap per algorithm with 95% stratified-bootstrap CIs.
 
-    Example: jumpstart-zoo analyze leaderboard --scores paper_continuous_scores.csv --format md
+    Example: jumpstart-zoo analyze leaderboard --scores paper --format md
     """
     from ..analysis.leaderboard import leaderboard
     from ..errors import InvalidOption
@@ -97,7 +102,7 @@ def leaderboard_cmd(
 
 @analyze_app.command("subsets")
 def subsets_cmd(
-    scores: Annotated[Path | None, typer.Option("--scores")] = None,
+    scores: Annotated[str | None, typer.Option("--scores", help=SCORES_HELP)] = None,
     zoo: Annotated[str | None, typer.Option("--zoo")] = None,
     sizes: Annotated[str, typer.Option("--sizes")] = "10,12,15,20,25",
     samples: Annotated[int, typer.Option("--samples")] = 2000,
@@ -133,7 +138,7 @@ def subsets_cmd(
 
 @analyze_app.command("transfer")
 def transfer_cmd(
-    scores: Annotated[Path | None, typer.Option("--scores")] = None,
+    scores: Annotated[str | None, typer.Option("--scores", help=SCORES_HELP)] = None,
     zoo: Annotated[str | None, typer.Option("--zoo")] = None,
     groups: Annotated[str, typer.Option("--groups", help="expert_source | collection | "
                                         "action_space")] = "expert_source",

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 from typing import Annotated
 
 import numpy as np
@@ -16,19 +15,20 @@ __all__ = ["recommend_cmd", "register"]
 DEFAULT_SCORES = "the default zoo's dataset scores"
 
 
-def _scores(scores: Path | None, zoo: str | None):
+def _scores(scores: str | None, zoo: str | None):
     from ..analysis.scores import ScoresError, read_scores, zoo_scores
 
     if scores is not None and zoo is not None:
-        raise ScoresError("give --scores FILE or --zoo ZOO, not both")
+        raise ScoresError("give --scores FILE|paper or --zoo ZOO, not both")
     return read_scores(scores) if scores is not None else zoo_scores(zoo)
 
 
 def recommend_cmd(
     dataset: Annotated[str | None, typer.Option("--dataset", "-d",
                                                 help="The dataset to recommend for.")] = None,
-    scores: Annotated[Path | None, typer.Option("--scores", help="Training scores CSV (default: "
-                                                + DEFAULT_SCORES + ").")] = None,
+    scores: Annotated[str | None, typer.Option("--scores", help="Training scores CSV, or 'paper' for "
+                                               "the paper's table (default: " + DEFAULT_SCORES
+                                               + ").")] = None,
     zoo: Annotated[str | None, typer.Option("--zoo", help="Train on a zoo's dataset scores.")] = None,
     evaluate: Annotated[bool, typer.Option("--evaluate", help="Leave-one-family-out evaluation of "
                                            "the models instead of a recommendation.")] = False,
@@ -38,7 +38,7 @@ def recommend_cmd(
 ) -> None:
     """Top-3 algorithms for a dataset from its features (forest ensemble; global fallback).
 
-    Example: jumpstart-zoo recommend --dataset hopper-medium --scores paper_continuous_scores.csv
+    Example: jumpstart-zoo recommend --dataset hopper-medium --scores paper
     """
     from ..analysis.recommender import evaluate_recommenders, recommend
     from ..analysis.scores import ScoresError
