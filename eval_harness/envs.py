@@ -1,8 +1,10 @@
 """Rebuild the exact environment a dataset was recorded on, from its Minari metadata.
 
-The env comes from the dataset's stored spec (``env_spec`` for the protocol's ``collection``
-choice, ``eval_env_spec`` for ``eval``) through ``gymnasium.envs.registration.EnvSpec.from_json``
-— id, version, kwargs, time limit and recorded wrappers. What Minari does not store is added from
+The env is the one registered here under the id of the dataset's stored spec (``env_spec`` for
+the protocol's ``collection`` choice, ``eval_env_spec`` for ``eval``), with only the stored
+fields :mod:`eval_harness.spec_allowlist` allows (maze maps, time limit, ...): the stored spec is
+data and never chooses code — a differing entry point or a kwarg or wrapper outside the
+allow-list raises ``UnsafeEnvSpecError``. What Minari does not store is added from
 a per-collection table (:data:`COLLECTION_ENV_RECIPES`): Atari data was recorded on raw
 ``ALE/<Game>-v5`` with ``repeat_action_probability=0`` and ``max_episode_steps=27000``.
 Observation preprocessing (grayscale/resize/stack, dict flattening) is the policy's recipe from
@@ -20,8 +22,9 @@ from jumpstart_zoo import catalog
 from jumpstart_zoo.env_packages import register_env_packages
 from jumpstart_zoo.versions import package_version
 
-from .errors import EnvMismatchError
+from .errors import EnvMismatchError, UnsafeEnvSpecError
 from .protocol import Protocol
+from .spec_allowlist import build_env, sanitize_spec
 
 __all__ = ["COLLECTION_ENV_RECIPES", "EnvInfo", "register_env_packages", "env_info", "make_env_fn"]
 
@@ -101,10 +104,9 @@ def env_info(dataset_name: str, protocol: Protocol, dataset: Any | None = None) 
         DatasetNotFound: not in the catalog; FileNotFoundError: not available locally.
         EnvMismatchError: the recorded env id/version is not registered here (unless the
             protocol allows a mismatch), or the dataset stores no spec for the choice.
+        UnsafeEnvSpecError: the stored spec names another entry point, a kwarg or wrapper
+            outside the allow-list (:mod:`eval_harness.spec_allowlist`), or is not a spec.
     """
-    import gymnasium as gym
-    from gymnasium.envs.registration import EnvSpec
-
     from jumpstart_zoo.datasets.minari_io import load_dataset
 
     entry = catalog.get(dataset_name)
@@ -114,46 +116,90 @@ def env_info(dataset_name: str, protocol: Protocol, dataset: Any | None = None) 
     spec_json = meta.get(key) or (meta.get("env_spec") if key == "eval_env_spec" else None)
     if not spec_json:
         raise EnvMismatchError(f"dataset {entry.minari_id} stores no {key}; cannot rebuild its env")
-    spec_doc = json.loads(spec_json)
+    try:
+        stored = json.loads(spec_json)
+    except (TypeError, ValueError):
+        raise UnsafeEnvSpecError("(document)", spec_json, "the stored spec must be JSON text",
+                                 f"{entry.minari_id}'s {key}") from None
+    register_env_packages()
+    env_id, entry_points = _registered_id(stored, entry, protocol)
+    spec_doc = sanitize_spec(stored, env_id, entry.domain, source=f"{entry.minari_id}'s {key}",
+                             entry_points=entry_points)
     recipe = COLLECTION_ENV_RECIPES.get(entry.domain, {})
-    spec_doc["kwargs"] = {**spec_doc.get("kwargs", {}), **recipe.get("kwargs", {})}
+    spec_doc["kwargs"] = {**spec_doc["kwargs"], **recipe.get("kwargs", {})}
     if recipe.get("max_episode_steps"):
         spec_doc["max_episode_steps"] = recipe["max_episode_steps"]
     if entry.domain == "PointMaze":
-        stored = spec_doc.get("max_episode_steps")
-        if stored is None or stored > POINTMAZE_CONTINUING_LIMIT:
-            spec_doc["max_episode_steps"] = _pointmaze_limit(spec_doc["id"]) or stored
+        stored_limit = spec_doc.get("max_episode_steps")
+        if stored_limit is None or stored_limit > POINTMAZE_CONTINUING_LIMIT:
+            spec_doc["max_episode_steps"] = _pointmaze_limit(env_id) or stored_limit
     if protocol.max_episode_steps is not None:
         spec_doc["max_episode_steps"] = protocol.max_episode_steps
-    register_env_packages()
-    env_id = spec_doc["id"]
-    if env_id not in gym.registry:
-        ns, name, version = gym.envs.registration.parse_env_id(env_id)
-        others = sorted(k for k in gym.registry
-                        if gym.envs.registration.parse_env_id(k)[:2] == (ns, name))
-        msg = (f"dataset {entry.minari_id} was recorded on {env_id}, which is not registered "
-               f"here" + (f" (available: {', '.join(others)})" if others else ""))
-        if not protocol.allow_env_mismatch or not others:
-            raise EnvMismatchError(msg + ("; set allow_env_mismatch in the protocol to evaluate "
-                                          "on the closest version" if others else ""))
-        spec_doc["id"] = others[-1]
-        env_id = others[-1]
     used = json.dumps(spec_doc)
-    EnvSpec.from_json(used)  # validates the document
     return EnvInfo(dataset=entry.dataset, choice=protocol.env, spec_json=used, env_id=env_id,
                    max_episode_steps=spec_doc.get("max_episode_steps"),
                    requirement_mismatches=_requirement_mismatches(meta.get("requirements")),
                    dataset_meta=meta)
 
 
-def make_env_fn(info: EnvInfo) -> Callable[[], Any]:
-    """A zero-argument factory building the env from :attr:`EnvInfo.spec_json`."""
+def _version(env_id: str) -> int:
+    """The version number of an env id, for sorting (``PointMaze_UMaze-v10`` → 10; none → -1)."""
+    from gymnasium.envs.registration import parse_env_id
+
+    version = parse_env_id(env_id)[2]
+    return -1 if version is None else version
+
+
+def _registered_id(stored: dict[str, Any], entry: catalog.DatasetEntry,
+                   protocol: Protocol) -> tuple[str, frozenset[str] | None]:
+    """The registered env id to build, and the entry points the stored spec may state.
+
+    The stored id when it is registered here; with ``allow_env_mismatch`` the highest
+    registered version of the same env (versions compared as numbers: v10 after v2), whose
+    stored entry point may then be that of any registered version.
+
+    Raises:
+        UnsafeEnvSpecError: the stored id is not a string.
+        EnvMismatchError: the id is not registered (and no fallback is allowed or possible).
+    """
     import gymnasium as gym
-    from gymnasium.envs.registration import EnvSpec
+    from gymnasium.envs.registration import parse_env_id
+
+    if not isinstance(stored, dict):
+        raise UnsafeEnvSpecError("(document)", stored, "an env spec is a JSON object",
+                                 f"{entry.minari_id}'s env spec")
+    env_id = stored.get("id")
+    if not isinstance(env_id, str) or not env_id or len(env_id) > 200:
+        raise UnsafeEnvSpecError("id", env_id, "expected a Gymnasium env id string",
+                                 f"{entry.minari_id}'s env spec")
+    if env_id in gym.registry:
+        return env_id, None
+    try:
+        ns, name, _ = parse_env_id(env_id)
+    except gym.error.Error:
+        raise UnsafeEnvSpecError("id", env_id, "not a Gymnasium env id",
+                                 f"{entry.minari_id}'s env spec") from None
+    others = sorted((k for k in gym.registry if parse_env_id(k)[:2] == (ns, name)), key=_version)
+    msg = (f"dataset {entry.minari_id} was recorded on {env_id}, which is not registered here"
+           + (f" (available: {', '.join(others)})" if others else ""))
+    if not protocol.allow_env_mismatch or not others:
+        raise EnvMismatchError(msg + ("; set allow_env_mismatch in the protocol to evaluate on "
+                                      "the closest version" if others else ""))
+    entries = frozenset(e for k in others if isinstance(e := gym.spec(k).entry_point, str))
+    return others[-1], entries
+
+
+def make_env_fn(info: EnvInfo) -> Callable[[], Any]:
+    """A zero-argument factory building the env of :attr:`EnvInfo.spec_json`.
+
+    The document is checked again and built from the local registry
+    (:func:`~eval_harness.spec_allowlist.build_env`), so no string in it can choose code.
+    """
+    doc = json.loads(info.spec_json)
+    domain = catalog.get(info.dataset).domain
 
     def make() -> Any:
         register_env_packages()
-        spec = EnvSpec.from_json(info.spec_json)
-        return gym.make(spec)
+        return build_env(doc, domain)
 
     return make

@@ -6,7 +6,7 @@ from typing import Any
 
 from jumpstart_zoo.errors import JumpStartZooError
 
-__all__ = ["ProtocolError", "EnvMismatchError", "AuditError", "McapFormatError"]
+__all__ = ["ProtocolError", "EnvMismatchError", "UnsafeEnvSpecError", "AuditError", "McapFormatError"]
 
 
 class ProtocolError(JumpStartZooError, ValueError):
@@ -25,6 +25,27 @@ class ProtocolError(JumpStartZooError, ValueError):
 
 class EnvMismatchError(JumpStartZooError, RuntimeError):
     """The env the dataset was recorded on cannot be rebuilt at the same version here."""
+
+
+class UnsafeEnvSpecError(JumpStartZooError, ValueError):
+    """A dataset's stored env spec asks for code, kwargs or wrappers this harness does not allow.
+
+    The env is always built from the locally registered spec; only allow-listed fields of the
+    dataset's spec are applied (see :mod:`eval_harness.spec_allowlist`).
+
+    Attributes:
+        field: the offending field (``entry_point``, ``kwargs.<name>``, ``additional_wrappers[i]``).
+        value: the value the dataset stores.
+        allowed: what is allowed there.
+    """
+
+    def __init__(self, field: str, value: Any, allowed: str, source: str = "the dataset's env spec"):
+        self.field = field
+        self.value = value
+        self.allowed = allowed
+        shown = repr(value)
+        shown = shown if len(shown) <= 120 else shown[:117] + "..."
+        super().__init__(f"{source}: field '{field}' = {shown} is not allowed; {allowed}")
 
 
 class McapFormatError(JumpStartZooError, ValueError):

@@ -1,8 +1,37 @@
-"""Registering the env families the study's datasets use with Gymnasium, in one place."""
+"""Registering the env families the study's datasets use with Gymnasium, in one place.
+
+Importing them prints third-party banners on stderr (gym's "unmaintained" notice when d3rlpy
+imports ``gym``, Gymnasium-Robotics' release notice, ALE's version banner each time an Atari env
+is made). :func:`quiet_banners` imports those modules once with the banners dropped, so a
+command's stderr holds only what the command itself says. What the Adroit notice warns about —
+rewards that changed between library versions — is recorded per evaluation instead, by
+comparing the dataset's recorded requirements with the installed packages.
+"""
 
 from __future__ import annotations
 
-__all__ = ["register_env_packages"]
+import contextlib
+import io
+
+__all__ = ["register_env_packages", "quiet_banners"]
+
+_QUIETED = False
+
+
+def quiet_banners() -> None:
+    """Import ``gym``, ``gymnasium_robotics`` and ``ale_py`` with their banners dropped (idempotent)."""
+    global _QUIETED
+    if _QUIETED:
+        return
+    _QUIETED = True
+    with contextlib.redirect_stderr(io.StringIO()):
+        for module in ("gym", "gymnasium_robotics"):
+            with contextlib.suppress(ImportError):
+                __import__(module)
+    with contextlib.suppress(ImportError, AttributeError):
+        import ale_py
+
+        ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)
 
 
 def register_env_packages() -> None:
@@ -12,6 +41,7 @@ def register_env_packages() -> None:
     """
     import gymnasium as gym
 
+    quiet_banners()
     for module in ("ale_py", "gymnasium_robotics"):
         try:
             gym.register_envs(__import__(module))

@@ -28,6 +28,7 @@ __all__ = [
     "DependencyNotInstalled",
     "SpaceMismatchError",
     "InvalidOption",
+    "DatasetError",
     "close_matches",
 ]
 
@@ -166,6 +167,20 @@ class ArtifactError(JumpStartZooError, ValueError):
 
 class ManifestError(JumpStartZooError, ValueError):
     """A manifest is unreadable, of an unknown schema version, or a row fails validation."""
+
+
+class DatasetError(JumpStartZooError, ValueError):
+    """A local Minari dataset's files are malformed, oversized or inconsistent; it is not used.
+
+    Attributes:
+        dataset: the Minari id.
+        path: the file at fault.
+    """
+
+    def __init__(self, dataset: str, path: str, reason: str):
+        self.dataset = dataset
+        self.path = path
+        super().__init__(f"dataset {dataset} ({path}): {reason}")
 
 
 class PolicyExists(JumpStartZooError, FileExistsError):

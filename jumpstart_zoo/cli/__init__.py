@@ -398,6 +398,9 @@ _add_subcommands()
 
 def run_app(typer_app: typer.Typer) -> None:
     """Run a typer app; the exceptions of :data:`EXIT_CODES` print one line and exit."""
+    from ..env_packages import quiet_banners
+
+    quiet_banners()
     try:
         typer_app(standalone_mode=False)
     except typer.Exit as exc:

@@ -17,9 +17,14 @@ from typing import Any
 import numpy as np
 
 from .. import catalog
+from ..errors import DatasetError
 from ..paths import zoo_home
 
-__all__ = ["minari_root", "minari_home", "load_dataset", "content_sha256", "episode_returns"]
+#: Largest ``metadata.json`` a local dataset may have (bytes); Minari parses it whole.
+MAX_METADATA_BYTES = 16 * 2**20
+
+__all__ = ["MAX_METADATA_BYTES", "minari_root", "minari_home", "load_dataset", "content_sha256",
+           "episode_returns"]
 
 
 def minari_root() -> Path:
@@ -55,17 +60,41 @@ def load_dataset(name: str, *, download: bool = False) -> Any:
         DatasetNotFound: not in the catalog.
         FileNotFoundError: not available locally and ``download`` is False; the message says how
             to get it (``download=True``, or generate the demo suite).
+        DatasetError: the local copy's metadata is not a regular file, is larger than
+            :data:`MAX_METADATA_BYTES`, or Minari cannot parse it.
     """
     import minari
 
     entry = catalog.get(name)
     with minari_home() as root:
-        local = entry.minari_id in minari.list_local_datasets()
+        meta = root / entry.minari_id / "data" / "metadata.json"
+        local = meta.exists() or meta.is_symlink()
         if not local and not download:
             how = ("run `jumpstart-zoo demo` (or jumpstart_zoo.datasets.demo.generate_all()) to "
                    "generate it" if entry.collection == "Demo" else "pass download=True")
             raise FileNotFoundError(f"dataset {entry.minari_id} is not in {root}; {how}")
-        return minari.load_dataset(entry.minari_id, download=download)
+        if local:
+            _check_metadata_file(entry.minari_id, meta)
+        try:
+            return minari.load_dataset(entry.minari_id, download=download)
+        except (ValueError, TypeError, KeyError, AttributeError, OSError) as exc:
+            root_cause = exc
+            while root_cause.__cause__ is not None:  # Minari wraps the parser's own message
+                root_cause = root_cause.__cause__
+            text = (str(root_cause).splitlines() or [type(root_cause).__name__])[0][:300]
+            raise DatasetError(entry.minari_id, str(meta), f"Minari cannot open it: {text}") from None
+
+
+def _check_metadata_file(minari_id: str, path: Path) -> None:
+    """A regular file (no symlink) of at most :data:`MAX_METADATA_BYTES`, before Minari reads it."""
+    import stat
+
+    st = path.lstat()
+    if not stat.S_ISREG(st.st_mode):
+        raise DatasetError(minari_id, str(path), "metadata.json is not a regular file")
+    if st.st_size > MAX_METADATA_BYTES:
+        raise DatasetError(minari_id, str(path), f"metadata.json is {st.st_size} bytes, more than "
+                                                 f"the {MAX_METADATA_BYTES} allowed")
 
 
 def _update_array(h: Any, arr: Any) -> None:
