@@ -1,13 +1,26 @@
 """Audit an evaluation log against the result it claims.
 
-Recompute every return from the logged rewards and, with ``replay``, re-run each episode
-from its logged seed and compare actions and rewards.
+Two levels:
+
+- plain ``audit(path)`` is a **consistency check only**: it recomputes every return from the
+  logged rewards and checks the log agrees with itself (lengths, seeds, boundary records, the
+  score from the logged references). A forger who edits the log consistently passes it; it
+  proves nothing about the policy, the env or the references.
+- ``audit(path, replay=True)`` **proves the claim**: it requires the sha256 of all four
+  artifact files, reloads the policy from the zoo (every file verified, and equal to the log's
+  hashes), rebuilds the env under the logged protocol, recomputes the references from scratch
+  (the random-policy episodes from their seeds, R_expert from the local dataset; never the
+  cache), re-runs every episode and compares, step by step, action, reward, observation and the
+  terminated/truncated flags, then per episode length and return, and finally recomputes the
+  normalized score. The dataset name and content hash, env spec and recipe in the log must equal
+  what was rebuilt. Each mismatch is one problem naming what differs.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +32,12 @@ from .errors import AuditError
 from .mcap_log import LoggedRun, read_log
 from .protocol import Protocol
 
-__all__ = ["AuditReport", "audit"]
+__all__ = ["AuditReport", "audit", "ARTIFACT_NAMES"]
+
+#: The artifact files a replayable log must hash.
+ARTIFACT_NAMES = ("config.json", "model.safetensors", "provenance.json", "README.md")
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+_REL = 1e-12
 
 
 @dataclass
@@ -31,8 +49,8 @@ class AuditReport:
         policy_id: the evaluated policy.
         episodes: episodes checked.
         steps: steps checked.
-        replayed: whether episodes were re-run and compared step by step.
-        normalized_score: the (verified) claimed score.
+        replayed: whether the claim was re-derived (policy, env, references, every step).
+        normalized_score: the claimed score (recomputed and equal, when replayed).
     """
 
     path: str
@@ -43,34 +61,75 @@ class AuditReport:
     normalized_score: float | None
 
 
+def _close(a: Any, b: Any) -> bool:
+    if a is None or b is None:
+        return a is b
+    return math.isclose(float(a), float(b), rel_tol=_REL, abs_tol=1e-12)
+
+
+def _check_episode(log: LoggedRun, i: int, claimed_return: float, length: int, seed: int) -> list[str]:
+    steps = log.steps.get(i, [])
+    if not steps:
+        return [f"episode {i}: no steps logged"]
+    problems: list[str] = []
+    if [s["t"] for s in steps] != list(range(len(steps))):
+        problems.append(f"episode {i}: logged steps are not contiguous 0..{len(steps) - 1}")
+    total = 0.0
+    for s in steps:
+        total += s["reward"]
+    if total != claimed_return:
+        problems.append(f"episode {i}: logged rewards sum to {total!r}, the result claims "
+                        f"{claimed_return!r}")
+    if len(steps) != length:
+        problems.append(f"episode {i}: {len(steps)} steps logged, the result claims {length}")
+    last = steps[-1]
+    if not (last["terminated"] or last["truncated"]):
+        problems.append(f"episode {i}: the last logged step neither terminates nor truncates")
+    early = [s["t"] for s in steps[:-1] if s["terminated"] or s["truncated"]]
+    if early:
+        problems.append(f"episode {i}: step {early[0]} ends the episode but steps follow it")
+    record = log.episodes.get(i)
+    if record is None:
+        problems.append(f"episode {i}: no episode-boundary record")
+    elif (record["seed"] != seed or record["return"] != claimed_return
+          or record["length"] != length or record["terminated"] != last["terminated"]):
+        problems.append(f"episode {i}: boundary record (seed {record['seed']}, return "
+                        f"{record['return']!r}, length {record['length']}, terminated "
+                        f"{record['terminated']}) disagrees with the result and steps")
+    return problems
+
+
+def _check_references(log: LoggedRun, claimed: dict[str, Any]) -> list[str]:
+    """The result's r_random/r_expert against the logged references document."""
+    refs = log.evaluation_json("references")
+    if refs is None:
+        return []
+    problems: list[str] = []
+    randoms = refs.get("random_returns")
+    if not isinstance(randoms, list) or not randoms or not all(
+            isinstance(r, int | float) and not isinstance(r, bool) for r in randoms):
+        problems.append("references: random_returns is not a non-empty list of numbers")
+    elif not _close(refs.get("r_random"), float(np.mean(randoms))):
+        problems.append(f"references: r_random {refs.get('r_random')!r} is not the mean of its "
+                        f"{len(randoms)} random_returns ({float(np.mean(randoms))!r})")
+    for key in ("r_random", "r_expert"):
+        if key in claimed and not _close(claimed[key], refs.get(key)):
+            problems.append(f"{key}: the result claims {claimed[key]!r}, the logged references "
+                            f"{refs.get(key)!r}")
+    if log.evaluation.get("dataset_sha256") not in (None, refs.get("dataset_sha256")):
+        problems.append("references: computed from dataset sha256 "
+                        f"{refs.get('dataset_sha256')}, the log's dataset is "
+                        f"{log.evaluation['dataset_sha256']}")
+    return problems
+
+
 def _check_log(log: LoggedRun) -> list[str]:
+    """Consistency of the log with itself (see the module docstring: not a proof)."""
     problems: list[str] = []
     claimed = log.result
     returns, lengths, seeds = claimed["returns"], claimed["lengths"], claimed["seeds"]
     for i, claimed_return in enumerate(returns):
-        steps = log.steps.get(i, [])
-        if not steps:
-            problems.append(f"episode {i}: no steps logged")
-            continue
-        if [s["t"] for s in steps] != list(range(len(steps))):
-            problems.append(f"episode {i}: logged steps are not contiguous 0..{len(steps) - 1}")
-        total = 0.0
-        for s in steps:
-            total += s["reward"]
-        if total != claimed_return:
-            problems.append(f"episode {i}: logged rewards sum to {total!r}, the result claims "
-                            f"{claimed_return!r}")
-        if len(steps) != lengths[i]:
-            problems.append(f"episode {i}: {len(steps)} steps logged, the result claims {lengths[i]}")
-        last = steps[-1]
-        if not (last["terminated"] or last["truncated"]):
-            problems.append(f"episode {i}: the last logged step neither terminates nor truncates")
-        record = log.episodes.get(i)
-        if record is None:
-            problems.append(f"episode {i}: no episode-boundary record")
-        elif record["seed"] != seeds[i] or record["return"] != claimed_return:
-            problems.append(f"episode {i}: boundary record (seed {record['seed']}, return "
-                            f"{record['return']!r}) disagrees with the result")
+        problems += _check_episode(log, i, claimed_return, lengths[i], seeds[i])
     extra = sorted(set(log.steps) - set(range(len(returns))))
     if extra:
         problems.append(f"episodes {extra} are logged but not in the result")
@@ -79,54 +138,139 @@ def _check_log(log: LoggedRun) -> list[str]:
         problems.append(f"the result has {len(returns)} episodes, the protocol {protocol.episodes}")
     if seeds != [protocol.seed + i for i in range(len(seeds))]:
         problems.append("episode seeds are not protocol.seed + i")
+    problems += _check_references(log, claimed)
     if returns:
         mean = sum(returns) / len(returns)
-        if not math.isclose(mean, claimed["return_mean"], rel_tol=1e-12, abs_tol=1e-9):
+        if not math.isclose(mean, claimed["return_mean"], rel_tol=_REL, abs_tol=1e-9):
             problems.append(f"return_mean {claimed['return_mean']!r} != mean of returns {mean!r}")
-        lo, hi, score = claimed.get("r_random"), claimed.get("r_expert"), claimed.get("normalized_score")
+        lo, hi, score = claimed.get("r_random"), claimed.get("r_expert"), claimed["normalized_score"]
         if lo is not None and hi is not None and hi != lo:
             want = (mean - lo) / (hi - lo)
-            if score is None or not math.isclose(score, want, rel_tol=1e-12, abs_tol=1e-12):
+            if score is None or not _close(score, want):
                 problems.append(f"normalized_score {score!r} != (mean − r_random)/(r_expert − "
                                 f"r_random) = {want!r}")
+        elif score is not None:
+            absent = [k for k in ("r_random", "r_expert") if claimed.get(k) is None]
+            problems.append(f"normalized_score {score!r} is claimed but the result has "
+                            + (f"no {' or '.join(absent)}" if absent else "r_random == r_expert"))
+    return problems
+
+
+def _check_artifacts(log: LoggedRun) -> list[str]:
+    arts = log.artifacts
+    missing = [n for n in ARTIFACT_NAMES if n not in arts]
+    problems = ([f"artifacts record lacks {', '.join(missing)}: nothing to compare them with"]
+                if missing else [])
+    problems += [f"artifacts: {name} sha256 {str(sha)[:80]!r} is not 64 lower-case hex digits"
+                 for name, sha in arts.items() if name in ARTIFACT_NAMES and not _HEX64.fullmatch(sha)]
+    extra = sorted(set(arts) - set(ARTIFACT_NAMES))
+    if extra:
+        problems.append(f"artifacts record names unknown files {extra}")
+    return problems
+
+
+def _differs(what: str, claimed: Any, recomputed: Any) -> str:
+    def show(v: Any) -> str:
+        text = v if isinstance(v, str) else json.dumps(v, sort_keys=True)
+        return text if len(text) <= 100 else text[:97] + "..."
+
+    return f"{what}: log claims {show(claimed)}, recomputed {show(recomputed)}"
+
+
+def _compare_records(log: LoggedRun, again: LoggedRun, provenance: dict[str, Any]) -> list[str]:
+    """Artifacts, dataset, env spec, recipe and references: claim vs what replay rebuilt."""
+    problems = [_differs(f"file {name} sha256", log.artifacts.get(name), sha)
+                for name, sha in again.artifacts.items()
+                if name in log.artifacts and log.artifacts[name] != sha]
+    ev, new = log.evaluation, again.evaluation
+    if ev["policy_id"] != new["policy_id"]:
+        problems.append(_differs("policy_id", ev["policy_id"], new["policy_id"]))
+    if ev["dataset"] != new["dataset"]:
+        problems.append(f"dataset: log claims {ev['dataset']}, the policy's provenance names "
+                        f"{new['dataset']}")
+    if ev.get("dataset_sha256") != new["dataset_sha256"]:
+        problems.append(_differs("dataset_sha256 (content hash of the local dataset)",
+                                 ev.get("dataset_sha256"), new["dataset_sha256"]))
+    trained = (provenance.get("dataset") or {}).get("sha256")
+    if trained is not None and ev.get("dataset_sha256") not in (None, trained):
+        problems.append(f"dataset_sha256: log claims {ev['dataset_sha256']}, the policy was "
+                        f"trained on {trained}")
+    for key in ("env_spec", "recipe"):
+        claimed, rebuilt = log.evaluation_json(key), again.evaluation_json(key)
+        if claimed != rebuilt:
+            fields = sorted(set(claimed) | set(rebuilt), key=str)
+            problems += [_differs(f"{key} {field}", claimed.get(field, "(absent)"),
+                                  rebuilt.get(field, "(absent)"))
+                         for field in fields if claimed.get(field) != rebuilt.get(field)]
+    refs, fresh = log.evaluation_json("references"), again.evaluation_json("references")
+    if refs is None:
+        problems.append("references: the log has no references record to compare")
+        refs = {}
+    for key in ("r_random", "r_expert", "random_seeds", "random_returns", "method"):
+        if refs.get(key) != fresh[key]:
+            problems.append(_differs(key if key.startswith("r_") else f"references {key}",
+                                     refs.get(key), fresh[key]))
+    return problems
+
+
+def _compare_steps(log: LoggedRun, again: LoggedRun) -> list[str]:
+    problems: list[str] = []
+    claimed, redone = log.result, again.result
+    for i, steps in sorted(log.steps.items()):
+        other = again.steps.get(i, [])
+        for a, b in zip(steps, other, strict=False):
+            where = f"episode {i}, step {a['t']}"
+            if a["action"].dtype != b["action"].dtype or not np.array_equal(a["action"], b["action"]):
+                problems.append(f"{where}: replayed action {b['action'].tolist()} != logged "
+                                f"{a['action'].tolist()}")
+            elif (a["observation"].dtype != b["observation"].dtype
+                  or not np.array_equal(a["observation"], b["observation"])):
+                problems.append(f"{where}: replayed observation differs from the logged one")
+            elif a["reward"] != b["reward"]:
+                problems.append(f"{where}: replayed reward {b['reward']!r} != logged {a['reward']!r}")
+            elif (a["terminated"], a["truncated"]) != (b["terminated"], b["truncated"]):
+                problems.append(f"{where}: replayed terminated/truncated {b['terminated']}/"
+                                f"{b['truncated']} != logged {a['terminated']}/{a['truncated']}")
+            else:
+                continue
+            break  # one problem per episode: later steps follow from the first difference
+        else:
+            if len(other) != len(steps):
+                problems.append(f"episode {i}: replay ran {len(other)} steps, the log has {len(steps)}")
+    for key in ("lengths", "returns"):
+        for i, (c, r) in enumerate(zip(claimed[key], redone[key], strict=False)):
+            if c != r:
+                problems.append(_differs(f"episode {i} {key[:-1]}", c, r))
+    for key in ("r_random", "r_expert"):  # the result's own copies (same text dedupes)
+        if not _close(claimed.get(key), redone[key]):
+            problems.append(_differs(key, claimed.get(key), redone[key]))
+    if not _close(claimed["normalized_score"], redone["normalized_score"]):
+        problems.append(_differs("normalized_score (from the recomputed references)",
+                                 claimed["normalized_score"], redone["normalized_score"]))
     return problems
 
 
 def _replay(log: LoggedRun, zoo: Any, path: str) -> list[str]:
-    import jumpstart_zoo as jz
     from jumpstart_zoo.errors import IntegrityError
+    from jumpstart_zoo.ids import parse_policy_id
+    from jumpstart_zoo.registry.registry import registry_for
 
     from .evaluate import evaluate
 
+    problems = _check_artifacts(log)
     pid = log.evaluation["policy_id"]
-    try:
-        card = jz.info(pid, zoo=zoo)
-        current = {f["name"]: f["sha256"] for f in card.files}
-        jz.load(pid, zoo=zoo)
-    except IntegrityError as exc:
-        return [f"file {exc.path} was modified since publication: {exc}"]
-    problems = [f"file {name}: sha256 {current.get(name)} now, {sha} in the log"
-                for name, sha in log.artifacts.items() if current.get(name) != sha]
-    if problems:
-        return problems
     protocol = Protocol.from_dict(json.loads(log.evaluation["protocol"]), path)
     with tempfile.TemporaryDirectory() as tmp:
-        again = read_log(evaluate(pid, protocol, zoo=zoo, mcap_path=Path(tmp) / "replay.mcap",
-                                  progress=False).mcap_path)
-    for i, steps in sorted(log.steps.items()):
-        other = again.steps.get(i, [])
-        if len(other) != len(steps):
-            problems.append(f"episode {i}: replay ran {len(other)} steps, the log has {len(steps)}")
-            continue
-        for a, b in zip(steps, other, strict=True):
-            if not np.array_equal(a["action"], b["action"]):
-                problems.append(f"episode {i}, step {a['t']}: replayed action differs from the log")
-                break
-            if a["reward"] != b["reward"]:
-                problems.append(f"episode {i}, step {a['t']}: replayed reward {b['reward']!r} != "
-                                f"logged {a['reward']!r}")
-                break
-    return problems
+        try:
+            # an empty references cache: the references are recomputed, never read back
+            result = evaluate(pid, protocol, zoo=zoo, mcap_path=Path(tmp) / "replay.mcap",
+                              references_cache=Path(tmp) / "references.json", progress=False)
+        except IntegrityError as exc:
+            return problems + [f"file {Path(exc.path).name} was modified since publication: {exc}"]
+        again = read_log(str(result.mcap_path))
+    provenance = registry_for(zoo, parse_policy_id(pid).revision).info(pid).provenance
+    problems += _compare_records(log, again, provenance) + _compare_steps(log, again)
+    return list(dict.fromkeys(problems))  # one line per distinct problem, in order
 
 
 def audit(path: str | Path, *, replay: bool = False, zoo: Any = None) -> AuditReport:
@@ -134,13 +278,15 @@ def audit(path: str | Path, *, replay: bool = False, zoo: Any = None) -> AuditRe
 
     Args:
         path: the MCAP log.
-        replay: also reload the policy (files verified against the log's sha256) and re-run every
-            episode from its seed, comparing actions and rewards step by step.
+        replay: prove the claim (see the module docstring): reload the policy (all four files
+            verified and equal to the log's sha256), rebuild env and references from scratch,
+            re-run every episode and compare every step, length, flag and the score. Without
+            it the audit is a consistency check of the log with itself only.
         zoo: where to reload the policy from (replay only).
 
     Raises:
-        McapFormatError: not an MCAP evaluation log, or truncated.
-        AuditError: any mismatch; ``problems`` names each episode or file.
+        McapFormatError: not an MCAP evaluation log, truncated, or a record of the wrong shape.
+        AuditError: any mismatch; ``problems`` names each episode, step, file or field.
     """
     log = read_log(path)
     problems = _check_log(log)

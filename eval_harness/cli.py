@@ -46,6 +46,23 @@ def _protocol(protocol: str | None, episodes: int | None, seed: int | None, env:
     return Protocol(**fields, name=base.name if fields == base.fields() else "")
 
 
+def _record_root(zoo: str | None) -> Path:
+    """The local zoo folder ``--record`` writes to.
+
+    Raises:
+        InvalidOption: the zoo is not a local folder (an ``hf://`` zoo is read-only here).
+    """
+    from jumpstart_zoo.errors import InvalidOption
+    from jumpstart_zoo.registry.roots import LocalRoot, open_root
+
+    root = open_root(zoo)
+    if not isinstance(root, LocalRoot) or not root.writable:
+        raise InvalidOption("--zoo", zoo, ["a local zoo folder"],
+                            reason="--record stores the result in the zoo's "
+                                   "manifests/evaluations.parquet; an hf:// zoo is read-only")
+    return root.path
+
+
 @app.command("run")
 def run_cmd(
     policy_id: Annotated[str, typer.Argument(help="e.g. iql/antmaze-large-play/trial-42")],
@@ -71,11 +88,10 @@ def run_cmd(
     from .evaluate import evaluate
 
     proto = _protocol(protocol, episodes, seed, env, num_envs, max_steps, stochastic, allow_env_mismatch)
+    record_root = _record_root(zoo) if record else None  # refused before anything runs
     result = evaluate(policy_id, proto, zoo=zoo, mcap_path=mcap)
-    if record:
-        from jumpstart_zoo.registry.registry import registry_for
-
-        record_result(result, registry_for(zoo).root.url)
+    if record_root is not None:
+        record_result(result, record_root)
     if as_json:
         sys.stdout.write(json.dumps(result.to_dict(), indent=1) + "\n")
         return
@@ -97,12 +113,18 @@ def run_cmd(
 @app.command("audit")
 def audit_cmd(
     path: Annotated[Path, typer.Argument(help="An MCAP evaluation log.")],
-    replay: Annotated[bool, typer.Option("--replay", help="Reload the policy and re-run every "
-                                         "episode from its logged seed.")] = False,
+    replay: Annotated[bool, typer.Option("--replay", help="Prove the claim: reload the policy "
+                                         "(all four files verified), rebuild env and references "
+                                         "from scratch, re-run every episode and compare every "
+                                         "step and the score.")] = False,
     zoo: ZooOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Recompute every episode's return from the log and check the claimed result.
+    """Check an evaluation log. Without --replay this is a consistency check only.
+
+    Plain audit recomputes the returns and checks the log agrees with itself (an edited log can).
+
+    --replay proves the result: artifact hashes, dataset, env spec, recipe, references, steps.
 
     Example: jumpstart-eval audit bc.mcap --replay
     """
@@ -113,7 +135,8 @@ def audit_cmd(
         sys.stdout.write(json.dumps(report.__dict__) + "\n")
         return
     console.print(f"[green]audit passed[/green]: {report.policy_id}, {report.episodes} episodes, "
-                  f"{report.steps} steps" + (", replayed step by step" if report.replayed else ""))
+                  f"{report.steps} steps" + (", replayed step by step" if report.replayed else
+                                             " (consistency check only; --replay proves it)"))
 
 
 @app.command("batch")

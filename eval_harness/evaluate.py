@@ -128,15 +128,30 @@ def check_spaces(policy: Policy, info: EnvInfo, recipe: Any) -> None:
 
 
 def _resolve(policy_or_id: Policy | str, zoo: Any, dataset: str | None) -> tuple[Policy, str, dict[str, str]]:
-    import jumpstart_zoo as jz
+    """The policy, its dataset name and ``{file name: sha256}`` of the files loaded and verified.
+
+    An id is resolved once to its manifest row; everything is then read from that concrete id
+    in the same registry: config + weights (``load``), config + provenance (``info``) and the
+    model card (``card``), each file checked against the row's sha256 as it is read.
+    """
+    from jumpstart_zoo.errors import IntegrityError
+    from jumpstart_zoo.ids import parse_policy_id
+    from jumpstart_zoo.registry.registry import registry_for
 
     if isinstance(policy_or_id, Policy):
         if dataset is None:
             raise SpaceMismatchError("a dataset name", None, "an in-memory policy needs dataset=")
         return policy_or_id, catalog.get(dataset).dataset, dict(policy_or_id.files)
-    card = jz.info(policy_or_id, zoo=zoo)
-    policy = jz.load(card.policy_id, zoo=zoo)
+    registry = registry_for(zoo, parse_policy_id(policy_or_id).revision)
+    concrete = registry.resolve(policy_or_id)["policy_id"]
+    policy = registry.load(concrete)
+    card = registry.info(concrete)
+    registry.card(concrete)  # verifies README.md
     files = {f["name"]: f["sha256"] for f in card.files}
+    for name, sha in policy.files.items():  # the manifest must not have changed in between
+        if files.get(name) != sha:
+            raise IntegrityError(name, str(sha), str(files.get(name)),
+                                 detail=f"the manifest changed while {concrete} was loading")
     return policy, card.provenance["dataset"]["name"], files
 
 
@@ -172,6 +187,8 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
     refs = get_references(info, minari_ds, content_sha256(minari_ds), references_cache)
 
     meta = {"policy_id": str(policy.policy_id), "dataset": dataset_name,
+            "dataset_sha256": refs.dataset_sha256,
+            "references": json.dumps(refs.to_doc(), sort_keys=True),
             "protocol": json.dumps(protocol.to_dict(), sort_keys=True), "env_spec": info.spec_json,
             "recipe": json.dumps(recipe.to_config(), sort_keys=True),
             "libraries": json.dumps(library_versions(), sort_keys=True),

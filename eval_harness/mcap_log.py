@@ -4,22 +4,35 @@ Channels (JSON-encoded messages with a JSON Schema each):
 
 - ``/steps``: consecutive steps in chunks of up to :data:`CHUNK` steps:
   ``{"steps": [{env, episode, t, reward, terminated, truncated}, ...], "observations": A,
-  "actions": A}`` where ``A`` is ``{"dtype", "shape", "data"}`` (``data``: base64 of the C-order
-  bytes of the stacked arrays, row ``i`` belonging to ``steps[i]``). ``observations`` are the
-  policy inputs that chose the actions; ``reward`` is the float the env returned (JSON
-  round-trips it exactly). Chunking keeps logging cheap (one JSON message per 256 steps);
+  "actions": A, "obs_sha256": H}`` where ``A`` is ``{"dtype", "shape", "data"}`` (``data``:
+  base64 of the C-order bytes of the stacked arrays, row ``i`` belonging to ``steps[i]``) and
+  ``H`` is :func:`array_sha256` of the observations as logged (dtype, shape and bytes).
+  ``observations`` are the policy inputs that chose the actions; ``reward`` is the float the
+  env returned (JSON round-trips it exactly). Chunking keeps logging cheap (one JSON message per
+  256 steps);
 - ``/episode``: one message per episode boundary ``{env, episode, seed, return, length,
   terminated}``.
 
-Metadata records: ``evaluation`` (policy id, protocol JSON, env spec JSON, recipe JSON, library
-versions, host, created_at), ``artifacts`` (sha256 of every artifact file) and, written last,
-``result`` (the claimed per-episode returns, lengths, seeds and the normalized score).
+Metadata records (string → string maps; JSON documents as strings):
+
+- ``evaluation``: ``policy_id``, ``dataset`` (catalog name), ``dataset_sha256`` (content hash of
+  the local dataset), ``protocol``, ``env_spec`` (the rebuilt Gymnasium spec), ``recipe``,
+  ``references`` (:meth:`~eval_harness.references.References.to_doc`: r_random, its 100
+  returns and seeds, r_expert, how computed), ``libraries``, ``host``, ``created_at``;
+- ``artifacts``: ``{file name: sha256}`` of the four artifact files as loaded and verified;
+- ``result``, written last: the claimed per-episode returns, lengths, seeds and the score.
+
+:func:`read_log` validates all of it (types, sizes, chunk hashes) and raises
+:class:`~eval_harness.errors.McapFormatError` with one line naming what is wrong.
 """
 
 from __future__ import annotations
 
 import base64
+import binascii
+import hashlib
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -28,9 +41,19 @@ import numpy as np
 
 from .errors import McapFormatError
 
-__all__ = ["McapLogger", "read_log", "LoggedRun", "encode_array", "decode_array"]
+__all__ = ["McapLogger", "read_log", "LoggedRun", "encode_array", "decode_array", "array_sha256",
+           "MAX_LOG_BYTES", "MAX_ARRAY_BYTES", "REQUIRED_EVALUATION", "REQUIRED_RESULT"]
 
 CHUNK = 256
+#: A log file larger than this is refused before it is read (bytes).
+MAX_LOG_BYTES = 2 * 1024**3
+#: The largest array one step chunk may declare (bytes, decoded).
+MAX_ARRAY_BYTES = 256 * 1024**2
+#: Keys the ``evaluation`` record must have; the JSON-valued ones must decode to objects.
+REQUIRED_EVALUATION = ("policy_id", "dataset", "protocol", "env_spec", "recipe")
+_JSON_OBJECTS = ("protocol", "env_spec", "recipe", "references")
+#: Keys the ``result`` record must have.
+REQUIRED_RESULT = ("returns", "lengths", "seeds", "return_mean", "normalized_score")
 _ARRAY = {"type": "object", "properties": {"dtype": {"type": "string"},
                                            "shape": {"type": "array", "items": {"type": "integer"}},
                                            "data": {"type": "string", "contentEncoding": "base64"}}}
@@ -43,6 +66,7 @@ _STEP_SCHEMA = {
             "truncated": {"type": "boolean"}}}},
         "observations": _ARRAY,
         "actions": _ARRAY,
+        "obs_sha256": {"type": "string"},
     },
 }
 _EPISODE_SCHEMA = {
@@ -61,9 +85,55 @@ def encode_array(a: np.ndarray) -> dict[str, Any]:
     return {"dtype": a.dtype.str, "shape": list(a.shape), "data": base64.b64encode(a.tobytes()).decode()}
 
 
-def decode_array(doc: dict[str, Any]) -> np.ndarray:
-    """Inverse of :func:`encode_array`."""
-    return np.frombuffer(base64.b64decode(doc["data"]), dtype=np.dtype(doc["dtype"])).reshape(doc["shape"])
+def array_sha256(a: np.ndarray) -> str:
+    """sha256 (hex) of ``"<dtype.str><shape tuple>"`` followed by the C-order bytes of ``a``.
+
+    The same layout as the dataset content hash, so dtype and shape are part of what is hashed.
+    """
+    a = np.ascontiguousarray(a)
+    h = hashlib.sha256(f"{a.dtype.str}{tuple(a.shape)}".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def decode_array(doc: Any, what: str = "array") -> np.ndarray:
+    """Inverse of :func:`encode_array`, bounded: the declared dtype and shape fix the size.
+
+    Only numeric and boolean dtypes are accepted, at most :data:`MAX_ARRAY_BYTES` bytes; the
+    base64 text must decode to exactly ``prod(shape) * itemsize`` bytes.
+
+    Raises:
+        McapFormatError: malformed document, unsupported dtype, or size mismatch.
+    """
+    if not isinstance(doc, dict) or set(doc) != {"dtype", "shape", "data"}:
+        raise McapFormatError(f"{what} is not a {{dtype, shape, data}} array document")
+    dtype_text, shape, data = doc["dtype"], doc["shape"], doc["data"]
+    if not isinstance(dtype_text, str) or len(dtype_text) > 8:
+        raise McapFormatError(f"{what}: dtype {dtype_text!r} is not a numpy dtype string")
+    try:
+        dtype = np.dtype(dtype_text)
+    except TypeError:
+        raise McapFormatError(f"{what}: dtype {dtype_text!r} is not a numpy dtype string") from None
+    if dtype.kind not in "biuf" or dtype.fields is not None or dtype.subdtype is not None:
+        raise McapFormatError(f"{what}: dtype {dtype_text!r} is not a numeric dtype")
+    if (not isinstance(shape, list) or len(shape) > 8
+            or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)):
+        raise McapFormatError(f"{what}: shape {shape!r} is not a list of non-negative integers")
+    size = math.prod(shape) * dtype.itemsize
+    if size > MAX_ARRAY_BYTES:
+        raise McapFormatError(f"{what}: shape {shape} of {dtype_text} is {size} bytes, over the "
+                              f"{MAX_ARRAY_BYTES}-byte limit")
+    if not isinstance(data, str) or len(data) != 4 * ((size + 2) // 3):
+        raise McapFormatError(f"{what}: data does not hold the {size} bytes its shape {shape} "
+                              f"and dtype {dtype_text} declare")
+    try:
+        raw = base64.b64decode(data, validate=True)
+    except (ValueError, binascii.Error):
+        raise McapFormatError(f"{what}: data is not valid base64") from None
+    if len(raw) != size:
+        raise McapFormatError(f"{what}: data decodes to {len(raw)} bytes, its shape {shape} and "
+                              f"dtype {dtype_text} declare {size}")
+    return np.frombuffer(raw, dtype=dtype).reshape(shape)
 
 
 class McapLogger:
@@ -103,9 +173,10 @@ class McapLogger:
     def _flush(self) -> None:
         if not self._steps:
             return
-        self._write(self._step, {"steps": self._steps,
-                                 "observations": encode_array(np.concatenate(self._obs)),
-                                 "actions": encode_array(np.concatenate(self._actions))})
+        obs = np.concatenate(self._obs)
+        self._write(self._step, {"steps": self._steps, "observations": encode_array(obs),
+                                 "actions": encode_array(np.concatenate(self._actions)),
+                                 "obs_sha256": array_sha256(obs)})
         self._steps, self._obs, self._actions = [], [], []
 
     def steps(self, *, env_indices: list[int], episodes: list[int], ts: list[int],
@@ -154,10 +225,11 @@ class LoggedRun:
     """
 
     def __init__(self, metadata: dict[str, dict[str, str]], steps: dict[int, list[dict[str, Any]]],
-                 episodes: dict[int, dict[str, Any]]):
+                 episodes: dict[int, dict[str, Any]], result: dict[str, Any] | None = None):
         self.metadata = metadata
         self.steps = steps
         self.episodes = episodes
+        self._result = result
 
     @property
     def evaluation(self) -> dict[str, str]:
@@ -172,14 +244,108 @@ class LoggedRun:
     @property
     def result(self) -> dict[str, Any]:
         """The claimed result, JSON-decoded."""
-        return {k: json.loads(v) for k, v in self.metadata["result"].items()}
+        if self._result is None:
+            self._result = {k: json.loads(v) for k, v in self.metadata["result"].items()}
+        return self._result
+
+    def evaluation_json(self, key: str) -> Any:
+        """A JSON-valued field of the ``evaluation`` record, decoded (None when absent)."""
+        text = self.evaluation.get(key)
+        return None if text is None else json.loads(text)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _check_metadata(p: Path, metadata: dict[str, dict[str, str]]) -> dict[str, Any]:
+    """Validate the three records; return the decoded result."""
+    for record in ("evaluation", "artifacts", "result"):
+        if record not in metadata:
+            raise McapFormatError(f"{p} lacks the '{record}' metadata record (truncated, or not "
+                                  "an evaluation log)")
+    evaluation = metadata["evaluation"]
+    missing = [k for k in REQUIRED_EVALUATION if k not in evaluation]
+    if missing:
+        raise McapFormatError(f"{p}: the evaluation record lacks {', '.join(missing)}")
+    for key in _JSON_OBJECTS:
+        if key in evaluation:
+            try:
+                ok = isinstance(json.loads(evaluation[key]), dict)
+            except json.JSONDecodeError:
+                ok = False
+            if not ok:
+                raise McapFormatError(f"{p}: evaluation field '{key}' is not a JSON object")
+    try:
+        result = {k: json.loads(v) for k, v in metadata["result"].items()}
+    except json.JSONDecodeError as exc:
+        raise McapFormatError(f"{p}: the result record holds invalid JSON ({exc})") from None
+    missing = [k for k in REQUIRED_RESULT if k not in result]
+    if missing:
+        raise McapFormatError(f"{p}: the result record lacks {', '.join(missing)}")
+    kinds = {"returns": (_is_number, "numbers"), "lengths": (_is_int, "integers"),
+             "seeds": (_is_int, "integers")}
+    for key, (ok, what) in kinds.items():
+        value = result[key]
+        if not isinstance(value, list) or not all(ok(v) for v in value):
+            raise McapFormatError(f"{p}: result '{key}' is not a list of {what}: {str(value)[:80]}")
+    if not len(result["returns"]) == len(result["lengths"]) == len(result["seeds"]):
+        raise McapFormatError(f"{p}: result returns, lengths and seeds have different lengths "
+                              f"({len(result['returns'])}, {len(result['lengths'])}, "
+                              f"{len(result['seeds'])})")
+    for key in ("return_mean", "return_std", "normalized_score", "r_random", "r_expert"):
+        value = result.get(key)
+        if value is not None and not _is_number(value):
+            raise McapFormatError(f"{p}: result '{key}' = {str(value)[:80]} is not a number")
+    if result["return_mean"] is None:
+        raise McapFormatError(f"{p}: result 'return_mean' is null")
+    return result
+
+
+_STEP_FIELDS = {"env": _is_int, "episode": _is_int, "t": _is_int, "reward": _is_number,
+                "terminated": lambda v: isinstance(v, bool), "truncated": lambda v: isinstance(v, bool)}
+_EPISODE_FIELDS = {"env": _is_int, "episode": _is_int, "seed": _is_int, "return": _is_number,
+                   "length": _is_int, "terminated": lambda v: isinstance(v, bool)}
+
+
+def _check_fields(doc: Any, spec: dict[str, Any], what: str) -> None:
+    if not isinstance(doc, dict):
+        raise McapFormatError(f"{what} is not a JSON object")
+    for key, ok in spec.items():
+        if key not in doc:
+            raise McapFormatError(f"{what} lacks '{key}'")
+        if not ok(doc[key]):
+            raise McapFormatError(f"{what}: '{key}' = {str(doc[key])[:40]} has the wrong type")
+
+
+def _read_chunk(doc: Any, where: str, steps: dict[int, list[dict[str, Any]]]) -> None:
+    if not isinstance(doc, dict) or not isinstance(doc.get("steps"), list):
+        raise McapFormatError(f"{where} has no 'steps' list")
+    obs = decode_array(doc.get("observations"), f"{where} observations")
+    actions = decode_array(doc.get("actions"), f"{where} actions")
+    if array_sha256(obs) != doc.get("obs_sha256"):
+        raise McapFormatError(f"{where}: the observations do not match the chunk's obs_sha256 "
+                              f"{str(doc.get('obs_sha256'))[:64]}")
+    n = len(doc["steps"])
+    if obs.ndim == 0 or actions.ndim == 0 or len(obs) != n or len(actions) != n:
+        raise McapFormatError(f"{where}: {n} steps but arrays of shapes {list(obs.shape)} and "
+                              f"{list(actions.shape)}")
+    for i, s in enumerate(doc["steps"]):
+        _check_fields(s, _STEP_FIELDS, f"{where} step {i}")
+        steps.setdefault(s["episode"], []).append({**s, "observation": obs[i], "action": actions[i]})
 
 
 def read_log(path: str | Path) -> LoggedRun:
-    """Read an evaluation log.
+    """Read and validate an evaluation log.
 
     Raises:
-        McapFormatError: not an MCAP file, truncated, or missing the evaluation records.
+        McapFormatError: not an MCAP file, larger than :data:`MAX_LOG_BYTES`, truncated, a
+            record missing or of the wrong type, an array over its declared size, or a chunk
+            whose observations do not match its ``obs_sha256``.
     """
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
@@ -187,6 +353,10 @@ def read_log(path: str | Path) -> LoggedRun:
     p = Path(path)
     if not p.is_file():
         raise McapFormatError(f"{p} does not exist")
+    size = p.stat().st_size
+    if size > MAX_LOG_BYTES:
+        raise McapFormatError(f"{p} is {size} bytes, over the {MAX_LOG_BYTES}-byte limit for "
+                              "evaluation logs")
     with open(p, "rb") as f:
         head = f.read(8)
         if head[:5] != b"\x89MCAP":
@@ -194,27 +364,31 @@ def read_log(path: str | Path) -> LoggedRun:
         f.seek(0)
         try:
             reader = make_reader(f)
-            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            metadata: dict[str, dict[str, str]] = {}
+            for m in reader.iter_metadata():
+                if m.name in metadata:
+                    raise McapFormatError(f"{p} holds two '{m.name}' metadata records")
+                metadata[m.name] = dict(m.metadata)
             steps: dict[int, list[dict[str, Any]]] = {}
             episodes: dict[int, dict[str, Any]] = {}
             for _, channel, message in reader.iter_messages(log_time_order=False):
+                where = f"{p}: {channel.topic} message {message.sequence}"
                 doc = json.loads(message.data)
                 if channel.topic == "/steps":
-                    obs = decode_array(doc["observations"])
-                    actions = decode_array(doc["actions"])
-                    if len(obs) != len(doc["steps"]) or len(actions) != len(doc["steps"]):
-                        raise ValueError("a step chunk's arrays do not match its steps")
-                    for i, s in enumerate(doc["steps"]):
-                        steps.setdefault(s["episode"], []).append(
-                            {**s, "observation": obs[i], "action": actions[i]})
+                    _read_chunk(doc, where, steps)
                 elif channel.topic == "/episode":
+                    _check_fields(doc, _EPISODE_FIELDS, where)
+                    if doc["episode"] in episodes:
+                        raise McapFormatError(f"{where}: a second boundary record of episode "
+                                              f"{doc['episode']}")
                     episodes[doc["episode"]] = doc
-        except (McapError, json.JSONDecodeError, KeyError, ValueError, EOFError, TypeError) as exc:
-            raise McapFormatError(f"{p} is truncated or corrupt: {exc}") from None
-    for record in ("evaluation", "artifacts", "result"):
-        if record not in metadata:
-            raise McapFormatError(f"{p} lacks the '{record}' metadata record (truncated, or not "
-                                  "an evaluation log)")
+        except McapFormatError:
+            raise
+        except (McapError, json.JSONDecodeError, KeyError, ValueError, EOFError, TypeError,
+                AttributeError, IndexError) as exc:
+            detail = " ".join(str(exc).split())[:200]
+            raise McapFormatError(f"{p} is truncated or corrupt: {detail}") from None
+    result = _check_metadata(p, metadata)
     for ep in steps.values():
         ep.sort(key=lambda d: d["t"])
-    return LoggedRun(metadata, steps, episodes)
+    return LoggedRun(metadata, steps, episodes, result)

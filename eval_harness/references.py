@@ -6,6 +6,9 @@ episodes in the protocol's env. The cache is a JSON file (default
 ``$JUMPSTART_ZOO_HOME/references.json``) keyed by ``<minari id>|<env choice>|<max steps>``
 and holding the dataset's content hash, so a regenerated dataset is never scored against stale
 references.
+
+Replay audits recompute them from scratch (:func:`compute_references`, through an empty cache)
+and compare every field of :meth:`References.to_doc` with what the log claims.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -25,11 +28,17 @@ from jumpstart_zoo.preprocessing import Identity
 from .envs import EnvInfo, make_env_fn
 from .runner import run_episodes
 
-__all__ = ["RANDOM_EPISODES", "RANDOM_SEED", "References", "references_path", "get_references",
-           "normalized_score"]
+__all__ = ["RANDOM_EPISODES", "RANDOM_SEED", "RANDOM_NUM_ENVS", "METHOD", "References",
+           "references_path", "get_references", "compute_references", "normalized_score"]
 
 RANDOM_EPISODES = 100
 RANDOM_SEED = 1_000_000  # random-policy episode i resets with RANDOM_SEED + i
+RANDOM_NUM_ENVS = 10
+#: How the references are computed (logged beside them).
+METHOD = (f"r_random: mean undiscounted return of {RANDOM_EPISODES} episodes of "
+          f"action_space.sample() (action space seeded {RANDOM_SEED}; episode i reset with seed "
+          f"{RANDOM_SEED} + i; {RANDOM_NUM_ENVS} envs stepped together); r_expert: mean "
+          "undiscounted episode return of the dataset")
 
 
 @dataclass
@@ -39,10 +48,12 @@ class References:
     Attributes:
         r_random: mean return of 100 seeded random-policy episodes.
         r_expert: mean episode return of the dataset.
-        random_returns: the 100 random-policy returns.
+        random_returns: ``(100,)`` the random-policy returns, in episode order.
         dataset_sha256: content hash of the dataset they were computed from.
         minari_ref_min: Minari's ``ref_min_score`` (None if the dataset has none).
         minari_ref_max: Minari's ``ref_max_score`` (None if the dataset has none).
+        random_seeds: ``(100,)`` reset seed of each random-policy episode.
+        method: how they were computed (:data:`METHOD`).
     """
 
     r_random: float
@@ -51,6 +62,12 @@ class References:
     dataset_sha256: str
     minari_ref_min: float | None
     minari_ref_max: float | None
+    random_seeds: list[int] = field(default_factory=list)
+    method: str = METHOD
+
+    def to_doc(self) -> dict[str, Any]:
+        """JSON-able dict of every field (what the MCAP log's ``references`` holds)."""
+        return asdict(self)
 
 
 def references_path() -> Path:
@@ -80,8 +97,32 @@ def _random_returns(info: EnvInfo) -> list[float]:
         return np.stack([np.asarray(space.sample()) for _ in range(len(batch))])
 
     stats = run_episodes(act, lambda mask: None, make, _Blind(), episodes=RANDOM_EPISODES,
-                         seed=RANDOM_SEED, num_envs=10)
+                         seed=RANDOM_SEED, num_envs=RANDOM_NUM_ENVS)
     return [e.episode_return for e in stats.episodes]
+
+
+def compute_references(info: EnvInfo, dataset: Any, dataset_sha256: str) -> References:
+    """Compute the references from scratch (no cache): the random episodes run again."""
+    from jumpstart_zoo.datasets.minari_io import episode_returns
+
+    randoms = _random_returns(info)
+    meta = info.dataset_meta
+    return References(r_random=float(np.mean(randoms)),
+                      r_expert=float(np.mean(episode_returns(dataset))),
+                      random_returns=randoms, dataset_sha256=dataset_sha256,
+                      minari_ref_min=meta.get("ref_min_score"),
+                      minari_ref_max=meta.get("ref_max_score"),
+                      random_seeds=[RANDOM_SEED + i for i in range(len(randoms))])
+
+
+def _from_cache(hit: Any, dataset_sha256: str) -> References | None:
+    """A cache entry as References, or None when stale, from an older version, or malformed."""
+    names = {f.name for f in fields(References)}
+    if not isinstance(hit, dict) or set(hit) != names or hit["dataset_sha256"] != dataset_sha256:
+        return None
+    if hit["method"] != METHOD or not isinstance(hit["random_returns"], list):
+        return None
+    return References(**hit)
 
 
 def get_references(info: EnvInfo, dataset: Any, dataset_sha256: str,
@@ -89,20 +130,12 @@ def get_references(info: EnvInfo, dataset: Any, dataset_sha256: str,
     """Cached references for the env in ``info`` and its dataset (computing them if needed)."""
     from filelock import FileLock
 
-    from jumpstart_zoo.datasets.minari_io import episode_returns
-
     path = Path(cache) if cache else references_path()
     key = _key(info)
-    hit = _read(path).get(key)
-    if hit and hit.get("dataset_sha256") == dataset_sha256:
-        return References(**hit)
-
-    randoms = _random_returns(info)
-    meta = info.dataset_meta
-    ref = References(r_random=float(np.mean(randoms)),
-                     r_expert=float(np.mean(episode_returns(dataset))),
-                     random_returns=randoms, dataset_sha256=dataset_sha256,
-                     minari_ref_min=meta.get("ref_min_score"), minari_ref_max=meta.get("ref_max_score"))
+    ref = _from_cache(_read(path).get(key), dataset_sha256)
+    if ref is not None:
+        return ref
+    ref = compute_references(info, dataset, dataset_sha256)
     path.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(path) + ".lock", timeout=600):
         table = _read(path)
