@@ -98,3 +98,80 @@ def test_recommend_and_its_fallback(scores):
     r = subprocess.run([EXE, "recommend", "--dataset", "hoper-medium", "--scores", str(REF)],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "hopper-medium" in r.stderr
+
+
+def _synthetic(winner_of, n_families=8, per_family=3, n_algos=6, seed=0):
+    """A scores table and features where ``winner_of(family, i, rng)`` gives each dataset's
+    ``(obs_dim, ranking)``; every other feature is noise or constant."""
+    import pandas as pd
+
+    from jumpstart_zoo.analysis.features import CATEGORICAL, NUMERIC
+
+    rng = np.random.default_rng(seed)
+    algos = [f"algo{k}" for k in range(n_algos)]
+    scores, feats = [], []
+    for f in range(n_families):
+        for i in range(per_family):
+            name = f"fam{f}-ds{i}"
+            obs_dim, ranking = winner_of(f, i, rng)
+            base = np.linspace(0.9, 0.0, n_algos)
+            for rank, a in enumerate(ranking):
+                scores.append({"dataset": name, "algorithm": algos[a],
+                               "score": base[rank] + rng.normal(0, 0.01)})
+            row = {"dataset": name, "family": f"fam{f}",
+                   **{c: "x" for c in CATEGORICAL}, **{c: rng.normal() for c in NUMERIC}}
+            row["obs_dim"] = float(obs_dim)
+            feats.append(row)
+    return pd.DataFrame(scores), pd.DataFrame(feats)
+
+
+def _check_folds(out, feats):
+    fam_of = dict(zip(feats["dataset"], feats["family"], strict=True))
+    folds = out["folds"]
+    assert [f["held_out_family"] for f in folds] == sorted(set(fam_of.values()))
+    tested = []
+    for fold in folds:
+        held = fold["held_out_family"]
+        assert fold["test_datasets"] == sorted(d for d, f in fam_of.items() if f == held)
+        assert not {fam_of[d] for d in fold["train_datasets"]} & {held}
+        assert set(fold["train_datasets"]) | set(fold["test_datasets"]) == set(fam_of)
+        tested += fold["test_datasets"]
+    assert sorted(tested) == sorted(fam_of)  # every dataset scored exactly once per model
+    for row in out["per_dataset"]:
+        assert row["family"] == fam_of[row["dataset"]]
+    for model in ("random_forest", "extra_trees"):
+        assert [t["family"] for t in out["tuned"][model]] == [f["held_out_family"] for f in folds]
+
+
+def test_folds_hold_out_each_family_and_features_beat_the_global_baseline():
+    # obs_dim decides the ranking: small -> algo0 > algo1 > ..., large -> the reverse. Each
+    # family mixes both kinds, so the global mean (all algorithms ~0.45) cannot tell them apart.
+    def by_obs_dim(f, i, rng):
+        small = (f + i) % 2 == 0
+        order = list(range(6)) if small else list(reversed(range(6)))
+        return (rng.integers(2, 10) if small else rng.integers(100, 300)), order
+
+    scores, feats = _synthetic(by_obs_dim)
+    out = evaluate_recommenders(scores, np.random.default_rng(0), features=feats, reps=100,
+                                n_estimators=10)
+    assert out["n_datasets"] == 24 and out["n_families"] == 8
+    _check_folds(out, feats)
+    base = out["models"]["global_mean"]
+    for model in ("random_forest", "extra_trees"):
+        got = out["models"][model]
+        assert got["winner_in_top3"]["mean"] == 1.0 > base["winner_in_top3"]["mean"]
+        assert got["top3_overlap"]["mean"] == 1.0 > base["top3_overlap"]["mean"]
+        assert got["regret"]["mean"] == 0.0 < base["regret"]["mean"]
+        assert got["ndcg3"]["mean"] > base["ndcg3"]["mean"]
+
+
+def test_a_family_cannot_be_recognized_from_its_own_datasets():
+    # Each family has its own random ranking and its own obs_dim: only a model that saw the
+    # held-out family could rank its datasets well; leave-one-family-out must not.
+    perms = {f: list(np.random.default_rng(100 + f).permutation(6)) for f in range(8)}
+    scores, feats = _synthetic(lambda f, i, rng: (10 * (f + 1), perms[f]))
+    out = evaluate_recommenders(scores, np.random.default_rng(0), features=feats, reps=100,
+                                n_estimators=10)
+    _check_folds(out, feats)
+    for model in ("random_forest", "extra_trees"):
+        assert out["models"][model]["top3_overlap"]["mean"] < 0.9  # memorized would be 1.0

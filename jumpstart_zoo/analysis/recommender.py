@@ -126,8 +126,10 @@ def evaluate_recommenders(scores: pd.DataFrame, rng: np.random.Generator, *,
 
     Returns:
         ``{"n_datasets", "n_families", "algorithms", "models": {model: {metric: {"mean", "low",
-        "high"}}}, "tuned": {model: [{"family", "params"}]}, "per_dataset": [{"model",
-        "dataset", "family", <metrics>}]}``.
+        "high"}}}, "tuned": {model: [{"family", "params"}]}, "folds": [{"held_out_family",
+        "train_datasets", "test_datasets"}], "per_dataset": [{"model", "dataset", "family",
+        <metrics>}]}``; ``folds`` lists, per held-out family, the datasets every model of that
+        fold was fit (and tuned) on and the ones it was scored on.
 
     Raises:
         ScoresError: fewer than 3 environment families.
@@ -140,8 +142,12 @@ def evaluate_recommenders(scores: pd.DataFrame, rng: np.random.Generator, *,
     if len(families) < 3:
         raise ScoresError(f"leave-one-family-out needs at least 3 environment families; found {families}")
     rows, tuned = [], {m: [] for m in MODELS if m != "global_mean"}
+    folds = []
+    names = np.asarray(datasets)
     for held in families:
         te, tr = fam == held, fam != held
+        folds.append({"held_out_family": held, "train_datasets": names[tr].tolist(),
+                      "test_datasets": names[te].tolist()})
         enc = _Encoder().fit(feats[tr])
         x_tr, x_te = enc.transform(feats[tr]), enc.transform(feats[te])
         preds = {"global_mean": np.tile(y_all[tr].mean(axis=0), (int(te.sum()), 1))}
@@ -150,13 +156,13 @@ def evaluate_recommenders(scores: pd.DataFrame, rng: np.random.Generator, *,
             preds[m] = model.predict(x_te)
             tuned[m].append({"family": held, "params": params})
         for m, p in preds.items():
-            for i, ds in enumerate(np.asarray(datasets)[te]):
+            for i, ds in enumerate(names[te]):
                 rows.append({"model": m, "dataset": ds, "family": held,
                              **ranking_metrics(p[i], y_all[te][i], algos)})
     per = pd.DataFrame(rows)
     return {"n_datasets": len(datasets), "n_families": len(families), "algorithms": algos,
             "models": {m: _cluster_ci(per[per["model"] == m], rng, reps) for m in MODELS},
-            "tuned": tuned, "per_dataset": per.to_dict(orient="records")}
+            "tuned": tuned, "folds": folds, "per_dataset": per.to_dict(orient="records")}
 
 
 @dataclass

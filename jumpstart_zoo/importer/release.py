@@ -9,11 +9,17 @@ Weights are re-saved as safetensors (through the d3rlpy backend's export), hyper
 the score go into config.json/provenance.json and the manifest.
 
 Rows are validated and converted before anything is published; the publish is one atomic
-manifest commit. With ``skip_bad=True`` bad rows are reported and the rest imported.
+manifest commit. A row's hyperparameter columns that belong to the algorithm's study search
+space (``manifests/search_spaces.json``) are validated (type and range) by
+:func:`~jumpstart_zoo.train.hyperparameters.validate`; other columns (``target_return``, the
+release's bookkeeping) are kept as they are. With ``skip_bad=True`` bad rows (unreadable or
+hostile ``.d3`` files, hyperparameters that do not validate, unknown datasets, ...) are reported
+and the rest imported. Table names are quoted as SQL identifiers, so any name is read safely.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import sqlite3
 import tempfile
@@ -22,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .. import catalog
+from .. import catalog, search_spaces
 from ..artifacts.files import write_run
 from ..artifacts.provenance import make_config, make_provenance
 from ..backends import backend_for
@@ -30,8 +36,10 @@ from ..datasets.convert import action_space_doc
 from ..errors import JumpStartZooError, ReleaseImportError, UnsafePickleError
 from ..ids import ALGORITHMS
 from ..registry.publish import prepare_run, publish_runs
+from ..train.hyperparameters import validate
 
-__all__ = ["RELEASE_PROTOCOL_ID", "ImportReport", "table_algorithm", "import_release"]
+__all__ = ["RELEASE_PROTOCOL_ID", "ImportReport", "table_algorithm", "quote_identifier",
+           "import_release"]
 
 #: Protocol id recorded for scores taken from the release (not re-evaluated here).
 RELEASE_PROTOCOL_ID = "jumpstart-release-db"
@@ -81,9 +89,72 @@ def _action_space(entry: catalog.DatasetEntry, algo: Any, cache: dict[str, dict[
     return cache[entry.env_id]
 
 
-def _hyperparameters(row: sqlite3.Row) -> dict[str, Any]:
-    return {k: row[k] for k in row.keys()
-            if k not in (*_REQUIRED, "rowid") and row[k] is not None}
+def quote_identifier(name: str) -> str:
+    """``name`` as an SQLite identifier: in double quotes, inner double quotes doubled."""
+    return '"' + name.replace('"', '""') + '"'
+
+
+def _hyperparameters(row: sqlite3.Row, algorithm: str, action_kind: str) -> dict[str, Any]:
+    """The row's hyperparameter columns; those of the study's search space validated.
+
+    Raises:
+        HyperparameterError: a search-space value of the wrong type or out of range.
+        UnknownAlgorithm: the study has no search space for this algorithm and action kind.
+        ReleaseImportError: a column holds a BLOB (not a JSON value).
+    """
+    raw = {k: row[k] for k in row.keys() if k not in (*_REQUIRED, "rowid") and row[k] is not None}
+    for k, v in raw.items():
+        if not isinstance(v, (int, float, str)):
+            raise ReleaseImportError(f"column {k!r} holds a {type(v).__name__}, not a number "
+                                     "or text")
+    space = {p["name"] for p in search_spaces.params(algorithm, action_kind)}
+    clean = validate(algorithm, action_kind, {k: v for k, v in raw.items() if k in space})
+    return {k: clean.get(k, v) for k, v in raw.items()}
+
+
+def _read_tables(db: Path) -> tuple[list[tuple[str, str, sqlite3.Row]], list[str]]:
+    """``(rows as (table, algorithm, row), ignored tables)`` of the release, rowid order.
+
+    Raises:
+        ReleaseImportError: not an SQLite file, a table without a required column, two tables
+            of one algorithm, or a table SQLite cannot read.
+    """
+    work: list[tuple[str, str, sqlite3.Row]] = []
+    ignored: list[str] = []
+    owner: dict[str, str] = {}
+    try:
+        con = sqlite3.connect(db.resolve().as_uri() + "?mode=ro", uri=True)
+    except sqlite3.Error as exc:
+        raise ReleaseImportError(f"{db} cannot be opened as an SQLite database: {exc}") from None
+    try:
+        con.row_factory = sqlite3.Row
+        try:
+            tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")]
+        except sqlite3.DatabaseError as exc:
+            raise ReleaseImportError(f"{db} is not an SQLite database: {exc}") from None
+        for table in sorted(tables):
+            algorithm = table_algorithm(table)
+            if algorithm is None:
+                ignored.append(table)
+                continue
+            if algorithm in owner:
+                raise ReleaseImportError(f"tables {owner[algorithm]!r} and {table!r} both hold "
+                                         f"algorithm {algorithm}; a release has one table each")
+            owner[algorithm] = table
+            try:
+                cols = [r[0] for r in con.execute("SELECT name FROM pragma_table_info(?)", (table,))]
+                missing = [c for c in _REQUIRED if c not in cols]
+                if missing:
+                    raise ReleaseImportError(
+                        f"table {table} lacks column(s) {missing}; a release table has "
+                        f"{list(_REQUIRED)} plus one column per hyperparameter")
+                query = f"SELECT rowid, * FROM {quote_identifier(table)} ORDER BY rowid"
+                work += [(table, algorithm, row) for row in con.execute(query)]
+            except sqlite3.Error as exc:
+                raise ReleaseImportError(f"table {table!r} of {db} cannot be read: {exc}") from None
+    finally:
+        con.close()
+    return work, ignored
 
 
 def import_release(
@@ -109,8 +180,10 @@ def import_release(
         progress: called as ``progress(done, total)`` after each row.
 
     Raises:
-        ReleaseImportError: not an SQLite release, a table lacks a required column, or (without
-            ``skip_bad``) a row is bad; the message names the table and rowid.
+        ReleaseImportError: not an SQLite release, a table lacks a required column, two tables
+            hold one algorithm, or (without ``skip_bad``) a row is bad: any failure while
+            converting it (a hyperparameter that does not validate, a non-finite score, an
+            unreadable ``.d3`` file, ...) becomes this error, naming the table and rowid.
         UnsafePickleError: a ``.d3`` file references code (without ``skip_bad``).
     """
     from .safe_d3 import load_d3_algo
@@ -119,27 +192,8 @@ def import_release(
     files = Path(files_dir).resolve()
     if not db.is_file():
         raise ReleaseImportError(f"{db} does not exist")
-    try:
-        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-        con.row_factory = sqlite3.Row
-        tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")]
-    except sqlite3.DatabaseError as exc:
-        raise ReleaseImportError(f"{db} is not an SQLite database: {exc}") from None
     report = ImportReport()
-    work: list[tuple[str, str, sqlite3.Row]] = []
-    for table in sorted(tables):
-        algorithm = table_algorithm(table)
-        if algorithm is None:
-            report.ignored_tables.append(table)
-            continue
-        cols = [r[1] for r in con.execute(f'PRAGMA table_info("{table}")')]
-        missing = [c for c in _REQUIRED if c not in cols]
-        if missing:
-            raise ReleaseImportError(f"table {table} lacks column(s) {missing}; a release table "
-                                     f"has {list(_REQUIRED)} plus one column per hyperparameter")
-        for row in con.execute(f'SELECT rowid, * FROM "{table}" ORDER BY rowid'):
-            work.append((table, algorithm, row))
-    con.close()
+    work, report.ignored_tables = _read_tables(db)
 
     trial_counter: dict[tuple[str, str], int] = {}
     env_cache: dict[str, dict[str, Any]] = {}
@@ -151,13 +205,17 @@ def import_release(
                 key = (table, entry.dataset)
                 trial = trial_counter.get(key, 0)
                 trial_counter[key] = trial + 1
+                hps = _hyperparameters(row, algorithm, entry.action_space)
+                score = row["score"]
+                if isinstance(score, bool) or not isinstance(score, (int, float)) \
+                        or not math.isfinite(score):
+                    raise ReleaseImportError(f"score {score!r} is not a finite number")
                 d3 = (files / str(row["file_path"])).resolve()
                 if not d3.is_relative_to(files):
                     raise ReleaseImportError(f"file_path {row['file_path']!r} leaves {files}")
                 if not d3.is_file():
                     raise ReleaseImportError(f"file {d3} does not exist")
                 algo, version = load_d3_algo(d3)
-                hps = _hyperparameters(row)
                 inference = {}
                 if algorithm == "dt":
                     target = hps.get("target_return", dt_target_return)
@@ -169,11 +227,10 @@ def import_release(
                 exported = backend.export(algo, algorithm=algorithm,
                                           action_space=_action_space(entry, algo, env_cache),
                                           inference=inference)
-                score = float(row["score"])
                 provenance = make_provenance(
                     entry.dataset, dataset_sha256=None, env_spec=None, eval_env_spec=None,
                     seed=None, trial=trial,
-                    evaluation={"normalized_score": score, "protocol_id": RELEASE_PROTOCOL_ID,
+                    evaluation={"normalized_score": float(score), "protocol_id": RELEASE_PROTOCOL_ID,
                                 "source": f"{db.name}:{table}:rowid={row['rowid']}"},
                     extra={"imported_from": {"db": db.name, "table": table, "rowid": row["rowid"],
                                              "file_path": str(row["file_path"]),
@@ -182,12 +239,15 @@ def import_release(
                 run_dir = write_run(Path(tmp) / f"{len(prepared)}", exported.tensors, config,
                                     provenance)
                 prepared.append(prepare_run(run_dir, verify=False))
-            except (JumpStartZooError, ValueError, TypeError) as exc:
+            except Exception as exc:  # a hostile row must not take the others down
+                reason = str(exc) if isinstance(exc, JumpStartZooError) \
+                    else f"{type(exc).__name__}: {exc}"
                 if not skip_bad:
                     if isinstance(exc, UnsafePickleError):
                         raise
-                    raise ReleaseImportError(f"table {table}, rowid {row['rowid']}: {exc}") from exc
-                report.skipped.append((table, int(row["rowid"]), str(exc)))
+                    raise ReleaseImportError(f"table {table}, rowid {row['rowid']}: "
+                                             f"{reason}") from exc
+                report.skipped.append((table, int(row["rowid"]), reason))
             if progress:
                 progress(done, len(work))
         report.imported = publish_runs(prepared, zoo, overwrite=overwrite)
