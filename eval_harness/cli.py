@@ -15,6 +15,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from jumpstart_zoo.cli import run_app
 
@@ -105,7 +106,7 @@ def run_cmd(
     console.print(f"  {result.env_steps} steps in {result.wall_time_s:.1f} s "
                   f"({result.steps_per_s:.0f} steps/s)")
     for line in result.requirement_mismatches:
-        console.print(f"  [yellow]requirement mismatch[/yellow]: {line}")
+        console.print(f"  [yellow]requirement mismatch[/yellow]: {escape(line)}")
     if mcap:
         console.print(f"  audit log: {mcap}")
 
@@ -172,7 +173,7 @@ def batch_cmd(
     console.print(f"protocol {proto.id}: evaluated {len(report.evaluated)}, already recorded "
                   f"{len(report.skipped)}, failed {len(report.failed)}")
     for pid, why in report.failed:
-        console.print(f"  [red]failed[/red] {pid}: {why}")
+        console.print(f"  [red]failed[/red] {escape(pid)}: {escape(why)}")
 
 
 @app.command("protocols")

@@ -79,7 +79,7 @@ def info(policy_id: str, *, zoo: str | Path | None = None, revision: str | None 
 
 def publish(run_dirs: str | Path | Sequence[str | Path], *, zoo: str | Path | None = None,
             policy_id: str | None = None, aliases: Sequence[str] = (), overwrite: bool = False,
-            verify: bool = True) -> list[str]:
+            verify: bool = True, replace_own_trials: bool = False) -> list[str]:
     """Publish run directories into a local zoo, atomically (all or nothing).
 
     Args:
@@ -89,6 +89,8 @@ def publish(run_dirs: str | Path | Sequence[str | Path], *, zoo: str | Path | No
         aliases: aliases (``best``, ``p95``) this policy takes over in its algorithm/dataset.
         overwrite: replace already-published ids.
         verify: rebuild each policy through its backend before publishing.
+        replace_own_trials: a run whose provenance names a sweep ``study`` may replace a row
+            of that same study without ``overwrite`` (never another study's).
 
     Returns:
         The published ids.
@@ -104,4 +106,4 @@ def publish(run_dirs: str | Path | Sequence[str | Path], *, zoo: str | Path | No
 
         raise InvalidPolicyId(policy_id, "id", "an explicit policy_id needs exactly one run dir")
     prepared = [prepare_run(d, policy_id=policy_id, aliases=aliases, verify=verify) for d in dirs]
-    return publish_runs(prepared, zoo, overwrite=overwrite)
+    return publish_runs(prepared, zoo, overwrite=overwrite, replace_own_trials=replace_own_trials)

@@ -29,6 +29,7 @@ __all__ = [
     "SpaceMismatchError",
     "InvalidOption",
     "DatasetError",
+    "ZooLocked",
     "close_matches",
 ]
 
@@ -183,15 +184,34 @@ class DatasetError(JumpStartZooError, ValueError):
         super().__init__(f"dataset {dataset} ({path}): {reason}")
 
 
+class ZooLocked(JumpStartZooError, TimeoutError):
+    """Another writer held the zoo's lock longer than the timeout; nothing was written.
+
+    Attributes:
+        zoo: the zoo folder.
+        timeout: seconds waited.
+    """
+
+    def __init__(self, zoo: str, timeout: float):
+        self.zoo = zoo
+        self.timeout = timeout
+        super().__init__(f"zoo {zoo} is locked by another writer (waited {timeout:g} s for "
+                         f"{zoo}/.zoo.lock); try again when it finishes")
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
 class PolicyExists(JumpStartZooError, FileExistsError):
     """Publishing would overwrite a policy id that is already in the zoo."""
 
-    def __init__(self, policy_id: str, zoo: str):
+    def __init__(self, policy_id: str, zoo: str, reason: str = ""):
         self.policy_id = policy_id
         self.zoo = zoo
+        self.reason = reason
         super().__init__(
-            f"policy '{policy_id}' is already published in {zoo}; pass overwrite=True "
-            "(CLI: --overwrite) to replace it"
+            f"policy '{policy_id}' is already published in {zoo}; "
+            + (reason if reason else "pass overwrite=True (CLI: --overwrite) to replace it")
         )
 
     def __str__(self) -> str:

@@ -96,3 +96,25 @@ def tree_snapshot(root: Path) -> dict[str, bytes]:
         rel = str(p.relative_to(root))
         snap[rel] = p.read_bytes() if p.is_file() else b"<dir>"
     return snap
+
+
+def artifact_folder(zoo: Path, policy_id: str) -> Path:
+    """The content-addressed folder a zoo's manifest lists for ``policy_id``."""
+    import jumpstart_zoo as jz
+
+    return Path(zoo) / jz.Registry(zoo).resolve(policy_id)["artifact_path"]
+
+
+def reweighted_run(run_dir: Path, dest: Path, scale: float) -> Path:
+    """A copy of a run directory whose weights are all multiplied by ``scale`` (new model bytes)."""
+    import json
+
+    from safetensors.torch import load_file
+
+    from jumpstart_zoo.artifacts.files import write_run
+
+    tensors = {k: v * scale if v.is_floating_point() else v
+               for k, v in load_file(str(Path(run_dir) / "model.safetensors")).items()}
+    config = json.loads((Path(run_dir) / "config.json").read_text())
+    provenance = json.loads((Path(run_dir) / "provenance.json").read_text())
+    return write_run(dest, tensors, config, provenance)

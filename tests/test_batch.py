@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import CONTINUOUS, DISCRETE
+from conftest import CONTINUOUS, DISCRETE, artifact_folder
 
 import jumpstart_zoo as jz
 from eval_harness import Protocol
@@ -68,7 +68,7 @@ def test_killed_batch_resumes_without_duplicates_or_losses(zoo):
 
 
 def test_failed_policy_is_reported_not_recorded(zoo):
-    weights = zoo / "policies/bc/demo-cartpole-scripted/seed-0/model.safetensors"
+    weights = artifact_folder(zoo, "bc/demo-cartpole-scripted/seed-0") / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:-1] + b"\x00")
     report = batch_evaluate(zoo, Protocol(episodes=2), filters={"dataset": DISCRETE}, progress=False)
     assert [pid for pid, _ in report.failed] == [f"bc/{DISCRETE}/seed-0"]

@@ -3,7 +3,7 @@
 import json
 
 import pytest
-from conftest import CONTINUOUS, DISCRETE, run_python
+from conftest import CONTINUOUS, DISCRETE, artifact_folder, reweighted_run, run_python
 from hf_cache import mirror_zoo
 
 import jumpstart_zoo as jz
@@ -43,8 +43,9 @@ json.dump(out, open(sys.argv[1], "w"))
 
 @pytest.fixture
 def hf_cache(run_dirs, tmp_path):
+    """Revision v1 and main hold different weights for the same iql id."""
     v1 = tmp_path / "zoo_v1"
-    jz.publish(run_dirs[("iql", CONTINUOUS)], zoo=v1)
+    jz.publish(reweighted_run(run_dirs[("iql", CONTINUOUS)], tmp_path / "iql_v1", 0.5), zoo=v1)
     main = tmp_path / "zoo_main"
     jz.publish([run_dirs[("iql", CONTINUOUS)], run_dirs[("bc", DISCRETE)]], zoo=main)
     cache = tmp_path / "hf_cache"
@@ -67,8 +68,11 @@ def test_hf_zoo_offline_from_cache(hf_cache, tmp_path, run_dirs):
     local = jz.load("iql/demo-invertedpendulum-expert/seed-0", zoo=tmp_path / "zoo_main")
     import numpy as np
 
-    assert out["act"] == local.act(np.full((2, 4), 0.1, dtype=np.float32)).tolist()
-    assert out["act_v1"] == out["act"]
+    obs = np.full((2, 4), 0.1, dtype=np.float32)
+    assert out["act"] == local.act(obs).tolist()
+    # the artifact files are pinned to the revision too, not only the manifest
+    local_v1 = jz.load("iql/demo-invertedpendulum-expert/seed-0", zoo=tmp_path / "zoo_v1")
+    assert out["act_v1"] == local_v1.act(obs).tolist() and out["act_v1"] != out["act"]
     assert out["info_zoo"] == "hf://jumpstart/demo-zoo"
     assert out["missing_policy_v1"][0] == "PolicyNotFound"
     assert out["unknown_revision"][0] == "ZooNotFound" and "v9" in out["unknown_revision"][1]
@@ -80,7 +84,8 @@ def test_tampered_blob_in_hf_cache_is_refused(hf_cache, tmp_path):
     from jumpstart_zoo.hashing import sha256_file
 
     repo = hf_cache / "models--jumpstart--demo-zoo"
-    rel = "policies/iql/demo-invertedpendulum-expert/seed-0/model.safetensors"
+    rel = str(artifact_folder(tmp_path / "zoo_main", "iql/demo-invertedpendulum-expert/seed-0")
+              .relative_to(tmp_path / "zoo_main") / "model.safetensors")
     target = repo / "snapshots" / COMMIT_MAIN / rel
     blob = target.resolve()
     assert blob.name == sha256_file(blob)

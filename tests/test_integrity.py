@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import CONTINUOUS
+from conftest import CONTINUOUS, artifact_folder
 
 import jumpstart_zoo as jz
 from jumpstart_zoo.errors import ArtifactError, IntegrityError
@@ -20,7 +20,7 @@ def zoo(run_dirs, tmp_path):
 
 
 def _folder(zoo):
-    return zoo / "policies/iql/demo-invertedpendulum-expert/seed-0"
+    return artifact_folder(zoo, "iql/demo-invertedpendulum-expert/seed-0")
 
 
 @pytest.mark.parametrize("name, offset", [
@@ -51,6 +51,7 @@ def test_weights_swapped_with_consistent_manifest_still_caught(zoo, run_dirs):
     """Replace config.json and fix the manifest hash: the safetensors header still disagrees."""
     import pyarrow as pa
 
+    from jumpstart_zoo.artifacts.layout import artifact_path
     from jumpstart_zoo.hashing import sha256_file
     from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, read_manifest, write_manifest_atomic
 
@@ -63,6 +64,12 @@ def test_weights_swapped_with_consistent_manifest_still_caught(zoo, run_dirs):
     t = t.set_column(i, "config_sha256", pa.array([sha256_file(cfg_path)] * t.num_rows))
     j = t.column_names.index("config_size")
     t = t.set_column(j, "config_size", pa.array([cfg_path.stat().st_size] * t.num_rows, pa.int64()))
+    # a careful forger also moves the folder to the digest of the new hashes
+    row = {k: t.column(k)[0].as_py() for k in t.column_names}
+    new_path = artifact_path(PID, {s: row[f"{s}_sha256"] for s in ("model", "config", "provenance", "card")})
+    (zoo / row["artifact_path"]).rename(zoo / new_path)
+    k = t.column_names.index("artifact_path")
+    t = t.set_column(k, "artifact_path", pa.array([new_path]))
     write_manifest_atomic(t, zoo / MANIFEST_RELPATH)
     with pytest.raises(IntegrityError, match="header records config sha256"):
         jz.load(PID, zoo=zoo)

@@ -4,6 +4,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from jumpstart_zoo.artifacts.layout import artifact_path
 from jumpstart_zoo.errors import ManifestError
 from jumpstart_zoo.manifest.query import filter_table
 from jumpstart_zoo.manifest.schema import (
@@ -24,6 +25,11 @@ def _row(i, algorithm="iql", dataset="antmaze-large-play", collection="AntMaze",
            "trial": i, "seed": 0, "aliases": [], "status": "published", "backend": "d3rlpy",
            "hyperparameters": {"expectile": 0.7, "n_critics": 2}, "normalized_score": score,
            "created_at": dt.datetime(2026, 1, 1, tzinfo=dt.UTC)}
+    hashes = {short: f"{i:x}{short}".encode().hex().ljust(64, "0")[:64]
+              for short in ("model", "config", "provenance", "card")}
+    for short, sha in hashes.items():
+        row[f"{short}_sha256"], row[f"{short}_size"] = sha, 10
+    row["artifact_path"] = artifact_path(row["policy_id"], hashes)
     row.update(kw)
     return row
 

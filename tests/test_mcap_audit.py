@@ -5,7 +5,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import CONTINUOUS, DISCRETE, ROOT
+from conftest import CONTINUOUS, DISCRETE, ROOT, artifact_folder
 
 import jumpstart_zoo as jz
 from eval_harness import AuditError, McapFormatError, Protocol, evaluate
@@ -120,7 +120,7 @@ def test_editing_one_reward_fails_the_audit_naming_the_episode(logged, tmp_path)
 
 def test_editing_a_weight_file_fails_the_replay_naming_the_file(logged):
     zoo, path, _ = logged
-    weights = zoo / "policies/bc/demo-cartpole-scripted/seed-0/model.safetensors"
+    weights = artifact_folder(zoo, "bc/demo-cartpole-scripted/seed-0") / "model.safetensors"
     data = bytearray(weights.read_bytes())
     data[-3] ^= 0x10
     weights.write_bytes(bytes(data))

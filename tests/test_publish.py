@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import CONTINUOUS, DISCRETE, run_python, tree_snapshot
+from conftest import CONTINUOUS, DISCRETE, artifact_folder, run_python, tree_snapshot
 
 import jumpstart_zoo as jz
 from jumpstart_zoo.errors import ArtifactError, InvalidPolicyId, ManifestError, PolicyExists
@@ -37,7 +37,8 @@ def test_publish_layout_and_manifest(zoo):
     df = jz.list_policies(zoo=zoo, sort="id", ascending=True)
     assert df["policy_id"].tolist() == ["bc/demo-cartpole-scripted/seed-0",
                                         "iql/demo-invertedpendulum-expert/seed-0"]
-    folder = zoo / "policies/iql/demo-invertedpendulum-expert/seed-0"
+    folder = artifact_folder(zoo, "iql/demo-invertedpendulum-expert/seed-0")
+    assert folder.parent == zoo / "policies/iql/demo-invertedpendulum-expert/seed-0"
     assert sorted(p.name for p in folder.iterdir()) == ["README.md", "config.json",
                                                         "model.safetensors", "provenance.json"]
     assert not (zoo / ".staging").exists()

@@ -143,3 +143,39 @@ def test_ray_executor_shares_the_study_and_records_failures(minari_dir, tmp_path
     again = sweep("bc", CONTINUOUS, trials=4, search="random", storage=storage, steps=20,
                   d3rlpy_kwargs={"batch_size": 8}, protocol=quick_protocol, zoo=zoo, progress=False)
     assert again.completed == [3]
+
+
+def test_a_second_study_never_takes_over_published_trial_ids(minari_dir, tmp_path, quick_protocol, run_dirs):
+    """Random then TPE on one algorithm/dataset: both would number from trial-0. The second is
+    refused before it trains anything; the first study's rows and bytes are untouched; the
+    manifest records which study each trial came from."""
+    from conftest import tree_snapshot
+
+    from jumpstart_zoo.errors import PolicyExists
+    from jumpstart_zoo.registry.publish import record_failed_run
+    from jumpstart_zoo.train.sweep import study_key
+
+    storage = f"sqlite:///{tmp_path / 's.db'}"
+    zoo = tmp_path / "zoo"
+    kw = dict(storage=storage, steps=2, d3rlpy_kwargs={"batch_size": 8}, protocol=quick_protocol,
+              zoo=zoo, progress=False)
+    first = sweep("bc", CONTINUOUS, trials=1, search="random", **kw)
+    row = jz.info(f"bc/{CONTINUOUS}/trial-0", zoo=zoo).row
+    assert row["study"] == study_key(first.study_name, storage) and row["search"] == "random"
+    before = tree_snapshot(zoo)
+    with pytest.raises(PolicyExists, match="taken by 'bc/demo-invertedpendulum-expert/random@"):
+        sweep("bc", CONTINUOUS, trials=1, search="tpe", **kw)
+    assert tree_snapshot(zoo) == before
+    assert not _trials(storage, f"bc/{CONTINUOUS}/tpe")  # nothing was trained or asked
+    # resuming the same study continues its numbering
+    again = sweep("bc", CONTINUOUS, trials=2, search="random", **kw)
+    assert again.completed == [1]
+    # a failed run never replaces a published one, and a study never replaces another's row
+    with pytest.raises(PolicyExists, match="does not replace a published policy"):
+        record_failed_run(zoo, f"bc/{CONTINUOUS}/trial-0", hyperparameters={}, reason="x",
+                          trial=0, study="other@000000000000")
+    record_failed_run(zoo, f"bc/{CONTINUOUS}/trial-7", hyperparameters={}, reason="x", trial=7,
+                      study="mine@000000000000")
+    with pytest.raises(PolicyExists, match="recorded by study 'mine@000000000000'"):
+        record_failed_run(zoo, f"bc/{CONTINUOUS}/trial-7", hyperparameters={}, reason="y",
+                          trial=7, study="other@000000000000")

@@ -26,7 +26,9 @@ bytes, so weights cannot be paired with another config unnoticed.
 
 from __future__ import annotations
 
+import datetime as _dt
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -50,6 +52,7 @@ __all__ = [
     "validate_provenance",
     "write_run",
     "read_json",
+    "parse_json",
     "read_run",
     "read_tensors",
     "safetensors_metadata",
@@ -62,6 +65,9 @@ CONFIG_FILE = "config.json"
 PROVENANCE_FILE = "provenance.json"
 CARD_FILE = "README.md"
 RUN_FILES = (MODEL_FILE, CONFIG_FILE, PROVENANCE_FILE)
+
+#: Largest safetensors JSON header accepted (bytes); the safetensors library's own limit.
+MAX_HEADER_BYTES = 100_000_000
 
 _CONFIG_KEYS = {"schema_version", "algorithm", "backend", "backend_config", "hyperparameters",
                 "observation_shape", "action_space", "preprocessing", "inference"}
@@ -131,17 +137,95 @@ def validate_provenance(prov: Any, where: str) -> dict[str, Any]:
         v = prov.get(key)
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
             raise ArtifactError(where, f"provenance {key} must be a non-negative integer, got {v!r}")
+    created = prov["created_at"]
+    try:
+        if not isinstance(created, str):
+            raise ValueError
+        _dt.datetime.fromisoformat(created)
+    except ValueError:
+        raise ArtifactError(where, f"provenance created_at must be an ISO 8601 timestamp string, "
+                                   f"got {_short(created)}") from None
+    libs = prov["libraries"]
+    if not isinstance(libs, dict) or not all(isinstance(k, str) and (v is None or isinstance(v, str))
+                                             for k, v in libs.items()):
+        raise ArtifactError(where, "provenance libraries must be {package: version string}, got "
+                                   + _short(libs))
+    ev = prov.get("evaluation")
+    if ev is not None:
+        _check_evaluation(ev, where)
+    for key in ("search", "study", "code_commit"):
+        if prov.get(key) is not None and not isinstance(prov[key], str):
+            raise ArtifactError(where, f"provenance {key} must be a string, got {_short(prov[key])}")
+    for key in ("gradient_steps", "epochs"):
+        v = prov.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
+            raise ArtifactError(where, f"provenance {key} must be a non-negative integer, got {v!r}")
     return prov
 
 
-def read_json(path: Path) -> Any:
-    """Parse a JSON file, raising ArtifactError (naming the file) on bad JSON."""
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_evaluation(ev: Any, where: str) -> None:
+    """The ``evaluation`` block: an object whose scores are finite numbers and lists are lists."""
+    if not isinstance(ev, dict):
+        raise ArtifactError(where, f"provenance evaluation must be a JSON object, got {_short(ev)}")
+    for key in ("normalized_score", "return_mean", "return_std", "r_random", "r_expert"):
+        if ev.get(key) is not None and not _is_number(ev[key]):
+            raise ArtifactError(where, f"provenance evaluation.{key} must be a finite number, got "
+                                       + _short(ev[key]))
+    for key, check in (("returns", _is_number), ("lengths", lambda v: isinstance(v, int)),
+                       ("seeds", lambda v: isinstance(v, int))):
+        v = ev.get(key)
+        if v is not None and (not isinstance(v, list) or not all(check(x) and not isinstance(x, bool)
+                                                                 for x in v)):
+            raise ArtifactError(where, f"provenance evaluation.{key} must be a list of numbers, "
+                                       f"got {_short(v)}")
+    for key in ("protocol_id", "env_id", "source"):
+        if ev.get(key) is not None and not isinstance(ev[key], str):
+            raise ArtifactError(where, f"provenance evaluation.{key} must be a string, got "
+                                       + _short(ev[key]))
+    if ev.get("n_episodes") is not None and (isinstance(ev["n_episodes"], bool)
+                                             or not isinstance(ev["n_episodes"], int)):
+        raise ArtifactError(where, f"provenance evaluation.n_episodes must be an integer, got "
+                                   f"{_short(ev['n_episodes'])}")
+
+
+#: Largest config.json / provenance.json read (bytes).
+MAX_JSON_BYTES = 16 * 2**20
+
+
+def parse_json(data: bytes, where: str) -> Any:
+    """Parse JSON bytes, raising ArtifactError (naming ``where``) on bad JSON or NaN/Infinity."""
+    def no_constants(name: str) -> Any:
+        raise ValueError(f"{name} is not JSON")
+
     try:
-        return json.loads(path.read_bytes())
+        return json.loads(data, parse_constant=no_constants)
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise ArtifactError(where, f"not valid JSON: {str(exc)[:200]}") from None
+
+
+def read_json(path: Path) -> Any:
+    """Parse a JSON file (a regular file of at most :data:`MAX_JSON_BYTES`), raising ArtifactError."""
+    import stat
+
+    try:
+        st = path.lstat()
     except FileNotFoundError:
         raise ArtifactError(str(path), "file is missing") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ArtifactError(str(path), f"not valid JSON: {exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ArtifactError(str(path), "is not a regular file (symlinks are not followed)")
+    if st.st_size > MAX_JSON_BYTES:
+        raise ArtifactError(str(path), f"is {st.st_size} bytes, more than the {MAX_JSON_BYTES} "
+                                       "a JSON artifact file may have")
+    return parse_json(path.read_bytes(), str(path))
 
 
 def write_run(
@@ -220,12 +304,19 @@ def safetensors_metadata(data: bytes, where: str) -> dict[str, str]:
     n = int.from_bytes(data[:8], "little")
     if n <= 0 or 8 + n > len(data):
         raise ArtifactError(where, "not a safetensors file (bad header length)")
+    if n > MAX_HEADER_BYTES:
+        raise ArtifactError(where, f"safetensors header of {n} bytes is larger than the "
+                                   f"{MAX_HEADER_BYTES} allowed")
     try:
         header = json.loads(data[8:8 + n])
-    except (json.JSONDecodeError, UnicodeDecodeError):
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
         raise ArtifactError(where, "not a safetensors file (header is not JSON)") from None
+    if not isinstance(header, dict):
+        raise ArtifactError(where, "not a safetensors file (the header is not a JSON object)")
     meta = header.get("__metadata__") or {}
-    return {str(k): str(v) for k, v in meta.items()}
+    if not isinstance(meta, dict) or not all(isinstance(v, str) for v in meta.values()):
+        raise ArtifactError(where, "safetensors __metadata__ must map names to strings")
+    return {str(k): v for k, v in meta.items()}
 
 
 def read_tensors(model_bytes: bytes, config_bytes: bytes, where: str) -> dict[str, Any]:

@@ -43,6 +43,7 @@ def make_provenance(
     seed: int | None,
     trial: int | None = None,
     search: str | None = None,
+    study: str | None = None,
     gradient_steps: int | None = None,
     epochs: int | None = None,
     wall_time_s: float | None = None,
@@ -59,6 +60,7 @@ def make_provenance(
         seed: training seed (None when unknown, e.g. imported from the study's release).
         trial: trial number within a sweep, if any.
         search: ``tpe``/``random``/None.
+        study: the sweep's study (``<name>@<storage fingerprint>``) a trial belongs to.
         gradient_steps: gradient steps actually run.
         epochs: epochs actually run (epoch-budgeted algorithms).
         wall_time_s: training wall time in seconds.
@@ -75,6 +77,7 @@ def make_provenance(
         "seed": None if seed is None else int(seed),
         "trial": None if trial is None else int(trial),
         "search": search,
+        "study": study,
         "gradient_steps": gradient_steps,
         "epochs": epochs,
         "wall_time_s": wall_time_s,

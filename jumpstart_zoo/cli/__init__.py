@@ -17,6 +17,7 @@ from typing import Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from ..errors import JumpStartZooError
@@ -199,9 +200,9 @@ def import_cmd(
         return
     console.print(f"imported {len(report.imported)} policies")
     for table, rowid, why in report.skipped:
-        console.print(f"[yellow]skipped[/yellow] {table} rowid {rowid}: {why}")
+        console.print(f"[yellow]skipped[/yellow] {escape(str(table))} rowid {rowid}: {escape(why)}")
     if report.ignored_tables:
-        console.print("ignored tables: " + ", ".join(report.ignored_tables))
+        console.print("ignored tables: " + ", ".join(report.ignored_tables), markup=False)
 
 
 def _fixed(batch_size: int | None, model: str | None) -> dict[str, Any] | None:
@@ -396,8 +397,38 @@ def main() -> None:
 _add_subcommands()
 
 
+def _one_line(text: str) -> str:
+    """A message on one line (a wrapped library message must not spill onto a second)."""
+    return " ".join(line.strip() for line in str(text).splitlines() if line.strip())
+
+
+def _usage_line(exc: BaseException) -> tuple[str, int] | None:
+    """``(message, exit code)`` of a click/typer usage error (typer bundles its own click)."""
+    from typer.exceptions import TyperException
+
+    kinds: tuple[type[BaseException], ...] = (TyperException,)
+    try:
+        import click
+
+        kinds += (click.exceptions.ClickException,)
+    except ImportError:  # pragma: no cover - typer may not need click
+        pass
+    if not isinstance(exc, kinds) or not hasattr(exc, "format_message"):
+        return None
+    message = _one_line(exc.format_message())
+    ctx = getattr(exc, "ctx", None)
+    if ctx is not None:
+        message += f" (see '{ctx.command_path} --help')"
+    return message, int(getattr(exc, "exit_code", 2))
+
+
 def run_app(typer_app: typer.Typer) -> None:
-    """Run a typer app; the exceptions of :data:`EXIT_CODES` print one line and exit."""
+    """Run a typer app; usage errors and :data:`EXIT_CODES` errors print one line and exit.
+
+    A usage error (unknown flag, missing argument, a value of the wrong type) exits with
+    click's code 2; the library's typed errors with their :data:`EXIT_CODES` code. Anything
+    else is a bug and keeps its traceback.
+    """
     from ..env_packages import quiet_banners
 
     quiet_banners()
@@ -405,16 +436,17 @@ def run_app(typer_app: typer.Typer) -> None:
         typer_app(standalone_mode=False)
     except typer.Exit as exc:
         raise SystemExit(exc.exit_code) from None
-    except Exception as exc:  # map our typed errors to one line; let bugs show a traceback
-        import click
-
-        if isinstance(exc, click.exceptions.ClickException):
-            exc.show()
-            raise SystemExit(exc.exit_code) from None
-        if isinstance(exc, click.exceptions.Abort):
-            raise SystemExit(1) from None
+    except typer.Abort:
+        raise SystemExit(1) from None
+    except Exception as exc:  # map usage and typed errors to one line; let bugs show a traceback
+        usage = _usage_line(exc)
+        if usage is not None:
+            err_console.print(f"[red]error:[/red] {escape(usage[0])}", highlight=False,
+                              soft_wrap=True)
+            raise SystemExit(usage[1]) from None
         for etype, code in EXIT_CODES:
             if isinstance(exc, etype):
-                err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+                err_console.print(f"[red]error:[/red] {escape(_one_line(str(exc)))}", highlight=False,
+                                  soft_wrap=True)
                 raise SystemExit(code) from None
         raise

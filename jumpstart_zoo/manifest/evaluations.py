@@ -15,11 +15,10 @@ from typing import Any
 
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from ..errors import ManifestError
 from .schema import SCHEMA_VERSION, SCHEMA_VERSION_KEY
-from .store import LOCK_NAME, write_manifest_atomic
+from .store import read_table_bytes, write_manifest_atomic, zoo_lock
 
 __all__ = ["EVALUATIONS_RELPATH", "evaluations_schema", "read_evaluations", "record_evaluations",
            "join_protocol"]
@@ -57,12 +56,10 @@ def read_evaluations(zoo: str | Path) -> pa.Table:
         ManifestError: unreadable file or another schema.
     """
     path = Path(zoo) / EVALUATIONS_RELPATH
-    if not path.exists():
+    read = read_table_bytes(path, "evaluations table")
+    if read is None:
         return evaluations_schema().empty_table()
-    try:
-        table = pq.read_table(path)
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise ManifestError(f"{path} is not a readable evaluations table: {exc}") from None
+    table = read[0]
     if not table.schema.equals(evaluations_schema(), check_metadata=False):
         raise ManifestError(f"{path} does not have the evaluations schema of this version")
     return table
@@ -74,8 +71,6 @@ def record_evaluations(zoo: str | Path, rows: list[Mapping[str, Any]]) -> None:
     Raises:
         ManifestError: a row does not fit the schema (nothing is written).
     """
-    from filelock import FileLock
-
     zoo = Path(zoo)
     now = _dt.datetime.now(_dt.UTC)
     full = [{**{"created_at": now}, **dict(r)} for r in rows]
@@ -85,7 +80,7 @@ def record_evaluations(zoo: str | Path, rows: list[Mapping[str, Any]]) -> None:
         raise ManifestError(f"evaluation rows do not fit the schema: {exc}") from None
     keys = pa.array([f"{r['policy_id']}\x00{r['protocol_id']}" for r in full])
     (zoo / "manifests").mkdir(parents=True, exist_ok=True)
-    with FileLock(str(zoo / LOCK_NAME), timeout=600):
+    with zoo_lock(zoo):
         old = read_evaluations(zoo)
         old_keys = pc.binary_join_element_wise(old.column("policy_id"), old.column("protocol_id"), "\x00")
         keep = pc.invert(pc.is_in(old_keys, value_set=keys))

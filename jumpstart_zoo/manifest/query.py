@@ -66,7 +66,7 @@ def filter_table(
     Sorting puts rows with a null key last whichever the direction.
 
     Raises:
-        ManifestError: unknown sort key, or ``top`` < 1.
+        ManifestError: unknown sort key (or a list column), or ``top`` < 1.
     """
     mask = None
     for column, value in (("algorithm", algorithm), ("dataset", dataset),
@@ -90,6 +90,10 @@ def filter_table(
         if column not in table.column_names:
             raise ManifestError(f"unknown sort key '{sort}'; use one of {sorted(SORT_KEYS)} "
                                 "or a manifest column")
+        kind = table.schema.field(column).type
+        if pa.types.is_nested(kind):
+            raise ManifestError(f"cannot sort by '{sort}': it holds lists; use one of "
+                                f"{sorted(SORT_KEYS)} or a column of numbers or text")
         order = "ascending" if ascending else "descending"
         idx = pc.sort_indices(table, sort_keys=[(column, order, "at_end"),
                                                 ("policy_id", "ascending", "at_end")])
@@ -104,5 +108,13 @@ def filter_table(
 def to_frame(table: pa.Table, columns: Sequence[str] | None = LIST_COLUMNS) -> pd.DataFrame:
     """Convert (a projection of) a manifest table to pandas, index reset."""
     if columns is not None:
+        unknown = [c for c in columns if c not in table.column_names]
+        if unknown:
+            from ..errors import close_matches
+
+            near = close_matches(str(unknown[0]), table.column_names)
+            raise ManifestError(f"unknown manifest column {unknown[0]!r}"
+                                + (f"; did you mean {' or '.join(repr(n) for n in near)}?" if near
+                                   else f"; columns: {', '.join(LIST_COLUMNS)}, ..."))
         table = table.select(list(columns))
     return table.to_pandas()

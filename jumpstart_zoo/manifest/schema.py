@@ -9,11 +9,14 @@ Schema version 1. Columns:
   ``failure`` (why it failed);
 - training: ``backend``, ``hyperparameters`` (JSON text, every hyperparameter), and one typed
   column ``hp.<algorithm>.<param>`` per parameter of the study's search spaces, ``search``
-  (``tpe``/``random``/None), ``gradient_steps``, ``epochs``, ``wall_time_s``;
+  (``tpe``/``random``/None), ``study`` (the sweep a ``trial-<n>`` came from:
+  ``<study name>@<storage fingerprint>``; trial numbers are unique within it),
+  ``gradient_steps``, ``epochs``, ``wall_time_s``;
 - data: ``dataset_sha256`` (content hash of the training data);
 - evaluation: ``normalized_score``, ``return_mean``, ``return_std``, ``n_episodes``,
   ``protocol_id``;
-- files: ``artifact_path`` (folder, relative to the zoo root) and ``<file>_sha256``,
+- files: ``artifact_path`` (folder, relative to the zoo root: ``policies/<policy id>/<digest>``,
+  the digest a hash of the four file hashes, so a folder's content never changes) and ``<file>_sha256``,
   ``<file>_size`` (bytes) for ``model``, ``config``, ``provenance``, ``card``;
 - versions: ``v.<package>`` for the libraries recorded in provenance, ``code_commit``;
 - ``created_at`` (UTC timestamp, microseconds).
@@ -90,6 +93,7 @@ def schema() -> pa.Schema:
         pa.field("backend", pa.string(), nullable=False),
         pa.field("hyperparameters", pa.string(), nullable=False),
         pa.field("search", pa.string()),
+        pa.field("study", pa.string()),
         pa.field("gradient_steps", pa.int64()),
         pa.field("epochs", pa.int64()),
         pa.field("wall_time_s", pa.float64()),
@@ -195,8 +199,12 @@ def check_schema(table: pa.Table, source: str) -> pa.Table:
     version = meta.get(SCHEMA_VERSION_KEY)
     if version is None:
         raise ManifestError(f"{source} is not a jumpstart-zoo manifest (no schema_version)")
-    if int(version) != SCHEMA_VERSION:
-        raise ManifestError(f"{source} has manifest schema_version {int(version)}; this "
+    text = version.decode("ascii", "replace") if isinstance(version, bytes) else str(version)
+    if not text.isdigit() or len(text) > 6:
+        raise ManifestError(f"{source} has a malformed manifest schema_version {text[:40]!r}; "
+                            f"expected an integer (this jumpstart-zoo reads {SCHEMA_VERSION})")
+    if int(text) != SCHEMA_VERSION:
+        raise ManifestError(f"{source} has manifest schema_version {int(text)}; this "
                             f"jumpstart-zoo reads version {SCHEMA_VERSION}: upgrade the package")
     target = schema()
     if table.schema.equals(target, check_metadata=False):

@@ -1,41 +1,131 @@
-"""Reading and atomically replacing a manifest file (Parquet)."""
+"""Reading and atomically replacing a manifest file (Parquet).
+
+Readers never see a torn file: the file is opened once, its identity taken from that open
+handle (``fstat``: device, inode, mtime, size), its bytes read into memory through the same
+handle — at most :data:`MAX_TABLE_BYTES` — and parsed from the buffer. A writer's ``os.replace``
+swaps the directory entry, never the bytes behind an open handle, so a reader gets the old file
+or the new one whole; the identity key tells a cache which one it holds.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import stat
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..errors import ManifestError
+from ..errors import ManifestError, ZooLocked
 from .schema import check_schema, empty_table
 
-__all__ = ["MANIFEST_RELPATH", "LOCK_NAME", "read_manifest", "write_manifest_atomic"]
+__all__ = ["MANIFEST_RELPATH", "LOCK_NAME", "LOCK_TIMEOUT_S", "MAX_TABLE_BYTES", "zoo_lock",
+           "FileKey", "read_table_bytes", "read_manifest", "read_manifest_keyed", "write_manifest_atomic"]
 
 #: Where a zoo keeps its manifest, relative to the zoo root.
 MANIFEST_RELPATH = "manifests/policies.parquet"
 #: The lock file every writer of a zoo's tables holds, relative to the zoo root.
 LOCK_NAME = ".zoo.lock"
+#: Seconds a writer waits for the zoo lock before giving up with :class:`ZooLocked`
+#: (``JUMPSTART_ZOO_LOCK_TIMEOUT`` overrides it).
+LOCK_TIMEOUT_S = 600.0
+#: Largest table file read (bytes); the study's 162,864-row manifest is far below it.
+MAX_TABLE_BYTES = 1 << 30
+
+#: ``(st_dev, st_ino, st_mtime_ns, st_size)`` of the file a table was read from.
+FileKey = tuple[int, int, int, int]
+
+
+@contextlib.contextmanager
+def zoo_lock(zoo: str | Path, timeout: float | None = None) -> Iterator[None]:
+    """Hold ``<zoo>/.zoo.lock`` (every writer of a zoo's tables does).
+
+    Raises:
+        ZooLocked: the lock was not free within ``timeout`` seconds (default
+            :data:`LOCK_TIMEOUT_S`).
+    """
+    from filelock import FileLock, Timeout
+
+    if timeout is None:
+        try:
+            timeout = float(os.environ.get("JUMPSTART_ZOO_LOCK_TIMEOUT", LOCK_TIMEOUT_S))
+        except ValueError:
+            timeout = LOCK_TIMEOUT_S
+    wait = timeout
+    lock = FileLock(str(Path(zoo) / LOCK_NAME), timeout=wait)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise ZooLocked(str(zoo), wait) from None
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def read_table_bytes(path: str | Path, what: str = "manifest") -> tuple[pa.Table, FileKey] | None:
+    """Parse a Parquet file read through one handle; None when it does not exist.
+
+    Raises:
+        ManifestError: not a regular file, larger than :data:`MAX_TABLE_BYTES`, or not Parquet.
+    """
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:  # ELOOP: a symlink
+        raise ManifestError(f"{path} cannot be opened as a {what} ({exc.strerror}); it must be a "
+                            "regular file, not a symlink") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ManifestError(f"{path} is not a regular file")
+        if st.st_size > MAX_TABLE_BYTES:
+            raise ManifestError(f"{path} is {st.st_size} bytes, more than the {MAX_TABLE_BYTES} "
+                                f"a {what} may have")
+        with os.fdopen(os.dup(fd), "rb") as f:
+            data = f.read(st.st_size + 1)
+    finally:
+        os.close(fd)
+    if len(data) != st.st_size:
+        raise ManifestError(f"{path} changed size while it was read")
+    try:
+        table = pq.read_table(pa.BufferReader(data))
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise ManifestError(f"{path} is not a readable Parquet {what}: "
+                            f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+    return table, (st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size)
+
+
+def read_manifest_keyed(path: str | Path, *, missing_ok: bool = True) -> tuple[pa.Table, FileKey | None]:
+    """The manifest (validated) and the identity of the file it came from (None: no file).
+
+    Raises:
+        ManifestError: unreadable, of an unknown schema version, or a row fails validation.
+    """
+    from .validate import validate_table
+
+    read = read_table_bytes(path)
+    if read is None:
+        if missing_ok:
+            return empty_table(), None
+        raise ManifestError(f"no manifest at {path}")
+    table, key = read
+    return validate_table(check_schema(table, str(path)), str(path)), key
 
 
 def read_manifest(path: str | Path, *, missing_ok: bool = True) -> pa.Table:
     """Read a manifest; a missing file is an empty manifest when ``missing_ok``.
 
     Raises:
-        ManifestError: the file is not Parquet, or not a manifest of a known schema version.
+        ManifestError: the file is not Parquet, not a manifest of a known schema version, or a
+            row fails validation (:func:`~jumpstart_zoo.manifest.validate.validate_table`).
     """
-    path = Path(path)
-    if not path.exists():
-        if missing_ok:
-            return empty_table()
-        raise ManifestError(f"no manifest at {path}")
-    try:
-        table = pq.read_table(path)
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise ManifestError(f"{path} is not a readable Parquet manifest: {exc}") from None
-    return check_schema(table, str(path))
+    return read_manifest_keyed(path, missing_ok=missing_ok)[0]
 
 
 def write_manifest_atomic(table: pa.Table, path: str | Path) -> None:

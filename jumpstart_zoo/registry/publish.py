@@ -3,16 +3,26 @@
 1. Every run is validated (config, provenance, ids, dataset/action-space agreement) and, by
    default, rebuilt through its backend so broken weights are refused — all before any write.
 2. Files are copied into ``<zoo>/.staging/<unique>/``, the model card is rendered, and each
-   file's sha256 and size are computed.
+   file's sha256 and size are computed. The folder's final name is content-addressed
+   (``policies/<id>/<digest of the four hashes>``, :mod:`jumpstart_zoo.artifacts.layout`), so
+   a folder, once published, never changes.
 3. Under the zoo lock (``<zoo>/.zoo.lock``): the manifest is re-read, conflicts are checked, the
-   staged folders are renamed into ``policies/...`` and the manifest is replaced in one
-   ``os.replace``. Any failure undoes the renames, so the zoo is left as it was.
+   staged folders are renamed to their new names — beside, never over, the folders the current
+   manifest references — and the manifest is replaced in one ``os.replace``: the only commit
+   point. A crash anywhere before it leaves the old manifest and every old byte in place; a
+   failure undoes the renames.
+4. After the commit, still under the lock, folders of the published ids that the manifest no
+   longer references (replaced versions, leftovers of crashed publishers) are collected.
+   A reader that was reading a replaced version meanwhile re-reads the new manifest.
 
-Two publishers at once serialize on the lock; neither loses a row.
+Two publishers at once serialize on the lock; neither loses a row. A sweep trial
+(``provenance.study`` set) may replace only a row of its own study; nothing else replaces a
+published row without ``overwrite``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import os
 import shutil
@@ -27,20 +37,27 @@ import pyarrow.compute as pc
 
 from .. import catalog
 from ..artifacts.files import CARD_FILE, RUN_FILES, read_run, read_tensors
+from ..artifacts.layout import POLICIES_DIR, artifact_path, legacy_path
 from ..artifacts.model_card import render_card
 from ..errors import ArtifactError, InvalidPolicyId, PolicyExists, ZooNotFound
 from ..hashing import sha256_file
 from ..ids import PolicyId, format_policy_id, parse_policy_id
 from ..manifest.schema import ARTIFACT_FILES, rows_to_table, version_column
-from ..manifest.store import LOCK_NAME, MANIFEST_RELPATH, read_manifest, write_manifest_atomic
+from ..manifest.store import (
+    LOCK_NAME,
+    LOCK_TIMEOUT_S,
+    MANIFEST_RELPATH,
+    read_manifest,
+    write_manifest_atomic,
+    zoo_lock,
+)
 from ..versions import TRACKED_PACKAGES
 from .roots import LocalRoot, ZooRoot, open_root
 
-__all__ = ["LOCK_NAME", "STAGING_DIR", "PreparedRun", "prepare_run", "publish_runs",
-           "record_failed_run", "set_alias"]
+__all__ = ["LOCK_NAME", "LOCK_TIMEOUT_S", "STAGING_DIR", "PreparedRun", "prepare_run", "publish_runs",
+           "record_failed_run", "set_alias", "collect_garbage", "zoo_lock"]
 
 STAGING_DIR = ".staging"
-LOCK_TIMEOUT_S = 600.0
 
 
 @dataclass
@@ -126,10 +143,6 @@ def prepare_run(run_dir: str | Path, *, policy_id: str | None = None,
                        aliases=list(dict.fromkeys(aliases)))
 
 
-def _artifact_path(pid: PolicyId) -> str:
-    return f"policies/{pid.algorithm}/{pid.dataset}/{pid.selector}"
-
-
 def _row(run: PreparedRun, folder: Path) -> dict[str, Any]:
     """Manifest row of a staged run."""
     entry = catalog.get(run.provenance["dataset"]["name"])
@@ -152,6 +165,7 @@ def _row(run: PreparedRun, folder: Path) -> dict[str, Any]:
         "backend": run.config["backend"],
         "hyperparameters": run.config["hyperparameters"],
         "search": prov.get("search"),
+        "study": prov.get("study"),
         "gradient_steps": prov.get("gradient_steps"),
         "epochs": prov.get("epochs"),
         "wall_time_s": prov.get("wall_time_s"),
@@ -161,7 +175,6 @@ def _row(run: PreparedRun, folder: Path) -> dict[str, Any]:
         "return_std": ev.get("return_std"),
         "n_episodes": len(ev["returns"]) if ev.get("returns") is not None else ev.get("n_episodes"),
         "protocol_id": ev.get("protocol_id"),
-        "artifact_path": _artifact_path(run.policy_id),
         "code_commit": prov.get("code_commit"),
         "created_at": _dt.datetime.fromisoformat(prov["created_at"]),
     }
@@ -172,17 +185,23 @@ def _row(run: PreparedRun, folder: Path) -> dict[str, Any]:
         path = folder / name
         row[f"{short}_sha256"] = sha256_file(path)
         row[f"{short}_size"] = path.stat().st_size
+    row["artifact_path"] = artifact_path(run.policy_id.base,
+                                         {short: row[f"{short}_sha256"] for short in ARTIFACT_FILES})
     return row
 
 
 def _stage(run: PreparedRun, staging: Path) -> tuple[Path, dict[str, Any]]:
     folder = staging / f"{os.getpid()}-{uuid.uuid4().hex}"
     folder.mkdir(parents=True)
-    for name in RUN_FILES:
-        shutil.copyfile(run.source / name, folder / name)
-    card = render_card(run.policy_id.base, run.config, run.provenance)
-    (folder / CARD_FILE).write_text(card, encoding="utf-8")
-    return folder, _row(run, folder)
+    try:
+        for name in RUN_FILES:
+            shutil.copyfile(run.source / name, folder / name)
+        card = render_card(run.policy_id.base, run.config, run.provenance)
+        (folder / CARD_FILE).write_text(card, encoding="utf-8")
+        return folder, _row(run, folder)
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
 
 
 def _pid_alive(pid: int) -> bool:
@@ -228,25 +247,46 @@ def _move_aliases(table: pa.Table, runs: Sequence[PreparedRun]) -> pa.Table:
     return table.set_column(idx, "aliases", pa.array(new, type=pa.list_(pa.string())))
 
 
+def _refused(table: pa.Table, runs: Sequence[PreparedRun], overwrite: bool,
+             replace_own_trials: bool) -> tuple[str, str] | None:
+    """``(id, reason)`` of the first run that may not replace the row already there, if any."""
+    ids = [r.policy_id.base for r in runs]
+    present = table.filter(pc.is_in(table.column("policy_id"), value_set=pa.array(ids, pa.string())))
+    if overwrite or not present.num_rows:
+        return None
+    studies = {r.policy_id.base: r.provenance.get("study") for r in runs}
+    for pid, study in zip(present.column("policy_id").to_pylist(),
+                          present.column("study").to_pylist(), strict=True):
+        mine = studies[pid]
+        if replace_own_trials and mine is not None and study == mine:
+            continue
+        if replace_own_trials and mine is not None:
+            return pid, (f"it belongs to study {study!r}, not {mine!r}: trial numbers are only "
+                         "unique within one study; continue that study or use another zoo")
+        return pid, ""
+    return None
+
+
 def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None = None, *,
-                 overwrite: bool = False) -> list[str]:
+                 overwrite: bool = False, replace_own_trials: bool = False) -> list[str]:
     """Publish prepared runs into a local zoo in one manifest commit.
 
     Args:
         runs: from :func:`prepare_run`.
         zoo: the local zoo (created if missing; default ``$JUMPSTART_ZOO_HOME/zoo``).
         overwrite: replace policies whose ids are already published.
+        replace_own_trials: without ``overwrite``, a run whose provenance names a ``study`` may
+            still replace a row recorded by that same study (a resumed sweep), never another's.
 
     Returns:
         The published policy ids.
 
     Raises:
         ZooNotFound: the zoo is not a local folder (``hf://`` zoos are read-only here).
-        PolicyExists: an id is already published and ``overwrite`` is False.
+        PolicyExists: an id is already published and may not be replaced.
         InvalidPolicyId: two runs share an id.
+        ZooLocked: the zoo lock could not be taken in time.
     """
-    from filelock import FileLock
-
     root = _writable_root(zoo)
     ids = [r.policy_id.base for r in runs]
     dupes = sorted({i for i in ids if ids.count(i) > 1})
@@ -255,15 +295,10 @@ def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None =
     if not runs:
         return []
     manifest_path = root.path / MANIFEST_RELPATH
-
-    def conflicts(table: pa.Table) -> list[str]:
-        present = pc.is_in(table.column("policy_id"), value_set=pa.array(ids, type=pa.string()))
-        return table.filter(present).column("policy_id").to_pylist()
-
-    if not overwrite and manifest_path.exists():
-        existing = conflicts(read_manifest(manifest_path))
-        if existing:
-            raise PolicyExists(existing[0], root.url)
+    if manifest_path.exists():
+        refused = _refused(read_manifest(manifest_path), runs, overwrite, replace_own_trials)
+        if refused:
+            raise PolicyExists(refused[0], root.url, refused[1])
 
     root.path.mkdir(parents=True, exist_ok=True)
     staging = root.path / STAGING_DIR
@@ -273,13 +308,14 @@ def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None =
             folder, row = _stage(run, staging)
             staged.append((run, folder, row))
         new_rows = rows_to_table([row for _, _, row in staged])  # validates before the lock
-        with FileLock(str(root.path / LOCK_NAME), timeout=LOCK_TIMEOUT_S):
+        with zoo_lock(root.path):
             _collect_stale_staging(staging)
             table = read_manifest(manifest_path)
-            existing = conflicts(table)
-            if existing and not overwrite:
-                raise PolicyExists(existing[0], root.url)
+            refused = _refused(table, runs, overwrite, replace_own_trials)
+            if refused:
+                raise PolicyExists(refused[0], root.url, refused[1])
             _commit(root.path, table, new_rows, staged, staging, manifest_path)
+            _collect(root.path, read_manifest(manifest_path), ids)
     finally:
         for _, folder, _ in staged:
             shutil.rmtree(folder, ignore_errors=True)
@@ -290,56 +326,112 @@ def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None =
 def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
             staged: Sequence[tuple[PreparedRun, Path, dict[str, Any]]],
             staging: Path, manifest_path: Path) -> None:
-    """Under the lock: rename staged folders into place, then replace the manifest."""
+    """Under the lock: move staged folders to their new names, then replace the manifest.
+
+    No folder the current manifest references is moved, renamed or written: a new version has
+    a new name. Until the manifest's ``os.replace``, readers see the old zoo whole.
+    """
     referenced = set(table.column("artifact_path").to_pylist())
-    moved: list[tuple[Path, Path]] = []     # (final, staged) for rollback
-    displaced: list[tuple[Path, Path]] = []  # (final, aside) old folders moved aside
-    created: list[Path] = []                 # parent folders this commit made
+    moved: list[Path] = []     # new folders this commit placed (removed again on failure)
+    created: list[Path] = []   # parent folders this commit made
     try:
         for _, folder, row in staged:
             final = zoo / row["artifact_path"]
-            if final.exists():
+            if row["artifact_path"] in referenced:
+                continue  # the very same bytes are published already (same digest)
+            if os.path.lexists(final):  # an unreferenced leftover of a crashed publisher
                 aside = staging / f"{os.getpid()}-old-{uuid.uuid4().hex}"
                 os.replace(final, aside)
-                if row["artifact_path"] in referenced:
-                    displaced.append((final, aside))
-                else:  # an orphan left by a publisher that crashed before its commit
-                    shutil.rmtree(aside, ignore_errors=True)
-            missing = [p for p in (final.parent, final.parent.parent) if not p.exists()]
+                _remove(aside)
+            missing = [p for p in reversed(final.parents) if p.is_relative_to(zoo) and not p.exists()]
             final.parent.mkdir(parents=True, exist_ok=True)
-            created.extend(reversed(missing))
+            created.extend(missing)
             os.replace(folder, final)
-            moved.append((final, folder))
+            moved.append(final)
         keep = pc.invert(pc.is_in(table.column("policy_id"),
                                   value_set=pa.array([r["policy_id"] for _, _, r in staged])))
         old = _move_aliases(table.filter(keep), [r for r, _, _ in staged])
         write_manifest_atomic(pa.concat_tables([old, new_rows]), manifest_path)
     except BaseException:
-        for final, folder in reversed(moved):
-            if final.exists():
-                os.replace(final, folder)
-        for final, aside in displaced:
-            os.replace(aside, final)
+        for final in reversed(moved):
+            _remove(final)
         for parent in reversed(created):
-            try:
+            with contextlib.suppress(OSError):
                 parent.rmdir()
-            except OSError:
-                pass
         raise
-    for _, aside in displaced:
-        shutil.rmtree(aside, ignore_errors=True)
+
+
+def _remove(path: Path) -> None:
+    """Delete a file, symlink or folder (never following a symlink)."""
+    if path.is_symlink() or path.is_file():
+        path.unlink(missing_ok=True)
+    else:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def _collect(zoo: Path, table: pa.Table, policy_ids: Sequence[str]) -> None:
+    """Under the lock, after a commit: delete the unreferenced content of ``policies/<id>/``.
+
+    That is replaced versions, a legacy layout's files and crashed publishers' leftovers.
+    """
+    referenced = set(table.column("artifact_path").to_pylist())
+    policies = zoo / POLICIES_DIR
+    for pid in policy_ids:
+        folder = policies / pid
+        if folder.is_symlink() or not folder.is_dir():
+            continue
+        legacy_live = legacy_path(pid) in referenced
+        for entry in folder.iterdir():
+            rel = f"{legacy_path(pid)}/{entry.name}"
+            is_dir = entry.is_dir() and not entry.is_symlink()
+            if (is_dir and rel not in referenced) or (not is_dir and not legacy_live):
+                _remove(entry)
+        for parent in (folder, folder.parent, folder.parent.parent):
+            if parent == policies:
+                break
+            try:
+                parent.rmdir()  # only when empty
+            except OSError:
+                break
+
+
+def collect_garbage(zoo: str | Path | ZooRoot | None = None) -> int:
+    """Delete every artifact folder of a local zoo that its manifest does not reference.
+
+    Returns:
+        How many ``policies/<algorithm>/<dataset>/<selector>`` folders were looked at.
+
+    Raises:
+        ZooNotFound: not a local zoo; ZooLocked: the lock could not be taken.
+    """
+    root = _writable_root(zoo)
+    policies = root.path / POLICIES_DIR
+    if not policies.is_dir():
+        return 0
+    with zoo_lock(root.path):
+        _collect_stale_staging(root.path / STAGING_DIR)
+        _remove_staging(root.path / STAGING_DIR)
+        table = read_manifest(root.path / MANIFEST_RELPATH)
+        ids = ["/".join(p.relative_to(policies).parts) for p in policies.glob("*/*/*")
+               if p.is_dir() and not p.is_symlink()]
+        _collect(root.path, table, ids)
+    return len(ids)
 
 
 def record_failed_run(zoo: str | Path | ZooRoot | None, policy_id: str, *,
                       hyperparameters: dict[str, Any], reason: str, trial: int | None = None,
-                      seed: int | None = None, search: str | None = None) -> None:
+                      seed: int | None = None, search: str | None = None,
+                      study: str | None = None) -> None:
     """Record a run that crashed or diverged: a manifest row with ``status="failed"``, no files.
 
     The id stays unusable for ``load`` (``PolicyNotFound`` says the run failed); publishing a
-    later successful run under the same id needs ``overwrite``.
-    """
-    from filelock import FileLock
+    later successful run under the same id needs ``overwrite`` (or, for a sweep, the same
+    ``study``).
 
+    Raises:
+        PolicyExists: the id is already published, or recorded by another study; nothing is
+            replaced.
+    """
     root = _writable_root(zoo)
     pid = parse_policy_id(policy_id)
     entry = catalog.get(pid.dataset)
@@ -350,13 +442,21 @@ def record_failed_run(zoo: str | Path | ZooRoot | None, policy_id: str, *,
         "selector": pid.selector, "selector_kind": pid.kind, "trial": trial, "seed": seed,
         "aliases": [], "status": "failed", "backend": "d3rlpy",
         "hyperparameters": hyperparameters, "failure": reason[:2000], "search": search,
-        "created_at": _dt.datetime.now(_dt.UTC),
+        "study": study, "created_at": _dt.datetime.now(_dt.UTC),
     }
     new = rows_to_table([row])
     root.path.mkdir(parents=True, exist_ok=True)
     manifest_path = root.path / MANIFEST_RELPATH
-    with FileLock(str(root.path / LOCK_NAME), timeout=LOCK_TIMEOUT_S):
+    with zoo_lock(root.path):
         table = read_manifest(manifest_path)
+        same = table.filter(pc.equal(table.column("policy_id"), pid.base))
+        if same.num_rows:
+            status, owner = same.column("status")[0].as_py(), same.column("study")[0].as_py()
+            if status == "published":
+                raise PolicyExists(pid.base, root.url, "a failed run does not replace a "
+                                                      "published policy")
+            if owner != study:
+                raise PolicyExists(pid.base, root.url, f"it was recorded by study {owner!r}")
         keep = pc.invert(pc.equal(table.column("policy_id"), pid.base))
         write_manifest_atomic(pa.concat_tables([table.filter(keep), new]), manifest_path)
 
@@ -368,8 +468,6 @@ def set_alias(zoo: str | Path | ZooRoot | None, policy_id: str, alias: str) -> N
         InvalidPolicyId: ``alias`` is not an alias.
         PolicyNotFound: the policy is not published in the zoo.
     """
-    from filelock import FileLock
-
     from ..errors import PolicyNotFound
 
     root = _writable_root(zoo)
@@ -377,7 +475,7 @@ def set_alias(zoo: str | Path | ZooRoot | None, policy_id: str, alias: str) -> N
     if parse_policy_id(format_policy_id(pid.algorithm, pid.dataset, alias)).kind != "alias":
         raise InvalidPolicyId(alias, "selector", f"'{alias}' is not an alias")
     manifest_path = root.path / MANIFEST_RELPATH
-    with FileLock(str(root.path / LOCK_NAME), timeout=LOCK_TIMEOUT_S):
+    with zoo_lock(root.path):
         table = read_manifest(manifest_path)
         ids = table.column("policy_id").to_pylist()
         if pid.base not in ids:

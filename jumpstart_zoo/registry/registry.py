@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
 import threading
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -16,6 +16,7 @@ from ..artifacts.files import (
     CONFIG_FILE,
     MODEL_FILE,
     PROVENANCE_FILE,
+    parse_json,
     read_tensors,
     validate_config,
     validate_provenance,
@@ -25,8 +26,9 @@ from ..hashing import sha256_bytes
 from ..ids import PolicyId, parse_policy_id
 from ..manifest.query import LIST_COLUMNS, filter_table, to_frame
 from ..manifest.schema import ARTIFACT_FILES
-from ..manifest.store import read_manifest
-from .roots import ZooRoot, open_root
+from ..manifest.store import read_manifest_keyed
+from ..manifest.validate import check_row_path
+from .roots import LocalRoot, ZooRoot, open_root
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -34,6 +36,10 @@ if TYPE_CHECKING:
     from ..policy import Policy
 
 __all__ = ["Registry", "PolicyInfo", "registry_for"]
+
+_T = TypeVar("_T")
+#: Reads retried when a concurrent publish replaced the manifest under them.
+_READ_RETRIES = 4
 
 
 @dataclass
@@ -78,7 +84,7 @@ class Registry:
     def __init__(self, zoo: str | Path | ZooRoot | None = None, revision: str | None = None):
         self.root = open_root(zoo, revision)
         self._table: pa.Table | None = None
-        self._key: tuple[int, int] | None = None
+        self._key: tuple[int, int, int, int] | None = None
         self._lock = threading.Lock()
 
     @property
@@ -87,13 +93,30 @@ class Registry:
         return self.root.url
 
     def manifest(self) -> pa.Table:
-        """The manifest table (cached; re-read when the file's mtime or size changes)."""
+        """The manifest table, every row validated (cached; re-read when the file is replaced).
+
+        The cache key is the identity (device, inode, mtime, size) of the file the table was
+        read from, taken from the open handle, so a replaced manifest is always noticed.
+        """
         with self._lock:
-            key = self.root.stat_key()
-            if self._table is None or key != self._key:
-                self._table = read_manifest(self.root.manifest_path())
-                self._key = key
+            if self._table is None or self.root.stat_key() != self._key:
+                self._table, self._key = read_manifest_keyed(self.root.manifest_path())
             return self._table
+
+    def _retrying(self, fn: Callable[[], _T]) -> _T:
+        """Run ``fn``, again if a publish replaced the manifest under it.
+
+        A listed file that vanished because the manifest was replaced meanwhile (and the old
+        folder collected) is read again through the new manifest.
+        """
+        for attempt in range(_READ_RETRIES):
+            key = self._key
+            try:
+                return fn()
+            except ArtifactError:
+                if attempt == _READ_RETRIES - 1 or self.root.stat_key() == key:
+                    raise
+        raise AssertionError("unreachable")  # pragma: no cover
 
     def evaluations(self) -> pa.Table:
         """Evaluation results recorded in this zoo (local zoos; empty for hf:// zoos)."""
@@ -169,27 +192,28 @@ class Registry:
         ids = pool.column("policy_id").to_pylist()[:20000]
         return close_matches(pid.base, ids)
 
-    def _read_verified(self, folder: Path, row: dict[str, Any], names: tuple[str, ...]) -> dict[str, bytes]:
-        """Read files once and check each against the manifest's sha256 and size."""
+    def _read_verified(self, row: dict[str, Any], names: tuple[str, ...]) -> tuple[str, dict[str, bytes]]:
+        """Read a row's files once each, checked, as ``(folder for messages, {name: bytes})``.
+
+        Reads stay within the checks of :mod:`.safe_read` and every file is compared with the
+        manifest's size and sha256.
+
+        The row's ``artifact_path`` must be the canonical folder of its id and hashes
+        (:func:`~jumpstart_zoo.manifest.validate.check_row_path`) before anything is read.
+        """
+        path = check_row_path(row, self.url)
+        folder = f"{self.url}/{path}"
         out: dict[str, bytes] = {}
         lookup = {v: k for k, v in ARTIFACT_FILES.items()}
         for name in names:
             short = lookup[name]
-            path = folder / name
-            try:
-                data = path.read_bytes()
-            except FileNotFoundError:
-                raise ArtifactError(str(path), "file listed in the manifest is missing") from None
+            data = self.root.read_file(path, name, int(row[f"{short}_size"]))
             expected = row[f"{short}_sha256"]
             actual = sha256_bytes(data)
             if actual != expected:
-                raise IntegrityError(str(path), expected, actual)
-            if len(data) != row[f"{short}_size"]:
-                raise IntegrityError(str(path), str(row[f"{short}_size"]), str(len(data)),
-                                     detail=f"size is {len(data)} bytes, the manifest records "
-                                            f"{row[f'{short}_size']}")
+                raise IntegrityError(f"{folder}/{name}", expected, actual)
             out[name] = data
-        return out
+        return folder, out
 
     def load(self, policy_id: str | PolicyId, *, device: str = "cpu:0") -> Policy:
         """Load a policy by id, every file verified against the manifest first.
@@ -202,11 +226,14 @@ class Registry:
         """
         from ..backends import get_backend
 
-        row = self.resolve(policy_id)
-        folder = self.root.fetch(row["artifact_path"])
-        data = self._read_verified(folder, row, (CONFIG_FILE, MODEL_FILE))
-        config = validate_config(json.loads(data[CONFIG_FILE]), str(folder / CONFIG_FILE))
-        tensors = read_tensors(data[MODEL_FILE], data[CONFIG_FILE], str(folder / MODEL_FILE))
+        def read() -> tuple[dict[str, Any], str, dict[str, bytes]]:
+            row = self.resolve(policy_id)
+            return (row, *self._read_verified(row, (CONFIG_FILE, MODEL_FILE)))
+
+        row, folder, data = self._retrying(read)
+        config = validate_config(parse_json(data[CONFIG_FILE], f"{folder}/{CONFIG_FILE}"),
+                                 f"{folder}/{CONFIG_FILE}")
+        tensors = read_tensors(data[MODEL_FILE], data[CONFIG_FILE], f"{folder}/{MODEL_FILE}")
         backend = get_backend(config["backend"])
         module = backend.build(config, tensors, device=device)
         files = {CONFIG_FILE: row["config_sha256"], MODEL_FILE: row["model_sha256"]}
@@ -218,22 +245,33 @@ class Registry:
         Raises:
             InvalidPolicyId, PolicyNotFound, IntegrityError, ArtifactError: as :meth:`load`.
         """
-        row = self.resolve(policy_id)
-        folder = self.root.fetch(row["artifact_path"])
-        data = self._read_verified(folder, row, (CONFIG_FILE, PROVENANCE_FILE))
-        config = validate_config(json.loads(data[CONFIG_FILE]), str(folder / CONFIG_FILE))
-        provenance = validate_provenance(json.loads(data[PROVENANCE_FILE]),
-                                         str(folder / PROVENANCE_FILE))
-        files = [{"name": name, "path": str(folder / name), "sha256": row[f"{short}_sha256"],
-                  "size": row[f"{short}_size"]} for short, name in ARTIFACT_FILES.items()]
+        def read() -> tuple[dict[str, Any], str, dict[str, bytes]]:
+            row = self.resolve(policy_id)
+            return (row, *self._read_verified(row, (CONFIG_FILE, PROVENANCE_FILE)))
+
+        row, folder, data = self._retrying(read)
+        config = validate_config(parse_json(data[CONFIG_FILE], f"{folder}/{CONFIG_FILE}"),
+                                 f"{folder}/{CONFIG_FILE}")
+        provenance = validate_provenance(parse_json(data[PROVENANCE_FILE],
+                                                    f"{folder}/{PROVENANCE_FILE}"),
+                                         f"{folder}/{PROVENANCE_FILE}")
+        local = self.root.fetch(row["artifact_path"]) if isinstance(self.root, LocalRoot) else None
+        files = [{"name": name, "path": str(local / name) if local else f"{folder}/{name}",
+                  "sha256": row[f"{short}_sha256"], "size": row[f"{short}_size"]}
+                 for short, name in ARTIFACT_FILES.items()]
         return PolicyInfo(policy_id=row["policy_id"], requested=str(policy_id), zoo=self.url,
                           row=row, config=config, provenance=provenance, files=files)
 
     def card(self, policy_id: str | PolicyId) -> str:
         """The verified model card (README.md) text."""
-        row = self.resolve(policy_id)
-        folder = self.root.fetch(row["artifact_path"])
-        return self._read_verified(folder, row, (CARD_FILE,))[CARD_FILE].decode("utf-8")
+        def read() -> dict[str, bytes]:
+            return self._read_verified(self.resolve(policy_id), (CARD_FILE,))[1]
+
+        data = self._retrying(read)[CARD_FILE]
+        try:
+            return data.decode("utf-8")
+        except UnicodeDecodeError:
+            raise ArtifactError(CARD_FILE, "the model card is not UTF-8 text") from None
 
 
 _REGISTRIES: dict[tuple[str, str | None], Registry] = {}

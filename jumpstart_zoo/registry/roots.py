@@ -1,7 +1,8 @@
 """Zoo roots: a local folder, or a Hugging Face repo read through ``huggingface_hub``.
 
-A zoo root holds ``manifests/policies.parquet`` and one folder per policy under
-``policies/<algorithm>/<dataset>/<selector>/``. A Hugging Face zoo is a model repo with that
+A zoo root holds ``manifests/policies.parquet`` and one content-addressed folder per published
+version of a policy, ``policies/<algorithm>/<dataset>/<selector>/<digest>/``
+(:mod:`jumpstart_zoo.artifacts.layout`). A Hugging Face zoo is a model repo with that
 layout; files come through ``hf_hub_download`` / ``snapshot_download`` with the requested
 ``revision``, so the HF cache (``HF_HOME`` / ``HF_HUB_CACHE``) and ``HF_HUB_OFFLINE=1`` are
 honoured exactly as huggingface_hub implements them.
@@ -9,12 +10,14 @@ honoured exactly as huggingface_hub implements them.
 
 from __future__ import annotations
 
+import os
 from abc import ABC, abstractmethod
 from pathlib import Path
 
 from ..errors import RevisionNotFound, ZooNotFound
 from ..manifest.store import MANIFEST_RELPATH
 from ..paths import default_zoo
+from .safe_read import read_listed_file
 
 __all__ = ["ZooRoot", "LocalRoot", "HfRoot", "open_root", "HF_PREFIX"]
 
@@ -36,13 +39,18 @@ class ZooRoot(ABC):
     def fetch(self, artifact_path: str) -> Path:
         """Local folder holding the artifact files at ``artifact_path`` (relative to the root)."""
 
-    def stat_key(self) -> tuple[int, int] | None:
-        """A cheap fingerprint of the manifest (mtime_ns, size) for cache invalidation."""
+    @abstractmethod
+    def read_file(self, artifact_path: str, name: str, size: int) -> bytes:
+        """The bytes of one listed artifact file, read within the checks of :mod:`.safe_read`."""
+
+    def stat_key(self) -> tuple[int, int, int, int] | None:
+        """A cheap fingerprint of the manifest (device, inode, mtime_ns, size); None: no file."""
         path = self.manifest_path()
-        if not path.exists():
+        try:
+            st = os.stat(path)
+        except FileNotFoundError:
             return None
-        st = path.stat()
-        return (st.st_mtime_ns, st.st_size)
+        return (st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size)
 
 
 class LocalRoot(ZooRoot):
@@ -65,6 +73,10 @@ class LocalRoot(ZooRoot):
     def fetch(self, artifact_path: str) -> Path:
         """``<root>/<artifact_path>``."""
         return self.path / artifact_path
+
+    def read_file(self, artifact_path: str, name: str, size: int) -> bytes:
+        """``<root>/<artifact_path>/<name>``: no symlink on the way, regular, of ``size`` bytes."""
+        return read_listed_file(self.path, artifact_path, name, size)
 
 
 class HfRoot(ZooRoot):
@@ -107,10 +119,16 @@ class HfRoot(ZooRoot):
             from huggingface_hub import hf_hub_download
 
             try:
-                self._manifest = Path(hf_hub_download(self.repo_id, MANIFEST_RELPATH,
-                                                      revision=self.revision))
+                link = Path(hf_hub_download(self.repo_id, MANIFEST_RELPATH, revision=self.revision))
             except Exception as exc:
                 raise self._translate(exc, MANIFEST_RELPATH) from None
+            # snapshots/<commit>/manifests/policies.parquet links to the repo's blobs/<hash>
+            blobs = link.parents[len(MANIFEST_RELPATH.split("/")) + 1] / "blobs"
+            target = link.resolve()
+            if link.is_symlink() and not target.is_relative_to(blobs.resolve()):
+                raise ZooNotFound(self.url, f"{MANIFEST_RELPATH} of the snapshot links outside "
+                                            "the repo's blobs folder")
+            self._manifest = target
         return self._manifest
 
     def fetch(self, artifact_path: str) -> Path:
@@ -127,6 +145,12 @@ class HfRoot(ZooRoot):
             raise ZooNotFound(self.url, f"{artifact_path} is listed in the manifest but not in "
                                         f"the snapshot of revision '{self.revision or 'main'}'")
         return folder
+
+    def read_file(self, artifact_path: str, name: str, size: int) -> bytes:
+        """A file of the snapshot: its symlink must resolve into the repo's ``blobs/`` folder."""
+        folder = self.fetch(artifact_path)
+        snap = folder.parents[len(artifact_path.split("/")) - 1]
+        return read_listed_file(snap, artifact_path, name, size, blobs=snap.parent.parent / "blobs")
 
 
 def open_root(zoo: str | Path | ZooRoot | None = None, revision: str | None = None) -> ZooRoot:

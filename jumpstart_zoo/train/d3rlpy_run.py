@@ -180,7 +180,7 @@ def train(
 
 def export_run(run: TrainedRun, out_dir: str | Path, *, trial: int | None = None,
                search: str | None = None, evaluation: dict[str, Any] | None = None,
-               epochs: int | None = None) -> Path:
+               epochs: int | None = None, study: str | None = None) -> Path:
     """Write a trained run as a run directory (model.safetensors, config.json, provenance.json).
 
     Raises:
@@ -194,7 +194,7 @@ def export_run(run: TrainedRun, out_dir: str | Path, *, trial: int | None = None
     provenance = make_provenance(
         run.dataset, dataset_sha256=run.dataset_sha256, env_spec=run.env_spec,
         eval_env_spec=run.eval_env_spec, seed=run.seed, trial=trial, search=search,
-        gradient_steps=run.gradient_steps, epochs=epochs, wall_time_s=run.wall_time_s,
+        study=study, gradient_steps=run.gradient_steps, epochs=epochs, wall_time_s=run.wall_time_s,
         evaluation=evaluation,
         extra=run.extra or None)
     return write_run(out_dir, exported.tensors, config, provenance)

@@ -129,6 +129,7 @@ def train_and_publish(
     seed: int = 0,
     trial: int | None = None,
     search: str | None = None,
+    study: str | None = None,
     protocol: str | None = None,
     evaluate: bool = True,
     zoo: str | Path | None = None,
@@ -138,6 +139,9 @@ def train_and_publish(
     show_progress: bool = True,
 ) -> tuple[str, dict[str, Any] | None]:
     """Train one run, evaluate it (if an evaluator plugin is installed), publish it.
+
+    A sweep trial passes its ``study``: it is recorded in provenance and the manifest, and the
+    trial may replace only a row of that same study (a resumed sweep), never another's.
 
     Returns:
         ``(policy id, evaluation document or None)``.
@@ -170,7 +174,7 @@ def train_and_publish(
                            "steps_per_epoch": budget.steps_per_epoch}
     evaluation = None
     with tempfile.TemporaryDirectory(prefix="jumpstart-run-") as tmp:
-        first = export_run(run, Path(tmp) / "unevaluated", trial=trial, search=search)
+        first = export_run(run, Path(tmp) / "unevaluated", trial=trial, search=search, study=study)
         evaluator = find_evaluator() if evaluate else None
         if evaluator is not None:
             # Evaluate the policy rebuilt from the written artifact, not the in-memory algo:
@@ -182,9 +186,10 @@ def train_and_publish(
             policy = backend.policy(backend.build(config, tensors), config)
             evaluation = evaluator(policy, dataset=entry.dataset, protocol=protocol)
             final = export_run(run, Path(tmp) / "evaluated", trial=trial, search=search,
-                               evaluation=evaluation, epochs=budget.epochs)
+                               evaluation=evaluation, epochs=budget.epochs, study=study)
         else:
             final = export_run(run, Path(tmp) / "final", trial=trial, search=search,
-                               epochs=budget.epochs)
-        [pid] = publish(final, zoo=zoo, policy_id=policy_id, aliases=aliases, overwrite=overwrite)
+                               epochs=budget.epochs, study=study)
+        [pid] = publish(final, zoo=zoo, policy_id=policy_id, aliases=aliases, overwrite=overwrite,
+                        replace_own_trials=study is not None)
     return pid, evaluation

@@ -47,11 +47,13 @@ def _ray_trial(config: dict[str, Any], *, job: dict[str, Any]) -> None:
     try:
         score = run_trial(algorithm, dataset, params, number, steps=job["steps"],
                           epochs=job["epochs"], d3rlpy_kwargs=job["d3rlpy_kwargs"], seed=job["seed"],
-                          search=job["search"], protocol=job["protocol"], zoo=job["zoo"])
+                          search=job["search"], protocol=job["protocol"], zoo=job["zoo"],
+                          study=job.get("study"))
     except Exception as exc:
         reason = f"{type(exc).__name__}: {exc}"
         record_failed_run(job["zoo"], f"{algorithm}/{dataset}/trial-{number}", hyperparameters=params,
-                          reason=reason, trial=number, seed=job["seed"], search=job["search"])
+                          reason=reason, trial=number, seed=job["seed"], search=job["search"],
+                          study=job.get("study"))
         _set_failure(job, number, reason)
         raise
     tune.report({"score": float(score), "trial_number": number})

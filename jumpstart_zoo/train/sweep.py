@@ -17,6 +17,7 @@ as Ray Tune trials sampled by ``OptunaSearch`` over the same study (see :mod:`.r
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -106,10 +107,12 @@ class DefineByRun:
 
 def run_trial(algorithm: str, dataset: str, params: dict[str, Any], number: int, *,
               steps: int | None, epochs: int | None, d3rlpy_kwargs: dict[str, Any] | None,
-              seed: int, search: str, protocol: str | None, zoo: str | Path | None) -> float:
+              seed: int, search: str, protocol: str | None, zoo: str | Path | None,
+              study: str | None = None) -> float:
     """Train, evaluate and publish trial ``number`` as ``<algo>/<dataset>/trial-<number>``.
 
-    Both executors run a trial through here. Returns its normalized score.
+    Both executors run a trial through here. Returns its normalized score. ``study`` (see
+    :func:`study_key`) is recorded with the trial; it may replace only that study's own row.
 
     Raises:
         RuntimeError: no evaluator plugin scored the run; whatever training raises.
@@ -118,16 +121,52 @@ def run_trial(algorithm: str, dataset: str, params: dict[str, Any], number: int,
 
     _, evaluation = train_and_publish(
         algorithm, dataset, hyperparameters=params, d3rlpy_kwargs=d3rlpy_kwargs, steps=steps,
-        epochs=epochs, seed=seed, trial=number, search=search, protocol=protocol, zoo=zoo,
-        overwrite=True, show_progress=False)
+        epochs=epochs, seed=seed, trial=number, search=search, study=study, protocol=protocol,
+        zoo=zoo, show_progress=False)
     score = None if evaluation is None else evaluation.get("normalized_score")
     if score is None:
         raise RuntimeError("the run was not evaluated (no evaluator plugin installed)")
     return float(score)
 
 
+def study_key(name: str, storage_url: str) -> str:
+    """``<study name>@<12 hex of the storage URL's sha256>``: which study a trial came from.
+
+    Two studies of one name in different storages number their trials independently, so the
+    storage is part of the key (hashed: a URL may hold a password).
+    """
+    return f"{name}@{hashlib.sha256(storage_url.encode()).hexdigest()[:12]}"
+
+
+def _check_trial_owner(zoo: Any, algorithm: str, dataset: str, key: str) -> None:
+    """Refuse a sweep whose trial ids another study (or a run outside any sweep) already holds.
+
+    Trial ids are unique per zoo.
+
+    Raises:
+        PolicyExists: names the first such id and the study that owns it.
+    """
+    import pyarrow.compute as pc
+
+    from ..errors import PolicyExists
+    from ..registry.registry import Registry
+
+    reg = Registry(zoo)
+    table = reg.manifest()
+    mine = pc.and_(pc.equal(table.column("algorithm"), algorithm),
+                   pc.equal(table.column("dataset"), dataset))
+    trials = table.filter(pc.and_(mine, pc.equal(table.column("selector_kind"), "trial")))
+    for pid, owner in zip(trials.column("policy_id").to_pylist(),
+                          trials.column("study").to_pylist(), strict=True):
+        if owner != key:
+            holder = repr(owner) if owner else "a run outside any sweep"
+            raise PolicyExists(pid, reg.url, f"its trial ids are taken by {holder}, not study "
+                                             f"{key!r}: continue that study (same --search, "
+                                             "--storage and study name) or sweep into another zoo")
+
+
 def _settle_stale(study: Any, storage: Any, algorithm: str, dataset: str, zoo: Any,
-                  report: SweepReport) -> None:
+                  report: SweepReport, key: str) -> None:
     """Trials left RUNNING by a killed sweep: complete them from the zoo, or mark them failed."""
     import optuna
 
@@ -138,7 +177,7 @@ def _settle_stale(study: Any, storage: Any, algorithm: str, dataset: str, zoo: A
         pid = f"{algorithm}/{dataset}/trial-{t.number}"
         try:
             row = reg.resolve(pid)
-            score = row["normalized_score"]
+            score = row["normalized_score"] if row.get("study") == key else None
         except LookupError:
             row, score = None, None
         if row is not None and score is not None:
@@ -220,7 +259,9 @@ def sweep(
     study = optuna.create_study(study_name=name, storage=rdb, sampler=sampler,
                                 direction="maximize", load_if_exists=True)
     report = SweepReport(study_name=name)
-    _settle_stale(study, rdb, algorithm, entry.dataset, zoo, report)
+    key = study_key(name, url)
+    _check_trial_owner(zoo, algorithm, entry.dataset, key)
+    _settle_stale(study, rdb, algorithm, entry.dataset, zoo, report, key)
     if initial and not study.get_trials(deepcopy=False):
         for params in initial:
             validate(algorithm, entry.action_space, params)
@@ -241,7 +282,8 @@ def sweep(
 
             job = {"algorithm": algorithm, "dataset": entry.dataset, "steps": steps,
                    "epochs": epochs, "d3rlpy_kwargs": d3rlpy_kwargs, "seed": seed,
-                   "search": search, "protocol": _absolute(protocol), "zoo": _absolute(zoo)}
+                   "search": search, "protocol": _absolute(protocol), "zoo": _absolute(zoo),
+                   "study": key}
             report.completed, report.failed = run_ray_trials(
                 study_name=name, storage=rdb, sampler=sampler,
                 space=DefineByRun(algorithm, entry.action_space),
@@ -265,7 +307,7 @@ def sweep(
             try:
                 score = run_trial(algorithm, entry.dataset, params, trial.number, steps=steps,
                                   epochs=epochs, d3rlpy_kwargs=d3rlpy_kwargs, seed=seed,
-                                  search=search, protocol=protocol, zoo=zoo)
+                                  search=search, protocol=protocol, zoo=zoo, study=key)
                 study.tell(trial, score)
                 report.completed.append(trial.number)
             except (HyperparameterError, KeyboardInterrupt):
@@ -275,7 +317,7 @@ def sweep(
                 trial.set_user_attr("failure", reason[:2000])
                 study.tell(trial, state=optuna.trial.TrialState.FAIL)
                 record_failed_run(zoo, pid, hyperparameters=params, reason=reason,
-                                  trial=trial.number, seed=seed, search=search)
+                                  trial=trial.number, seed=seed, search=search, study=key)
                 report.failed.append((trial.number, reason))
             best = _best(study, algorithm, entry.dataset)
             report.best = best

@@ -1,0 +1,93 @@
+"""Reading an artifact file the manifest lists, without following a crafted path or size.
+
+Before a byte is read: the path is the row's canonical folder (checked by the caller); each
+folder on the way down from the zoo root is a real directory (``lstat``), never a symlink; the
+file itself is opened with ``O_NOFOLLOW`` and must be a regular file (``fstat`` on the open
+handle) whose size equals the manifest's; at most that many bytes are read. A Hugging Face
+snapshot is the one place symlinks belong (each file links to its blob): there the link must
+resolve into the repo's own ``blobs/`` folder.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+from ..errors import ArtifactError, IntegrityError
+
+__all__ = ["read_listed_file"]
+
+
+def _open_bounded(path: Path, size: int) -> bytes:
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except FileNotFoundError:
+        raise ArtifactError(str(path), "file listed in the manifest is missing") from None
+    except OSError as exc:
+        raise ArtifactError(str(path), f"cannot be opened as a regular file ({exc.strerror}); "
+                                       "artifact files are never symlinks") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ArtifactError(str(path), "is not a regular file")
+        if st.st_size != size:
+            raise IntegrityError(str(path), str(size), str(st.st_size),
+                                 detail=f"size is {st.st_size} bytes, the manifest records {size}")
+        chunks, left = [], size
+        while left > 0:
+            chunk = os.read(fd, min(left, 1 << 24))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            left -= len(chunk)
+        data = b"".join(chunks)
+    finally:
+        os.close(fd)
+    if len(data) != size:
+        raise IntegrityError(str(path), str(size), str(len(data)),
+                             detail=f"{len(data)} bytes could be read, the manifest records {size}")
+    return data
+
+
+def _check_dirs(base: Path, parts: list[str]) -> Path:
+    """``base/parts...`` after checking each component is a real directory (no symlink)."""
+    cur = base
+    for part in parts:
+        if part in ("", ".", "..") or "/" in part or "\x00" in part:
+            raise ArtifactError(str(cur / part), "path component is not a plain name")
+        cur = cur / part
+        try:
+            st = os.lstat(cur)
+        except FileNotFoundError:
+            raise ArtifactError(str(cur), "folder listed in the manifest is missing") from None
+        if not stat.S_ISDIR(st.st_mode):
+            raise ArtifactError(str(cur), "is not a directory (a symlink or a file): artifact "
+                                          "paths never cross a symlink")
+    return cur
+
+
+def read_listed_file(base: Path, artifact_path: str, name: str, size: int, *,
+                     blobs: Path | None = None) -> bytes:
+    """The bytes of ``base/artifact_path/name``, read only if path and size are what they should be.
+
+    Args:
+        base: the zoo root (local) or the snapshot folder (``hf://``).
+        artifact_path: the row's checked canonical folder, relative to ``base``.
+        name: the file name (one of the four artifact files).
+        size: the manifest's byte count for it.
+        blobs: for a Hugging Face snapshot, the repo's ``blobs/`` folder the file's symlink
+            must resolve into (None: no symlink allowed).
+
+    Raises:
+        ArtifactError: a missing file or folder, a symlink where none belongs, not a regular file.
+        IntegrityError: the size differs from the manifest's.
+    """
+    folder = _check_dirs(base, artifact_path.split("/"))
+    path = folder / name
+    if blobs is not None and path.is_symlink():
+        target = path.resolve()
+        if not target.is_relative_to(blobs.resolve()):
+            raise ArtifactError(str(path), "links outside the snapshot's blobs folder")
+        return _open_bounded(target, size)
+    return _open_bounded(path, size)
