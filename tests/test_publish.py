@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import CONTINUOUS, DISCRETE, artifact_folder, run_python, tree_snapshot
+from conftest import CONTINUOUS, DISCRETE, artifact_folder, reweighted_run, run_python, tree_snapshot
 
 import jumpstart_zoo as jz
 from jumpstart_zoo.errors import ArtifactError, InvalidPolicyId, ManifestError, PolicyExists
@@ -206,12 +206,19 @@ def test_aliases_move_and_best_resolves(run_dirs, tmp_path):
     assert info.policy_id.endswith("trial-3") and info.requested.endswith("/best")
 
 
-def test_overwrite_replaces(zoo, run_dirs):
-    old = jz.info("iql/demo-invertedpendulum-expert/seed-0", zoo=zoo).row["created_at"]
-    jz.publish(run_dirs[IQL], zoo=zoo, overwrite=True)
-    df = jz.list_policies(zoo=zoo)
-    assert len(df) == 2
-    assert jz.info("iql/demo-invertedpendulum-expert/seed-0", zoo=zoo).row["created_at"] == old
+def test_overwrite_replaces(zoo, run_dirs, tmp_path):
+    """Different bytes under the same id: the manifest and the loaded weights are the new ones."""
+    from jumpstart_zoo.hashing import sha256_file
+
+    pid = "iql/demo-invertedpendulum-expert/seed-0"
+    obs = np.full((2, 4), 0.3, dtype=np.float32)
+    old_row, old_act = jz.info(pid, zoo=zoo).row, jz.load(pid, zoo=zoo).act(obs)
+    new_dir = reweighted_run(run_dirs[IQL], tmp_path / "new", 2.0)
+    jz.publish(new_dir, zoo=zoo, overwrite=True)
+    assert len(jz.list_policies(zoo=zoo)) == 2
+    row = jz.info(pid, zoo=zoo).row
+    assert row["model_sha256"] == sha256_file(new_dir / "model.safetensors") != old_row["model_sha256"]
+    assert not np.allclose(jz.load(pid, zoo=zoo).act(obs), old_act)
 
 
 def test_model_card_parses_with_huggingface_hub(zoo, run_dirs, tmp_path):

@@ -226,6 +226,7 @@ def test_sigkill_at_every_step_of_an_overwrite_keeps_a_loadable_policy(zoo, run_
             jz.publish(run_dirs[("iql", CONTINUOUS)], zoo=zoo, overwrite=True)
         n += 1
     assert n > 5 and not outcomes[0] and outcomes[-1]  # early kills keep old, the full run commits
+    print(f"kill points: {n - 1}, of which {sum(outcomes[:-1])} after the commit")
     from jumpstart_zoo.registry.publish import collect_garbage
 
     collect_garbage(zoo)
@@ -287,6 +288,7 @@ def test_readers_during_twenty_overwrites_see_no_error(zoo, run_dirs, tmp_path):
         jz.publish(versions[i % 2], zoo=zoo, overwrite=True, verify=False)
     stop.touch()
     total, errors = _collect_readers(procs)
+    print(f"reads during 20 overwrites: {total}, errors: {len(errors)}")
     assert errors == [] and total >= 1000, (total, errors)
 
 
@@ -304,4 +306,5 @@ def test_manifest_replaced_in_a_loop_is_never_read_torn(zoo, tmp_path):
         write_manifest_atomic(other if writes % 2 else table, zoo / MANIFEST_RELPATH)
         writes += 1
     total, errors = _collect_readers(procs)
+    print(f"manifest reads: {total} during {writes} replacements, errors: {len(errors)}")
     assert errors == [] and total >= 1000 and writes > 20, (total, writes, errors)

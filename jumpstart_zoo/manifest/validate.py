@@ -6,7 +6,8 @@ study's 162,864 rows) before any row is used:
 
 - ``policy_id`` is unique, well-formed (``<algorithm>/<dataset>/trial-<n>|seed-<k>``, a known
   algorithm and a catalog dataset) and equals ``algorithm/dataset/selector``;
-- ``status`` is ``published`` or ``failed``; ``aliases`` are known aliases;
+- ``status`` is ``published`` or ``failed``; ``aliases`` are known aliases; scores, returns and
+  wall times are finite (or null);
 - a published row has every file's sha256 (64 lower-case hex) and a non-negative size, and an
   ``artifact_path`` of the canonical shape for its id (``policies/<id>/<32 hex>``, or the legacy
   ``policies/<id>``): no ``..``, no absolute path, nothing outside ``policies/<id>``. Whether the
@@ -93,6 +94,10 @@ def validate_table(table: pa.Table, source: str) -> pa.Table:
             raise ManifestError(f"{source}: row {i} ({_shown(pid[i].as_py())}): column aliases "
                                 f"holds {_shown(table.column('aliases')[i].as_py())}; valid: "
                                 + ", ".join(ALIASES))
+    for column in ("normalized_score", "return_mean", "return_std", "wall_time_s"):
+        values = table.column(column)
+        finite = pc.fill_null(pc.is_finite(values), True)
+        _fail(table, pc.invert(finite), column, source, "is not a finite number (NaN or infinity)")
     published = pc.equal(status, "published")
     path = table.column("artifact_path")
     for short in ARTIFACT_FILES:

@@ -1,0 +1,342 @@
+"""Table-driven: hostile inputs through the real CLIs, each in a fresh subprocess.
+
+For every case: exit code 2, exactly one line on stderr, no traceback, and the zoo, the home
+folder and the working directory are byte-for-byte what they were. The cases are usage
+mistakes, crafted run directories, crafted manifests and artifact files, crafted dataset
+metadata, crafted MCAP logs, protocols, score tables and release files. The count is reported
+in BENCHMARKS.md ("hostile inputs tried / refused cleanly").
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sqlite3
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from conftest import CONTINUOUS, DISCRETE, artifact_folder, tree_snapshot
+
+import jumpstart_zoo as jz
+from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, read_manifest, write_manifest_atomic
+
+BIN = Path(sys.executable).parent
+PID = f"iql/{CONTINUOUS}/seed-0"
+PENDULUM_META = "jumpstart-demo/invertedpendulum/expert-v0/data/metadata.json"
+
+
+@dataclass
+class Ctx:
+    """What a case may craft in: a fresh zoo copy, a scratch folder, the run dirs, the datasets."""
+
+    zoo: Path
+    scratch: Path
+    runs: dict
+    minari: Path
+
+
+@dataclass
+class Case:
+    name: str
+    exe: str
+    make: Callable[[Ctx], list[str]]
+    env: dict | None = None
+
+
+# -- crafting helpers ------------------------------------------------------------------------
+
+def _run_copy(ctx: Ctx, edit: Callable[[Path], None], key=("iql", CONTINUOUS)) -> Path:
+    dest = ctx.scratch / "run"
+    shutil.copytree(ctx.runs[key], dest)
+    edit(dest)
+    return dest
+
+
+def _json_edit(name: str, fn):
+    def edit(d: Path):
+        doc = json.loads((d / name).read_text())
+        fn(doc)
+        (d / name).write_text(json.dumps(doc))
+    return edit
+
+
+def _header(header_bytes: bytes):
+    def edit(d: Path):
+        (d / "model.safetensors").write_bytes(len(header_bytes).to_bytes(8, "little") + header_bytes)
+    return edit
+
+
+def _manifest_column(ctx: Ctx, column: str, fn) -> None:
+    table = read_manifest(ctx.zoo / MANIFEST_RELPATH)
+    field = table.schema.field(column)
+    i = table.column("policy_id").to_pylist().index(PID)
+    values = table.column(column).to_pylist()
+    values = fn(values, i)
+    table = table.set_column(table.column_names.index(column), field, pa.array(values, field.type))
+    write_manifest_atomic(table, ctx.zoo / MANIFEST_RELPATH)
+
+
+def _set(value):
+    def fn(values, i):
+        values[i] = value
+        return values
+    return fn
+
+
+def _model(ctx: Ctx) -> Path:
+    return artifact_folder(ctx.zoo, PID) / "model.safetensors"
+
+
+def _info(ctx: Ctx) -> list[str]:
+    return ["info", PID, "--zoo", str(ctx.zoo)]
+
+
+def _then_info(craft):
+    def make(ctx: Ctx) -> list[str]:
+        craft(ctx)
+        return _info(ctx)
+    return make
+
+
+def _then_run(craft):
+    """Craft, then evaluate: the one command that reads the weights."""
+    def make(ctx: Ctx) -> list[str]:
+        craft(ctx)
+        return ["run", PID, "--zoo", str(ctx.zoo), "--episodes", "1"]
+    return make
+
+
+def _schema_version_one(ctx: Ctx) -> None:
+    path = ctx.zoo / MANIFEST_RELPATH
+    table = pq.read_table(path)
+    meta = dict(table.schema.metadata)
+    meta[b"jumpstart_zoo.schema_version"] = b"one"
+    pq.write_table(table.replace_schema_metadata(meta), path)
+
+
+def _truncate_manifest(ctx: Ctx) -> None:
+    path = ctx.zoo / MANIFEST_RELPATH
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _manifest_symlink(ctx: Ctx) -> None:
+    path = ctx.zoo / MANIFEST_RELPATH
+    path.unlink()
+    path.symlink_to("/dev/zero")
+
+
+def _duplicate_ids(ctx: Ctx) -> None:
+    table = read_manifest(ctx.zoo / MANIFEST_RELPATH)
+    write_manifest_atomic(pa.concat_tables([table, table]), ctx.zoo / MANIFEST_RELPATH)
+
+
+def _dev_zero_model(ctx: Ctx) -> None:
+    _model(ctx).unlink()
+    _model(ctx).symlink_to("/dev/zero")
+
+
+def _grow_model(ctx: Ctx) -> None:
+    with open(_model(ctx), "ab") as f:
+        f.write(b"\0" * 100)
+
+
+def _flip_config(ctx: Ctx) -> None:
+    path = artifact_folder(ctx.zoo, PID) / "config.json"
+    data = bytearray(path.read_bytes())
+    data[20] ^= 1
+    path.write_bytes(bytes(data))
+
+
+def _evaluations_garbage(ctx: Ctx) -> list[str]:
+    (ctx.zoo / "manifests" / "evaluations.parquet").write_bytes(b"PAR1 not really parquet")
+    return ["list", "--zoo", str(ctx.zoo), "--protocol", "x"]
+
+
+def _dataset_meta(ctx: Ctx, edit) -> None:
+    path = ctx.minari / PENDULUM_META
+    meta = json.loads(path.read_text())
+    spec = json.loads(meta["env_spec"])
+    edit(spec)
+    meta["env_spec"] = json.dumps(spec)
+    path.write_text(json.dumps(meta))
+
+
+def _eval_with_spec(edit):
+    def make(ctx: Ctx) -> list[str]:
+        _dataset_meta(ctx, edit)
+        return ["run", f"bc/{CONTINUOUS}/seed-0", "--zoo", str(ctx.zoo), "--episodes", "1"]
+    return make
+
+
+def _mcap_like(ctx: Ctx) -> list[str]:
+    path = ctx.scratch / "fake.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n" + os.urandom(64))
+    return ["audit", str(path)]
+
+
+def _not_mcap(ctx: Ctx) -> list[str]:
+    path = ctx.scratch / "x.mcap"
+    path.write_text("hello")
+    return ["audit", str(path)]
+
+
+def _protocol_file(doc):
+    def make(ctx: Ctx) -> list[str]:
+        path = ctx.scratch / "p.json"
+        path.write_text(json.dumps(doc) if not isinstance(doc, str) else doc)
+        return ["run", f"bc/{CONTINUOUS}/seed-0", "--zoo", str(ctx.zoo), "--protocol", str(path)]
+    return make
+
+
+def _scores(text: str):
+    def make(ctx: Ctx) -> list[str]:
+        path = ctx.scratch / "scores.csv"
+        path.write_text(text)
+        return ["analyze", "leaderboard", "--scores", str(path)]
+    return make
+
+
+def _release(sql: list[str], d3: bytes | None = None):
+    def make(ctx: Ctx) -> list[str]:
+        files = ctx.scratch / "files"
+        files.mkdir()
+        if d3 is not None:
+            (files / "a.d3").write_bytes(d3)
+        db = ctx.scratch / "all_results.db"
+        con = sqlite3.connect(db)
+        for statement in sql:
+            con.execute(statement)
+        con.commit()
+        con.close()
+        return ["import-jumpstart", "--db", str(db), "--files", str(files), "--zoo",
+                str(ctx.scratch / "newzoo")]
+    return make
+
+
+def _lock_held(ctx: Ctx) -> list[str]:
+    return ["publish", str(ctx.runs[("cql", CONTINUOUS)]), "--zoo", str(ctx.zoo)]
+
+
+_REDUCE_BOMB = b"\x80\x04cbuiltins\nbytearray\nJ\x00\xca\x9a;\x85R."  # bytearray(10**9)
+_TABLE = "CREATE TABLE IQL (environment TEXT, score REAL, file_path TEXT, expectile REAL)"
+
+CASES = [
+    # usage mistakes
+    Case("unknown flag", "jumpstart-zoo", lambda c: ["list", "--no-such-flag"]),
+    Case("missing argument", "jumpstart-zoo", lambda c: ["info"]),
+    Case("non-numeric score bound", "jumpstart-zoo", lambda c: ["list", "--min-score", "abc"]),
+    Case("unknown command", "jumpstart-zoo", lambda c: ["nosuchcommand"]),
+    Case("top 0", "jumpstart-zoo", lambda c: ["list", "--zoo", str(c.zoo), "--top", "0"]),
+    Case("sort by a list column", "jumpstart-zoo", lambda c: ["list", "--zoo", str(c.zoo), "--sort", "aliases"]),
+    Case("unknown sort key", "jumpstart-zoo", lambda c: ["list", "--zoo", str(c.zoo), "--sort", "nope"]),
+    Case("misspelt dataset", "jumpstart-zoo", lambda c: ["info", "iql/antmaze-larg-play/trial-1", "--zoo", str(c.zoo)]),
+    Case("unicode id", "jumpstart-zoo", lambda c: ["info", "iql/démo-ünïcode/trial-1", "--zoo", str(c.zoo)]),
+    Case("leading-zero trial", "jumpstart-zoo", lambda c: ["info", f"iql/{CONTINUOUS}/trial-01", "--zoo", str(c.zoo)]),
+    Case("revision on a local zoo", "jumpstart-zoo", lambda c: ["info", f"{PID}@v1", "--zoo", str(c.zoo)]),
+    Case("zoo is a file", "jumpstart-zoo", lambda c: ["list", "--zoo", str(c.zoo / MANIFEST_RELPATH)]),
+    Case("malformed hf zoo", "jumpstart-zoo", lambda c: ["list", "--zoo", "hf://only-one-part"]),
+    Case("eval unknown flag", "jumpstart-eval", lambda c: ["run", "--bogus"]),
+    Case("eval zero episodes", "jumpstart-eval", lambda c: ["run", PID, "--zoo", str(c.zoo), "--episodes", "0"]),
+    Case("eval negative envs", "jumpstart-eval", lambda c: ["run", PID, "--zoo", str(c.zoo), "--num-envs", "-1"]),
+    Case("eval unknown protocol name", "jumpstart-eval", lambda c: ["run", PID, "--zoo", str(c.zoo), "--protocol", "no-such-protocol"]),
+    Case("record into an hf zoo", "jumpstart-eval", lambda c: ["run", PID, "--zoo", "hf://org/name", "--record"]),
+    # crafted run directories (publish)
+    Case("run dir missing a file", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, lambda d: (d / "config.json").unlink())), "--zoo", str(c.zoo)]),
+    Case("config not JSON", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, lambda d: (d / "config.json").write_text("{nope"))), "--zoo", str(c.zoo)]),
+    Case("config with NaN", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, lambda d: (d / "config.json").write_text('{"x": NaN}'))), "--zoo", str(c.zoo)]),
+    Case("provenance created_at 5", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, _json_edit("provenance.json", lambda p: p.update(created_at=5)))), "--zoo", str(c.zoo)]),
+    Case("provenance evaluation [1]", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, _json_edit("provenance.json", lambda p: p.update(evaluation=[1])))), "--zoo", str(c.zoo)]),
+    Case("provenance libraries 'x'", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, _json_edit("provenance.json", lambda p: p.update(libraries="x")))), "--zoo", str(c.zoo)]),
+    Case("provenance NaN score", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, lambda d: (d / "provenance.json").write_text((d / "provenance.json").read_text().replace('"evaluation": null', '"evaluation": {"normalized_score": NaN}')))), "--zoo", str(c.zoo)]),
+    Case("unknown algorithm in config", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, _json_edit("config.json", lambda p: p.update(algorithm="os.system")))), "--zoo", str(c.zoo)]),
+    Case("pickle renamed model.safetensors", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, lambda d: (d / "model.safetensors").write_bytes(_REDUCE_BOMB))), "--zoo", str(c.zoo)]),
+    Case("safetensors header []", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, _header(b"[]"))), "--zoo", str(c.zoo)]),
+    Case("safetensors list __metadata__", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, _header(b'{"__metadata__": [1, 2]}'))), "--zoo", str(c.zoo)]),
+    Case("safetensors huge header length", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, lambda d: (d / "model.safetensors").write_bytes((2**62).to_bytes(8, "little") + b"{}"))), "--zoo", str(c.zoo)]),
+    Case("truncated safetensors", "jumpstart-zoo", lambda c: ["publish", str(_run_copy(c, lambda d: (d / "model.safetensors").write_bytes((d / "model.safetensors").read_bytes()[:-7]))), "--zoo", str(c.zoo)]),
+    Case("publish over an id", "jumpstart-zoo", lambda c: ["publish", str(c.runs[("iql", CONTINUOUS)]), "--zoo", str(c.zoo)]),
+    Case("publish while the lock is held", "jumpstart-zoo", _lock_held, env={"JUMPSTART_ZOO_LOCK_TIMEOUT": "1"}),
+    # crafted manifests and artifact files
+    Case("schema_version b'one'", "jumpstart-zoo", _then_info(_schema_version_one)),
+    Case("truncated manifest", "jumpstart-zoo", _then_info(_truncate_manifest)),
+    Case("manifest symlinked to /dev/zero", "jumpstart-zoo", _then_info(_manifest_symlink)),
+    Case("artifact_path escapes", "jumpstart-zoo", _then_info(lambda c: _manifest_column(c, "artifact_path", _set("../../outside/pol")))),
+    Case("sha256 not hex", "jumpstart-zoo", _then_info(lambda c: _manifest_column(c, "model_sha256", _set("zz")))),
+    Case("negative size", "jumpstart-zoo", _then_info(lambda c: _manifest_column(c, "config_size", _set(-1)))),
+    Case("unknown status", "jumpstart-zoo", _then_info(lambda c: _manifest_column(c, "status", _set("pwned")))),
+    Case("NaN score in the manifest", "jumpstart-zoo", _then_info(lambda c: _manifest_column(c, "normalized_score", _set(float("nan"))))),
+    Case("duplicate ids", "jumpstart-zoo", _then_info(_duplicate_ids)),
+    Case("model symlinked to /dev/zero", "jumpstart-eval", _then_run(_dev_zero_model)),
+    Case("grown model file", "jumpstart-eval", _then_run(_grow_model)),
+    Case("flipped config byte", "jumpstart-zoo", _then_info(_flip_config)),
+    Case("garbage evaluations table", "jumpstart-zoo", _evaluations_garbage),
+    # crafted dataset metadata (the env spec)
+    Case("env entry_point os:system", "jumpstart-eval", _eval_with_spec(lambda s: s.update(entry_point="os:system", kwargs={"command": "touch PWNED"}))),
+    Case("env wrapper at a module function", "jumpstart-eval", _eval_with_spec(lambda s: s.update(additional_wrappers=[{"name": "W", "entry_point": "os:system", "kwargs": {"command": "touch PWNED"}}]))),
+    Case("env unknown kwarg", "jumpstart-eval", _eval_with_spec(lambda s: s.update(kwargs={"xml_file": "/etc/passwd"}))),
+    # crafted logs, protocols, score tables, releases
+    Case("audit a non-MCAP file", "jumpstart-eval", _not_mcap),
+    Case("audit MCAP magic then garbage", "jumpstart-eval", _mcap_like),
+    Case("protocol with an unknown field", "jumpstart-eval", _protocol_file({"episodes": 3, "exec": "os.system"})),
+    Case("protocol not JSON", "jumpstart-eval", _protocol_file("{episodes: ")),
+    Case("scores missing a column", "jumpstart-zoo", _scores("collection,dataset,algorithm\nMuJoCo,hopper-expert,iql\n")),
+    Case("scores with a non-numeric score", "jumpstart-zoo", _scores("collection,dataset,algorithm,score\nMuJoCo,hopper-expert,iql,high\n")),
+    Case("release is not SQLite", "jumpstart-zoo", lambda c: (c.scratch.joinpath("f").mkdir(), c.scratch.joinpath("db").write_text("nope"),
+                                                              ["import-jumpstart", "--db", str(c.scratch / "db"), "--files", str(c.scratch / "f"), "--zoo", str(c.scratch / "z")])[-1]),
+    Case("release .d3 REDUCE bomb", "jumpstart-zoo", _release([_TABLE, f"INSERT INTO IQL VALUES ('{CONTINUOUS}', 1.0, 'a.d3', 0.7)"], _REDUCE_BOMB)),
+    Case("release file_path escapes", "jumpstart-zoo", _release([_TABLE, f"INSERT INTO IQL VALUES ('{CONTINUOUS}', 1.0, '../../etc/passwd', 0.7)"])),
+    Case("release hyperparameter 'oops'", "jumpstart-zoo", _release([_TABLE.replace("expectile REAL", "learning_rate TEXT"), f"INSERT INTO IQL VALUES ('{CONTINUOUS}', 1.0, 'a.d3', 'oops')"], b"")),
+]
+
+
+@pytest.fixture(scope="module")
+def template(run_dirs, tmp_path_factory):
+    z = tmp_path_factory.mktemp("template") / "zoo"
+    jz.publish([run_dirs[("iql", CONTINUOUS)], run_dirs[("bc", CONTINUOUS)], run_dirs[("bc", DISCRETE)]], zoo=z)
+    return z
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_hostile_input_is_one_line_exit_2_and_changes_nothing(case, template, run_dirs, minari_dir, tmp_path):
+    zoo = tmp_path / "zoo"
+    shutil.copytree(template, zoo, symlinks=True)
+    scratch, cwd, home = tmp_path / "scratch", tmp_path / "cwd", tmp_path / "zoo_home"
+    for d in (scratch, cwd, home):
+        d.mkdir(exist_ok=True)
+    meta = minari_dir / PENDULUM_META
+    original_meta = meta.read_bytes()
+    lock = None
+    try:
+        argv = case.make(Ctx(zoo=zoo, scratch=scratch, runs=run_dirs, minari=minari_dir))
+        if case.name == "publish while the lock is held":
+            from filelock import FileLock
+
+            lock = FileLock(str(zoo / ".zoo.lock"))
+            lock.acquire()
+        before = (tree_snapshot(zoo), tree_snapshot(home), tree_snapshot(cwd))
+        env = {**os.environ, "JUMPSTART_ZOO_HOME": str(home), **(case.env or {})}
+        proc = subprocess.run([str(BIN / case.exe), *argv], capture_output=True, text=True,
+                              timeout=300, cwd=cwd, env=env)
+        after = (tree_snapshot(zoo), tree_snapshot(home), tree_snapshot(cwd))
+    finally:
+        if lock is not None:
+            lock.release()
+        meta.write_bytes(original_meta)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert lines[0].startswith("error:"), lines[0]
+    assert after == before
+    assert not (cwd / "PWNED").exists()
+    assert not (scratch / "newzoo").exists() and not (scratch / "z").exists()  # no half-made zoo
+
+
+def test_the_table_is_large_enough():
+    assert len(CASES) >= 40 and len({c.name for c in CASES}) == len(CASES)
