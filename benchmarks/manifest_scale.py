@@ -1,13 +1,15 @@
 """Manifest at the study's scale: 162,864 rows (10 algorithms x 114 datasets, realistic
 hyperparameter columns). Measures, as medians of repeated runs in one process:
 
-- open: a fresh Registry reading the Parquet manifest (cold parse each time);
+- open: a fresh Registry reading the Parquet manifest (cold parse and the validation of every
+  row, each time);
 - query: ``list_policies(algorithm="iql", collection="AntMaze", sort="score", top=10)``;
 - info: ``info(<id>)`` (resolve + read and verify config.json and provenance.json);
 - load: ``load(<id>)`` of a policy whose files are on local disk (d3rlpy already imported);
 - publish: one more policy into the full zoo (manifest re-read and rewritten under the lock).
 
-Every row points at one real published IQL artifact, so info/load do their full work.
+Every row lists the files of one real published IQL artifact (copied into the probe's own
+content-addressed folder), so info/load do their full work.
 
 Usage: python benchmarks/manifest_scale.py [--rows 162864] [--repeats 7]
 """
@@ -37,7 +39,11 @@ def _median_ms(fn, repeats: int) -> float:
 
 def _synthetic_rows(template: dict, n: int, rng: np.random.Generator) -> list[dict]:
     from jumpstart_zoo import catalog, search_spaces
+    from jumpstart_zoo.artifacts.layout import artifact_digest
     from jumpstart_zoo.ids import ALGORITHMS
+
+    # every row lists the template's files, so each row's canonical folder ends in one digest
+    digest = artifact_digest({s: template[f"{s}_sha256"] for s in ("model", "config", "provenance", "card")})
 
     entries = [e for e in catalog.entries() if e.in_study]
     rows = []
@@ -72,6 +78,7 @@ def _synthetic_rows(template: dict, n: int, rng: np.random.Generator) -> list[di
                     "normalized_score": float(rng.beta(2, 3)), "return_mean": float(rng.normal(500, 100)),
                     "return_std": float(abs(rng.normal(50, 10))), "n_episodes": 100,
                     "protocol_id": "jumpstart-study-v1", "search": "tpe",
+                    "artifact_path": f"policies/{algo}/{e.dataset}/trial-{trial}/{digest}",
                 })
                 rows.append(row)
     return rows
@@ -106,6 +113,10 @@ def main() -> None:
         write_manifest_atomic(table, path)
         size_mb = path.stat().st_size / 1e6
         probe = "iql/antmaze-large-play/trial-42"
+        import shutil
+
+        probe_row = next(r for r in rows if r["policy_id"] == probe)
+        shutil.copytree(zoo / template["artifact_path"], zoo / probe_row["artifact_path"])
 
         open_ms = _median_ms(lambda: jz.Registry(zoo).manifest(), args.repeats)
         reg = jz.Registry(zoo)

@@ -314,8 +314,8 @@ def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None =
             refused = _refused(table, runs, overwrite, replace_own_trials)
             if refused:
                 raise PolicyExists(refused[0], root.url, refused[1])
-            _commit(root.path, table, new_rows, staged, staging, manifest_path)
-            _collect(root.path, read_manifest(manifest_path), ids)
+            written = _commit(root.path, table, new_rows, staged, staging, manifest_path)
+            _collect(root.path, written, ids)
     finally:
         for _, folder, _ in staged:
             shutil.rmtree(folder, ignore_errors=True)
@@ -325,8 +325,10 @@ def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None =
 
 def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
             staged: Sequence[tuple[PreparedRun, Path, dict[str, Any]]],
-            staging: Path, manifest_path: Path) -> None:
+            staging: Path, manifest_path: Path) -> pa.Table:
     """Under the lock: move staged folders to their new names, then replace the manifest.
+
+    Returns the manifest table written.
 
     No folder the current manifest references is moved, renamed or written: a new version has
     a new name. Until the manifest's ``os.replace``, readers see the old zoo whole.
@@ -351,7 +353,8 @@ def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
         keep = pc.invert(pc.is_in(table.column("policy_id"),
                                   value_set=pa.array([r["policy_id"] for _, _, r in staged])))
         old = _move_aliases(table.filter(keep), [r for r, _, _ in staged])
-        write_manifest_atomic(pa.concat_tables([old, new_rows]), manifest_path)
+        written = pa.concat_tables([old, new_rows])
+        write_manifest_atomic(written, manifest_path)
     except BaseException:
         for final in reversed(moved):
             _remove(final)
@@ -359,6 +362,7 @@ def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
             with contextlib.suppress(OSError):
                 parent.rmdir()
         raise
+    return written
 
 
 def _remove(path: Path) -> None:

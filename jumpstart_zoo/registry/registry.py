@@ -215,6 +215,15 @@ class Registry:
             out[name] = data
         return folder, out
 
+    def _read_policy(self, policy_id: str | PolicyId,
+                     names: tuple[str, ...]) -> tuple[dict[str, Any], str, dict[str, bytes]]:
+        """``(row, folder, {name: bytes})`` of a policy's files, verified, retried across a replace."""
+        def read() -> tuple[dict[str, Any], str, dict[str, bytes]]:
+            row = self.resolve(policy_id)
+            return (row, *self._read_verified(row, names))
+
+        return self._retrying(read)
+
     def load(self, policy_id: str | PolicyId, *, device: str = "cpu:0") -> Policy:
         """Load a policy by id, every file verified against the manifest first.
 
@@ -226,13 +235,8 @@ class Registry:
         """
         from ..backends import get_backend
 
-        def read() -> tuple[dict[str, Any], str, dict[str, bytes]]:
-            row = self.resolve(policy_id)
-            return (row, *self._read_verified(row, (CONFIG_FILE, MODEL_FILE)))
-
-        row, folder, data = self._retrying(read)
-        config = validate_config(parse_json(data[CONFIG_FILE], f"{folder}/{CONFIG_FILE}"),
-                                 f"{folder}/{CONFIG_FILE}")
+        row, folder, data = self._read_policy(policy_id, (CONFIG_FILE, MODEL_FILE))
+        config = _parsed(validate_config, data, folder, CONFIG_FILE)
         tensors = read_tensors(data[MODEL_FILE], data[CONFIG_FILE], f"{folder}/{MODEL_FILE}")
         backend = get_backend(config["backend"])
         module = backend.build(config, tensors, device=device)
@@ -245,16 +249,9 @@ class Registry:
         Raises:
             InvalidPolicyId, PolicyNotFound, IntegrityError, ArtifactError: as :meth:`load`.
         """
-        def read() -> tuple[dict[str, Any], str, dict[str, bytes]]:
-            row = self.resolve(policy_id)
-            return (row, *self._read_verified(row, (CONFIG_FILE, PROVENANCE_FILE)))
-
-        row, folder, data = self._retrying(read)
-        config = validate_config(parse_json(data[CONFIG_FILE], f"{folder}/{CONFIG_FILE}"),
-                                 f"{folder}/{CONFIG_FILE}")
-        provenance = validate_provenance(parse_json(data[PROVENANCE_FILE],
-                                                    f"{folder}/{PROVENANCE_FILE}"),
-                                         f"{folder}/{PROVENANCE_FILE}")
+        row, folder, data = self._read_policy(policy_id, (CONFIG_FILE, PROVENANCE_FILE))
+        config = _parsed(validate_config, data, folder, CONFIG_FILE)
+        provenance = _parsed(validate_provenance, data, folder, PROVENANCE_FILE)
         local = self.root.fetch(row["artifact_path"]) if isinstance(self.root, LocalRoot) else None
         files = [{"name": name, "path": str(local / name) if local else f"{folder}/{name}",
                   "sha256": row[f"{short}_sha256"], "size": row[f"{short}_size"]}
@@ -264,14 +261,18 @@ class Registry:
 
     def card(self, policy_id: str | PolicyId) -> str:
         """The verified model card (README.md) text."""
-        def read() -> dict[str, bytes]:
-            return self._read_verified(self.resolve(policy_id), (CARD_FILE,))[1]
-
-        data = self._retrying(read)[CARD_FILE]
+        data = self._read_policy(policy_id, (CARD_FILE,))[2][CARD_FILE]
         try:
             return data.decode("utf-8")
         except UnicodeDecodeError:
             raise ArtifactError(CARD_FILE, "the model card is not UTF-8 text") from None
+
+
+def _parsed(validator: Callable[[Any, str], dict[str, Any]], data: dict[str, bytes], folder: str,
+            name: str) -> dict[str, Any]:
+    """A verified JSON file of a policy, parsed and checked by ``validator``."""
+    where = f"{folder}/{name}"
+    return validator(parse_json(data[name], where), where)
 
 
 _REGISTRIES: dict[tuple[str, str | None], Registry] = {}
