@@ -1,7 +1,10 @@
-"""The harness as ``jumpstart_zoo``'s evaluator plugin (entry point ``jumpstart_zoo.evaluators``).
+"""The harness as ``jumpstart_zoo``'s plugins, found by entry point.
 
-``jumpstart-zoo train``/``sweep`` find this function through the entry point, so training is
-evaluated by the harness without ``jumpstart_zoo`` importing it.
+- ``jumpstart_zoo.evaluators`` → :func:`evaluate_for_training`: ``jumpstart-zoo train``/``sweep``
+  evaluate runs through it, so training is evaluated by the harness without ``jumpstart_zoo``
+  importing it.
+- ``jumpstart_zoo.references`` → :func:`references_for_import`: ``import-jumpstart`` normalizes
+  the study's reported raw returns with this harness's references.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from jumpstart_zoo.policy import Policy
 from .evaluate import evaluate
 from .protocol import STUDY_PROTOCOL, load_protocol
 
-__all__ = ["evaluate_for_training"]
+__all__ = ["evaluate_for_training", "references_for_import"]
 
 
 def evaluate_for_training(policy: Policy, *, dataset: str, protocol: str | None = None) -> dict[str, Any]:
@@ -26,3 +29,35 @@ def evaluate_for_training(policy: Policy, *, dataset: str, protocol: str | None 
     """
     proto = load_protocol(protocol) if protocol else STUDY_PROTOCOL
     return evaluate(policy, proto, dataset=dataset, progress=False).evaluation_doc()
+
+
+def references_for_import(dataset: str) -> dict[str, Any]:
+    """The references of a locally available dataset under the study's protocol.
+
+    The same (cached) references :func:`~eval_harness.evaluate.evaluate` scores with: 100 seeded
+    random-policy episodes in the collection env (seconds for the demo envs; computed once and
+    kept in ``$JUMPSTART_ZOO_HOME/references.json``) and the dataset's mean episode return.
+
+    Args:
+        dataset: catalog short name or Minari id.
+
+    Returns:
+        ``{"r_random", "r_expert"}`` (undiscounted returns), the ``protocol_id`` they were
+        computed under, ``dataset_sha256``, ``env_id``, ``max_episode_steps`` and ``method``.
+
+    Raises:
+        DatasetNotFound: not in the catalog. FileNotFoundError: not available locally.
+        EnvMismatchError, UnsafeEnvSpecError: its env cannot be rebuilt here.
+    """
+    from jumpstart_zoo.datasets.minari_io import content_sha256, load_dataset
+
+    from .envs import env_info
+    from .references import get_references
+
+    ds = load_dataset(dataset)
+    info = env_info(dataset, STUDY_PROTOCOL, ds)
+    refs = get_references(info, ds, content_sha256(ds))
+    return {"r_random": refs.r_random, "r_expert": refs.r_expert,
+            "protocol_id": STUDY_PROTOCOL.id, "dataset_sha256": refs.dataset_sha256,
+            "env_id": info.env_id, "max_episode_steps": info.max_episode_steps,
+            "method": refs.method}

@@ -14,7 +14,15 @@ Recipes:
   key order (nested dicts flattened with sorted sub-keys), as float32.
 - ``atari``: RGB frames → grayscale (``cv2.COLOR_RGB2GRAY``) → ``size``×``size``
   (``cv2.INTER_AREA``) → the last ``stack`` frames stacked channel-first, uint8; at an episode
-  start the first frame fills the stack.
+  start the first frame fills the stack. (The study resized before graying: see ``study``.)
+- ``study``: the JumpStart study's own *training* preprocessing, per domain (params
+  ``{"domain": ..., "keys": [...]}``; its code, ``ut/d3rl_data.py``): AntMaze dict observations
+  as ``[observation, achieved_goal, desired_goal]``; PointMaze and Kitchen ``observation`` only
+  (the goal is never given); Atari RGB frames resized to 84×84 (``cv2.INTER_AREA``) *then*
+  ``cv2.COLOR_RGB2GRAY``, uint8 0–255, 4 stacked channel-first with the first frame repeated;
+  Adroit/MuJoCo/Classic arrays as they are (float32). Imported study checkpoints carry it, so
+  they are evaluated with the inputs they were trained on (the study's own evaluation grayscaled
+  with gymnasium's 0.2125/0.7154/0.0721 weights instead).
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ import numpy as np
 from .errors import ArtifactError
 
 __all__ = ["Recipe", "OnlineRecipe", "RECIPES", "recipe_from_config", "default_recipe", "Identity",
-           "FlattenDict", "AtariFrames"]
+           "FlattenDict", "AtariFrames", "Study", "study_recipe", "STUDY_KEYS", "STUDY_DOMAINS"]
 
 
 class Recipe(ABC):
@@ -145,8 +153,20 @@ class FlattenDict(Recipe):
         return np.concatenate([a for k in self.keys for a in self._flat(obs[k])])
 
 
+def _rgb_frame(obs: Any, recipe: str) -> np.ndarray:
+    """One observation as an ``(H, W, 3)`` uint8 RGB frame, or ArtifactError naming its shape."""
+    frame = np.asarray(obs, dtype=np.uint8)
+    if frame.ndim != 3 or frame.shape[-1] != 3:
+        raise ArtifactError("preprocessing", f"{recipe} recipe expects RGB frames (H, W, 3), got "
+                                             f"{frame.shape}")
+    return frame
+
+
 class AtariFrames(Recipe):
-    """Grayscale, resize, stack (channel-first uint8), as the study's policies were trained."""
+    """Grayscale, then resize, then stack (channel-first uint8): this project's Atari recipe.
+
+    The study resized first and grayed second (:class:`Study`); the two differ by rounding.
+    """
 
     id = "atari"
 
@@ -166,11 +186,7 @@ class AtariFrames(Recipe):
         """One RGB frame ``(H, W, 3)`` uint8 → ``(size, size)`` uint8 grayscale."""
         import cv2
 
-        frame = np.asarray(obs, dtype=np.uint8)
-        if frame.ndim != 3 or frame.shape[-1] != 3:
-            raise ArtifactError("preprocessing", f"atari recipe expects RGB frames (H, W, 3), got "
-                                                 f"{frame.shape}")
-        gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+        gray = cv2.cvtColor(_rgb_frame(obs, "atari"), cv2.COLOR_RGB2GRAY)
         return cv2.resize(gray, (self.size, self.size), interpolation=cv2.INTER_AREA)
 
     def _stacked(self, frames: list[np.ndarray]) -> np.ndarray:
@@ -209,7 +225,91 @@ class _AtariOnline(OnlineRecipe):
         return recipe._stacked(list(self._windows[env_index]))
 
 
-RECIPES: dict[str, type[Recipe]] = {r.id: r for r in (Identity, FlattenDict, AtariFrames)}
+class _StudyAtariFrames(AtariFrames):
+    """The study's training frames: resize the RGB frame (INTER_AREA), then RGB→gray.
+
+    Stacking and the online per-env stacks are :class:`AtariFrames`'.
+    """
+
+    id = "study"
+
+    def one(self, obs: Any) -> np.ndarray:
+        """One RGB frame ``(H, W, 3)`` uint8 → ``(size, size)`` uint8 grayscale, resized first."""
+        import cv2
+
+        small = cv2.resize(_rgb_frame(obs, "study"), (self.size, self.size),
+                           interpolation=cv2.INTER_AREA)
+        return cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+
+
+#: The study's dict-observation keys by domain (``ut/d3rl_data.py episode_list_to_array``):
+#: ids containing "antmaze" get all three, every other dict dataset ``observation`` only.
+STUDY_KEYS: dict[str, tuple[str, ...]] = {
+    "AntMaze": ("observation", "achieved_goal", "desired_goal"),
+    "PointMaze": ("observation",),
+    "Kitchen": ("observation",),
+}
+#: Domains the ``study`` recipe knows (the catalog's), and the study's frame size and stack.
+STUDY_DOMAINS = ("AntMaze", "PointMaze", "Kitchen", "Atari", "Adroit", "MuJoCo", "Classic")
+STUDY_ATARI_SIZE, STUDY_ATARI_STACK = 84, 4
+
+
+class Study(Recipe):
+    """The study's training preprocessing for one domain (see the module docstring).
+
+    Args:
+        domain: a catalog domain (:data:`STUDY_DOMAINS`).
+        keys: dict domains only: the study's key order for the domain (:data:`STUDY_KEYS`);
+            given so config.json says what is fed; anything else is refused.
+
+    Raises:
+        ArtifactError: an unknown domain, or keys that are not the study's for it (named).
+    """
+
+    id = "study"
+
+    def __init__(self, domain: str, keys: list[str] | None = None):
+        if domain not in STUDY_DOMAINS:
+            raise ArtifactError("preprocessing", f"study recipe: unknown domain {domain!r}; "
+                                                 "valid: " + ", ".join(STUDY_DOMAINS))
+        want = list(STUDY_KEYS.get(domain, ()))
+        if keys is not None and list(keys) != want:
+            raise ArtifactError("preprocessing", f"study recipe: keys {list(keys)!r} are not the "
+                                                 f"study's for {domain} ({want or 'no dict keys'})")
+        self.domain = domain
+        self.keys = want
+        self._inner: Recipe
+        if domain == "Atari":
+            self._inner = _StudyAtariFrames(STUDY_ATARI_SIZE, STUDY_ATARI_STACK)
+        elif want:
+            self._inner = FlattenDict(want)
+        else:
+            self._inner = Identity()
+
+    @property
+    def params(self) -> dict[str, Any]:
+        """``{"domain"}``, plus ``"keys"`` for dict domains."""
+        return {"domain": self.domain, **({"keys": self.keys} if self.keys else {})}
+
+    def one(self, obs: Any) -> np.ndarray:
+        """One raw observation: ``(D,)`` float32 (dict/Box) or ``(84, 84)`` uint8 (Atari)."""
+        return self._inner.one(obs)
+
+    def episode(self, observations: Any) -> np.ndarray:
+        """``(T+1, D)`` float32, or ``(T+1, 4, 84, 84)`` uint8 for Atari."""
+        return self._inner.episode(observations)
+
+    def online(self, n_envs: int) -> OnlineRecipe:
+        """Per-env transformer (frame stacks for Atari)."""
+        return self._inner.online(n_envs)
+
+
+def study_recipe(domain: str) -> Study:
+    """The ``study`` recipe of a catalog domain (``catalog.get(name).domain``)."""
+    return Study(domain)
+
+
+RECIPES: dict[str, type[Recipe]] = {r.id: r for r in (Identity, FlattenDict, AtariFrames, Study)}
 
 
 def recipe_from_config(doc: Mapping[str, Any]) -> Recipe:
@@ -229,10 +329,12 @@ def recipe_from_config(doc: Mapping[str, Any]) -> Recipe:
 
 
 def default_recipe(domain: str, observation_space: Any) -> Recipe:
-    """The recipe a domain's data is trained with (the study's preprocessing).
+    """The recipe this project trains a domain's data with.
 
     Atari: ``atari`` (84, 4). Dict observations: ``flatten_dict`` over ``observation`` then the
-    goal keys (``desired_goal``, then ``achieved_goal`` if present). Box: ``identity``.
+    goal keys (``desired_goal``, then ``achieved_goal`` if present). Box: ``identity``. This is
+    not exactly the study's (it grayed after resizing, ordered AntMaze's goals the other way and
+    gave PointMaze/Kitchen policies ``observation`` only): :func:`study_recipe` is.
     """
     import gymnasium as gym
 

@@ -12,6 +12,10 @@ import torch
 from conftest import CONTINUOUS, DISCRETE, tree_snapshot
 
 import jumpstart_zoo as jz
+from eval_harness.envs import env_info
+from eval_harness.protocol import STUDY_PROTOCOL
+from eval_harness.references import get_references
+from jumpstart_zoo.datasets.minari_io import content_sha256, episode_returns, load_dataset
 from jumpstart_zoo.errors import ReleaseImportError, UnsafePickleError
 from jumpstart_zoo.importer.release import RELEASE_PROTOCOL_ID, import_release, table_algorithm
 from jumpstart_zoo.importer.safe_d3 import load_d3_algo
@@ -50,8 +54,20 @@ def test_import_release(trained, tmp_path):
         "cql/demo-cartpole-scripted/trial-0", "dt/demo-invertedpendulum-expert/trial-0",
         "iql/demo-invertedpendulum-expert/trial-0", "iql/demo-invertedpendulum-expert/trial-1"]
     assert report.ignored_tables == ["runs_meta"]
-    row = jz.info("iql/demo-invertedpendulum-expert/trial-1", zoo=zoo).row
-    assert row["normalized_score"] == 0.42 and row["protocol_id"] == RELEASE_PROTOCOL_ID
+    info = jz.info("iql/demo-invertedpendulum-expert/trial-1", zoo=zoo)
+    row = info.row
+    # the release's score is a raw mean return: kept as such, normalized with our references
+    refs = get_references(env_info(CONTINUOUS, STUDY_PROTOCOL), load_dataset(CONTINUOUS),
+                          content_sha256(load_dataset(CONTINUOUS)))
+    assert refs.r_expert == pytest.approx(float(np.mean(episode_returns(load_dataset(CONTINUOUS)))))
+    assert row["return_mean"] == 0.42 and row["protocol_id"] == RELEASE_PROTOCOL_ID
+    assert row["normalized_score"] == pytest.approx((0.42 - refs.r_random) / (refs.r_expert - refs.r_random))
+    assert row["normalized_score"] != 0.42 and row["n_episodes"] == 100
+    ev = info.provenance["evaluation"]
+    assert ev["reported_return"] == 0.42 and ev["r_random"] == refs.r_random
+    assert ev["references"]["protocol_id"] == STUDY_PROTOCOL.id
+    assert sorted(report.normalized) == sorted([CONTINUOUS, DISCRETE]) and report.unnormalized == {}
+    assert info.config["preprocessing"] == {"recipe": "study", "params": {"domain": "MuJoCo"}}
     assert row["hp.iql.expectile"] == 0.9 and row["hp.iql.n_critics"] == 1
     best = jz.Registry(zoo).resolve("iql/demo-invertedpendulum-expert/best")
     assert best["policy_id"].endswith("trial-0")

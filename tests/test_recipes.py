@@ -16,6 +16,7 @@ from jumpstart_zoo.preprocessing import (
     Identity,
     default_recipe,
     recipe_from_config,
+    study_recipe,
 )
 
 
@@ -71,10 +72,24 @@ def test_flatten_dict_order_and_nesting():
 
 
 def test_recipe_documents_round_trip_and_bad_ids():
-    for recipe in (Identity(), FlattenDict(["a"]), AtariFrames(84, 4)):
+    for recipe in (Identity(), FlattenDict(["a"]), AtariFrames(84, 4), study_recipe("AntMaze"),
+                   study_recipe("Atari"), study_recipe("MuJoCo")):
         again = recipe_from_config(recipe.to_config())
         assert type(again) is type(recipe) and again.params == recipe.params
     with pytest.raises(ArtifactError, match="unknown preprocessing recipe 'gray'.*atari"):
         recipe_from_config({"recipe": "gray", "params": {}})
     with pytest.raises(ArtifactError, match="bad parameters"):
         recipe_from_config({"recipe": "atari", "params": {"colour": True}})
+
+
+def test_project_recipes_are_unchanged_by_the_study_recipe():
+    """`atari` still grays before resizing; dict defaults keep the project's key order."""
+    import cv2
+    import gymnasium as gym
+
+    frame = np.random.default_rng(3).integers(0, 256, size=(210, 160, 3), dtype=np.uint8)
+    want = cv2.resize(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY), (84, 84), interpolation=cv2.INTER_AREA)
+    assert np.array_equal(AtariFrames().one(frame), want)
+    space = gym.spaces.Dict({k: gym.spaces.Box(-1, 1, (2,)) for k in ("achieved_goal", "desired_goal", "observation")})
+    assert default_recipe("AntMaze", space).to_config() == {
+        "recipe": "flatten_dict", "params": {"keys": ["observation", "desired_goal", "achieved_goal"]}}

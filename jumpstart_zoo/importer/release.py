@@ -2,11 +2,28 @@
 
 The study's SQLite file has one table per algorithm (``IQL``, ``ReBRAC``, ``BC``, ...) with
 columns ``environment`` (the dataset: a Minari id or a catalog short name), ``score`` (the
-study's normalized score of that trial), ``file_path`` (the ``.d3`` file, relative to the files
-folder) and one column per hyperparameter. Each row becomes ``<algorithm>/<dataset>/trial-<n>``,
-with ``n`` the row's position among that table's rows for that dataset in ``rowid`` order.
-Weights are re-saved as safetensors (through the d3rlpy backend's export), hyperparameters and
-the score go into config.json/provenance.json and the manifest.
+trial's **raw mean return** over the study's 100 evaluation episodes: the study's tuner reports
+the trainer's raw return and nothing normalizes it), ``file_path`` (the ``.d3`` file, relative
+to the files folder) and one column per hyperparameter. Each row becomes
+``<algorithm>/<dataset>/trial-<n>``, with ``n`` the row's position among that table's rows for
+that dataset in ``rowid`` order. Weights are re-saved as safetensors (through the d3rlpy
+backend's export), hyperparameters and the score go into config.json/provenance.json and the
+manifest.
+
+Scores: the reported return is kept as ``evaluation.reported_return`` and ``return_mean``
+(protocol id :data:`RELEASE_PROTOCOL_ID`), and the normalized score is computed from it with
+this project's references, ``(R − R_random) / (R_expert − R_random)``, obtained through the
+``jumpstart_zoo.references`` entry point (the evaluation harness provides it; this package never
+imports the harness) once per dataset per import. Where a dataset is not available locally (or no
+provider is installed) ``normalized_score`` stays null and the report says why
+(:attr:`ImportReport.unnormalized`); ``jumpstart-eval batch`` can score it later.
+
+Preprocessing: every imported policy carries the ``study`` recipe of its dataset's domain
+(:func:`~jumpstart_zoo.preprocessing.study_recipe`): the study's *training* preprocessing
+(AntMaze ``[observation, achieved_goal, desired_goal]``, PointMaze/Kitchen ``observation``,
+Atari resize-then-gray 4×84×84 uint8), so evaluating it here feeds the inputs it learned on.
+The checkpoint's observation shape is checked against that recipe (Atari ``(4, 84, 84)``,
+every other domain a vector).
 
 Rows are validated and converted before anything is published; the publish is one atomic
 manifest commit. A row's hyperparameter columns that belong to the algorithm's study search
@@ -23,8 +40,9 @@ import math
 import re
 import sqlite3
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
@@ -35,14 +53,20 @@ from ..backends import backend_for
 from ..datasets.convert import action_space_doc
 from ..errors import JumpStartZooError, ReleaseImportError, UnsafePickleError
 from ..ids import ALGORITHMS
+from ..preprocessing import STUDY_ATARI_SIZE, STUDY_ATARI_STACK, Study, study_recipe
 from ..registry.publish import prepare_run, publish_runs
 from ..train.hyperparameters import validate
 
-__all__ = ["RELEASE_PROTOCOL_ID", "ImportReport", "table_algorithm", "quote_identifier",
-           "import_release"]
+__all__ = ["RELEASE_PROTOCOL_ID", "REFERENCES_GROUP", "STUDY_EVAL_EPISODES", "ImportReport",
+           "table_algorithm", "quote_identifier", "find_references_provider", "import_release"]
 
 #: Protocol id recorded for scores taken from the release (not re-evaluated here).
 RELEASE_PROTOCOL_ID = "jumpstart-release-db"
+#: Entry-point group of references providers: ``provider(dataset) -> {"r_random", "r_expert", ...}``.
+REFERENCES_GROUP = "jumpstart_zoo.references"
+#: Episodes behind each release score (the study's evaluation: the first 100 to finish).
+STUDY_EVAL_EPISODES = 100
+ReferencesProvider = Callable[[str], Mapping[str, Any]]
 _REQUIRED = ("environment", "score", "file_path")
 _TABLE_ALIASES = {"decisiontransformer": "dt", "vqbet": "vqbet", "diffusionpolicy": "diffusion"}
 
@@ -55,11 +79,92 @@ class ImportReport:
         imported: published policy ids.
         skipped: ``(table, rowid, reason)`` of rows not imported (``skip_bad=True`` only).
         ignored_tables: tables that are not algorithm tables.
+        normalized: ``{dataset: references used}`` for datasets whose rows got a normalized score.
+        unnormalized: ``{dataset: why}`` for datasets whose rows keep only the raw reported
+            return (``normalized_score`` null), e.g. the dataset is not available locally.
     """
 
     imported: list[str] = field(default_factory=list)
     skipped: list[tuple[str, int, str]] = field(default_factory=list)
     ignored_tables: list[str] = field(default_factory=list)
+    normalized: dict[str, str] = field(default_factory=dict)
+    unnormalized: dict[str, str] = field(default_factory=dict)
+
+
+def find_references_provider(name: str | None = None) -> ReferencesProvider | None:
+    """The installed references provider (``name`` or the first of :data:`REFERENCES_GROUP`)."""
+    for ep in entry_points(group=REFERENCES_GROUP):
+        if name is None or ep.name == name:
+            return ep.load()
+    return None
+
+
+def _references(provider: ReferencesProvider | str, dataset: str,
+                cache: dict[str, dict[str, Any] | str]) -> dict[str, Any] | str:
+    """A dataset's references (``r_random``, ``r_expert``, ...) or why there are none; cached.
+
+    ``provider`` is the references provider, or the reason there is none.
+
+    Any failure of the provider (not local: FileNotFoundError; an env that cannot be rebuilt)
+    becomes the reason: the raw return is imported regardless, unnormalized.
+    """
+    if dataset in cache:
+        return cache[dataset]
+    out: dict[str, Any] | str
+    if isinstance(provider, str):
+        out = provider
+    else:
+        try:
+            got = dict(provider(dataset))
+            lo, hi = got.get("r_random"), got.get("r_expert")
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                       for v in (lo, hi)):
+                out = f"the references provider returned r_random={lo!r}, r_expert={hi!r}"
+            elif hi == lo:
+                out = f"degenerate references: r_random = r_expert = {lo!r}"
+            else:
+                out = got
+        except Exception as exc:  # not local, env not rebuildable, ...: keep the raw return
+            reason = str(exc) if isinstance(exc, JumpStartZooError) else f"{type(exc).__name__}: {exc}"
+            out = f"references unavailable: {reason}"
+    cache[dataset] = out
+    return out
+
+
+def _evaluation(reported: float, refs: dict[str, Any] | str, source: str) -> dict[str, Any]:
+    """The provenance ``evaluation`` block of an imported row.
+
+    ``reported_return``/``return_mean``: the release's raw ``score`` (undiscounted return, mean
+    of the study's 100 episodes); ``normalized_score`` from ``refs`` or None (then
+    ``normalized_score_missing`` says why).
+    """
+    ev: dict[str, Any] = {"protocol_id": RELEASE_PROTOCOL_ID, "reported_return": reported,
+                          "return_mean": reported, "n_episodes": STUDY_EVAL_EPISODES,
+                          "source": source, "normalized_score": None}
+    if isinstance(refs, str):
+        ev["normalized_score_missing"] = refs
+        return ev
+    lo, hi = float(refs["r_random"]), float(refs["r_expert"])
+    ev.update(normalized_score=(reported - lo) / (hi - lo), r_random=lo, r_expert=hi,
+              references={k: refs[k] for k in ("protocol_id", "dataset_sha256", "env_id",
+                                                 "max_episode_steps", "method") if k in refs})
+    return ev
+
+
+def _check_observation_shape(recipe: Study, shape: tuple[int, ...]) -> None:
+    """Refuse a checkpoint whose input shape cannot come out of the study recipe of its domain.
+
+    Raises:
+        ReleaseImportError: names the shape and the one the recipe produces.
+    """
+    if recipe.domain == "Atari":
+        want = (STUDY_ATARI_STACK, STUDY_ATARI_SIZE, STUDY_ATARI_SIZE)
+        if tuple(shape) != want:
+            raise ReleaseImportError(f"observation shape {tuple(shape)} does not fit the study's "
+                                     f"Atari frames {want}")
+    elif len(shape) != 1:
+        raise ReleaseImportError(f"observation shape {tuple(shape)} does not fit the study's "
+                                 f"{recipe.domain} observations (a vector)")
 
 
 def table_algorithm(table: str) -> str | None:
@@ -166,6 +271,7 @@ def import_release(
     dt_target_return: float | None = None,
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    normalize: bool = True,
 ) -> ImportReport:
     """Convert every row of the release into a published policy.
 
@@ -178,6 +284,8 @@ def import_release(
         dt_target_return: target return for DT rows without a ``target_return`` column.
         overwrite: replace already-published ids.
         progress: called as ``progress(done, total)`` after each row.
+        normalize: compute normalized scores from the references provider (False: raw
+            returns only, every dataset listed in ``unnormalized``).
 
     Raises:
         ReleaseImportError: not an SQLite release, a table lacks a required column, two tables
@@ -197,7 +305,13 @@ def import_release(
 
     trial_counter: dict[tuple[str, str], int] = {}
     env_cache: dict[str, dict[str, Any]] = {}
+    refs_cache: dict[str, dict[str, Any] | str] = {}
+    provider: ReferencesProvider | str = "not normalized (normalize=False)"
+    if normalize:
+        provider = find_references_provider() or (
+            f"no references provider installed (entry point group {REFERENCES_GROUP})")
     prepared = []
+    used: set[str] = set()
     with tempfile.TemporaryDirectory(prefix="jumpstart-import-") as tmp:
         for done, (table, algorithm, row) in enumerate(work, 1):
             try:
@@ -227,18 +341,23 @@ def import_release(
                 exported = backend.export(algo, algorithm=algorithm,
                                           action_space=_action_space(entry, algo, env_cache),
                                           inference=inference)
+                recipe = study_recipe(entry.domain)
+                _check_observation_shape(recipe, tuple(exported.observation_shape))
+                refs = _references(provider, entry.dataset, refs_cache)
                 provenance = make_provenance(
                     entry.dataset, dataset_sha256=None, env_spec=None, eval_env_spec=None,
                     seed=None, trial=trial,
-                    evaluation={"normalized_score": float(score), "protocol_id": RELEASE_PROTOCOL_ID,
-                                "source": f"{db.name}:{table}:rowid={row['rowid']}"},
+                    evaluation=_evaluation(float(score), refs,
+                                           f"{db.name}:{table}:rowid={row['rowid']}"),
                     extra={"imported_from": {"db": db.name, "table": table, "rowid": row["rowid"],
                                              "file_path": str(row["file_path"]),
                                              "d3rlpy_version": version}})
-                config = make_config(algorithm, backend.name, exported, hps)
+                config = make_config(algorithm, backend.name, exported, hps,
+                                     preprocessing=recipe.to_config())
                 run_dir = write_run(Path(tmp) / f"{len(prepared)}", exported.tensors, config,
                                     provenance)
                 prepared.append(prepare_run(run_dir, verify=False))
+                used.add(entry.dataset)
             except Exception as exc:  # a hostile row must not take the others down
                 reason = str(exc) if isinstance(exc, JumpStartZooError) \
                     else f"{type(exc).__name__}: {exc}"
@@ -251,4 +370,12 @@ def import_release(
             if progress:
                 progress(done, len(work))
         report.imported = publish_runs(prepared, zoo, overwrite=overwrite)
+    for dataset in sorted(used):
+        refs = refs_cache[dataset]
+        if isinstance(refs, str):
+            report.unnormalized[dataset] = refs
+        else:
+            report.normalized[dataset] = (f"r_random={refs['r_random']:.6g}, "
+                                          f"r_expert={refs['r_expert']:.6g} (protocol "
+                                          f"{refs.get('protocol_id', '?')})")
     return report
