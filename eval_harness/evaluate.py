@@ -51,6 +51,10 @@ class EvalResult:
         requirement_mismatches: dataset-recorded package versions that differ from installed.
         wall_time_s: wall time of the episodes (s); env_steps: steps; steps_per_s: throughput.
         mcap_path: the audit log, if written.
+        stochastic: None under a deterministic protocol; else ``"sampled: <what>"`` or
+            ``"not available: <reason>"`` (the policy has no stochastic mode: the returns are
+            its deterministic ones). Each episode samples from its own generator, seeded with
+            its reset seed, so the returns do not depend on ``num_envs``.
     """
 
     policy_id: str | None
@@ -75,6 +79,7 @@ class EvalResult:
     env_steps: int = 0
     steps_per_s: float = 0.0
     mcap_path: str | None = None
+    stochastic: str | None = None
 
     @property
     def protocol_id(self) -> str:
@@ -94,7 +99,8 @@ class EvalResult:
                 "returns": self.returns, "lengths": self.lengths, "seeds": self.seeds,
                 "return_mean": self.return_mean, "return_std": self.return_std,
                 "normalized_score": self.normalized_score, "r_random": self.r_random,
-                "r_expert": self.r_expert, "env_id": self.env_id}
+                "r_expert": self.r_expert, "env_id": self.env_id,
+                **({"stochastic": self.stochastic} if self.stochastic else {})}
 
 
 def check_spaces(policy: Policy, info: EnvInfo, recipe: Any) -> None:
@@ -198,11 +204,11 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     torch.manual_seed(protocol.seed)
-    if hasattr(policy, "seed"):
-        policy.seed(protocol.seed)
+    policy.seed(protocol.seed)  # episodes sample from their own generators (episode_seeds)
     try:
-        def act(batch: np.ndarray, rewards: np.ndarray) -> np.ndarray:
-            return policy.act(batch, rewards=rewards, deterministic=protocol.deterministic)
+        def act(batch: np.ndarray, rewards: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+            return policy.act(batch, rewards=rewards, deterministic=protocol.deterministic,
+                              episode_seeds=seeds)
 
         stats = _run_with_progress(act, policy, info, recipe, protocol, logger, progress)
     except BaseException:
@@ -224,7 +230,7 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
         weights_sha256=files, env_id=info.env_id, env_spec=info.spec_json,
         recipe=recipe.to_config(), requirement_mismatches=info.requirement_mismatches,
         wall_time_s=stats.wall_time_s, env_steps=stats.env_steps, steps_per_s=stats.steps_per_s,
-        mcap_path=str(mcap_path) if mcap_path else None)
+        mcap_path=str(mcap_path) if mcap_path else None, stochastic=_stochastic(policy, protocol))
     if logger:
         logger.finish({k: json.dumps(v) for k, v in result.evaluation_doc().items()})
     return result
@@ -236,10 +242,19 @@ def _run_with_progress(act, policy, info, recipe, protocol, logger, progress):
     make = make_env_fn(info)
     if not progress:
         return run_episodes(act, policy.reset, make, recipe, episodes=protocol.episodes,
-                            seed=protocol.seed, num_envs=protocol.num_envs, sink=logger)
+                            seed=protocol.seed, num_envs=protocol.num_envs, sink=logger,
+                            row_seeds=True)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), transient=True) as bar:
         task = bar.add_task(f"evaluating {policy.policy_id or policy.algorithm}", total=protocol.episodes)
         return run_episodes(act, policy.reset, make, recipe, episodes=protocol.episodes,
                             seed=protocol.seed, num_envs=protocol.num_envs, sink=logger,
-                            on_episode=lambda ep: bar.advance(task))
+                            on_episode=lambda ep: bar.advance(task), row_seeds=True)
+
+
+def _stochastic(policy: Policy, protocol: Protocol) -> str | None:
+    """:attr:`EvalResult.stochastic` for this policy under this protocol."""
+    if protocol.deterministic:
+        return None
+    mode = policy.stochastic_mode
+    return f"sampled: {mode}" if mode else f"not available: {policy.no_stochastic_reason}"

@@ -25,12 +25,14 @@ class Protocol:
 
     Attributes:
         episodes: number of episodes; episode ``i`` is reset with seed ``seed + i``.
-        seed: base seed (also seeds torch and the policy's samplers).
+        seed: base seed. Episode ``i``'s reset seed ``seed + i`` also seeds the generator its
+            actions are sampled with (``deterministic=False``), whatever ``num_envs``.
         env: ``"collection"`` = the dataset's ``env_spec`` (what the study evaluated on) or
             ``"eval"`` = Minari's ``eval_env_spec``.
         max_episode_steps: override of the env's time limit (None: the spec's own, or the
             collection recipe's).
-        deterministic: greedy/mean actions (True) or samples from the policy (False).
+        deterministic: greedy/mean actions (True) or samples from the policy (False; a policy
+            without a stochastic mode acts deterministically and the result says so).
         num_envs: envs stepped together (batched ``act``).
         allow_env_mismatch: evaluate even if the env version differs from the dataset's.
         name: a label (not part of the id).

@@ -4,7 +4,10 @@ Exactly the protocol's episodes run, each with its assigned seed (``seed + i``):
 finishes an episode takes the next unassigned one, so short episodes are never over-counted
 ("the first N to finish"). Stateful policies are reset per slot when its episode ends. The
 policy always sees a full batch of ``num_envs`` rows (finished slots repeat their last input and
-their actions are discarded), so a row keeps its identity for stateful policies.
+their actions are discarded), so a row keeps its identity for stateful policies. With
+``row_seeds=True`` it is also told each row's episode seed (-1 for a finished slot), so a
+stochastic policy can sample every episode from its own generator: an episode's actions then
+depend on its seed, not on ``num_envs`` or on which slot ran it.
 """
 
 from __future__ import annotations
@@ -75,7 +78,7 @@ class RunStats:
 
 
 def run_episodes(
-    act: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    act: Callable[..., np.ndarray],
     reset: Callable[[np.ndarray | None], None],
     make_env: Callable[[], Any],
     recipe: Recipe,
@@ -85,11 +88,13 @@ def run_episodes(
     num_envs: int,
     sink: StepSink | None = None,
     on_episode: Callable[[Episode], None] | None = None,
+    row_seeds: bool = False,
 ) -> RunStats:
     """Run exactly ``episodes`` episodes, episode ``i`` reset with ``seed + i``.
 
     Args:
-        act: ``act(obs_batch, rewards) -> actions`` on a ``(num_envs, *shape)`` batch.
+        act: ``act(obs_batch, rewards) -> actions`` on a ``(num_envs, *shape)`` batch, or
+            ``act(obs_batch, rewards, seeds)`` with ``row_seeds``.
         reset: ``reset(mask)`` starts new episodes for the rows where mask is True (None: all).
         make_env: builds one env.
         recipe: the policy's preprocessing recipe (applied to every raw observation).
@@ -98,6 +103,8 @@ def run_episodes(
         num_envs: envs stepped together (at most ``episodes``).
         sink: receives every step and episode boundary.
         on_episode: called when an episode finishes (progress bars).
+        row_seeds: pass ``act`` a third argument, ``seeds``: ``(num_envs,)`` int64, the reset
+            seed of each row's episode (``seed + i``), -1 for a finished slot.
 
     Returns:
         Stats with the episodes sorted by index.
@@ -115,15 +122,17 @@ def run_episodes(
         rewards = np.zeros(n)
         returns = [0.0] * n
         lengths = [0] * n
+        seeds = np.full(n, -1, dtype=np.int64)
         for i in range(n):
             raw, _ = envs[i].reset(seed=seed + next_episode)
             slot_episode[i] = next_episode
+            seeds[i] = seed + next_episode
             inputs[i] = online.reset(i, raw)
             next_episode += 1
         active = [True] * n
         while any(active):
             batch = np.stack(inputs)  # type: ignore[arg-type]
-            actions = act(batch, rewards)
+            actions = act(batch, rewards, seeds.copy()) if row_seeds else act(batch, rewards)
             done_mask = np.zeros(n, dtype=bool)
             log: tuple[list, ...] = ([], [], [], [], [], [])  # env, episode, t, r, term, trunc
             finished: list[Episode] = []
@@ -154,10 +163,12 @@ def run_episodes(
                     if next_episode < episodes:
                         raw, _ = envs[i].reset(seed=seed + next_episode)
                         slot_episode[i] = next_episode
+                        seeds[i] = seed + next_episode
                         inputs[i] = online.reset(i, raw)
                         next_episode += 1
                     else:
                         active[i] = False
+                        seeds[i] = -1
                 else:
                     inputs[i] = online.step(i, raw)
             if sink is not None:

@@ -9,7 +9,66 @@ import numpy as np
 
 from .errors import SpaceMismatchError
 
-__all__ = ["Policy"]
+__all__ = ["Policy", "RowGenerators"]
+
+
+class RowGenerators:
+    """The random streams of a batch's rows: one ``torch.Generator`` per episode.
+
+    With ``episode_seeds`` (see :meth:`Policy.act`), row ``j`` samples only from its own
+    generator, seeded with ``episode_seeds[j]`` (the episode's reset seed) when the row starts
+    that episode: a new seed on that row, or the first ``act`` after :meth:`forget`. A row whose
+    seed is ``-1`` (a finished slot) has no generator, so nothing is drawn for it. An episode's
+    samples thus depend on its seed alone, not on the batch size or on which row runs it.
+    Without ``episode_seeds`` every row draws, in row order, from one shared generator seeded
+    by :meth:`seed` (default 0).
+    """
+
+    def __init__(self) -> None:
+        import torch
+
+        self._shared = torch.Generator().manual_seed(0)
+        self._rows: list[Any] = []
+        self._seeds: list[int | None] = []
+        self._current: list[Any] = []
+
+    def seed(self, seed: int) -> None:
+        """Seed the shared generator (used when ``act`` gets no ``episode_seeds``)."""
+        self._shared.manual_seed(int(seed))
+
+    def forget(self, mask: Any = None) -> None:
+        """Re-seed all rows (``mask=None``) or the masked ones when they next get a seed."""
+        if mask is None:
+            self._seeds = [None] * len(self._seeds)
+            return
+        for i, flag in enumerate(np.asarray(mask, dtype=bool).reshape(-1)):
+            if flag and i < len(self._seeds):
+                self._seeds[i] = None
+
+    def update(self, episode_seeds: np.ndarray | None, batch: int) -> None:
+        """Set the generators of this ``act`` call's rows (``episode_seeds``: ``(batch,)`` or None)."""
+        import torch
+
+        if episode_seeds is None:
+            self._current = [self._shared] * batch
+            return
+        while len(self._rows) < batch:
+            self._rows.append(torch.Generator())
+            self._seeds.append(None)
+        current: list[Any] = []
+        for j, s in enumerate(episode_seeds.tolist()):
+            if s < 0:
+                current.append(None)
+                continue
+            if self._seeds[j] != s:
+                self._rows[j].manual_seed(s)
+                self._seeds[j] = s
+            current.append(self._rows[j])
+        self._current = current
+
+    def current(self) -> list[Any]:
+        """Per row of the current ``act`` call: its ``torch.Generator``, or None (draw nothing)."""
+        return list(self._current)
 
 
 class Policy(ABC):
@@ -27,6 +86,9 @@ class Policy(ABC):
         observation_shape: shape of one observation, without the batch axis.
         stateful: True when ``act`` depends on earlier calls (DT's context, action chunks);
             call :meth:`reset` at episode starts.
+        stochastic_mode: what ``deterministic=False`` samples, or None when the policy has no
+            stochastic mode (its samples are its deterministic actions;
+            :attr:`no_stochastic_reason` says why).
     """
 
     stateful: bool = False
@@ -37,6 +99,21 @@ class Policy(ABC):
         self.policy_id = policy_id
         self.files = dict(files or {})
         self.observation_shape: tuple[int, ...] = tuple(config["observation_shape"])
+        self._rng = RowGenerators()
+
+    @property
+    def stochastic_mode(self) -> str | None:
+        """What ``deterministic=False`` samples; None: no stochastic mode (the default)."""
+        return None
+
+    @property
+    def no_stochastic_reason(self) -> str:
+        """Why :attr:`stochastic_mode` is None (meaningless when it is not)."""
+        return f"{self.algorithm} policies have no sampler"
+
+    def seed(self, seed: int) -> None:
+        """Seed the generator rows share when ``act`` gets no ``episode_seeds``."""
+        self._rng.seed(seed)
 
     @property
     def algorithm(self) -> str:
@@ -73,20 +150,28 @@ class Policy(ABC):
             raise SpaceMismatchError((-1, *self.observation_shape), arr.shape, "empty batch")
         return arr
 
-    def act(self, obs: Any, *, rewards: Any = None, deterministic: bool = True) -> np.ndarray:
+    def act(self, obs: Any, *, rewards: Any = None, deterministic: bool = True,
+            episode_seeds: Any = None) -> np.ndarray:
         """Actions for a batch of observations.
 
         Args:
             obs: ``(B, *observation_shape)`` array.
             rewards: ``(B,)`` reward each row received on arriving at ``obs`` (0 right after a
                 reset); used by return-conditioned policies (DT), ignored by the others.
-            deterministic: greedy/mean action (True) or a sample from the policy (False).
+            deterministic: greedy/mean action (True) or a sample from the policy (False; the
+                deterministic action when :attr:`stochastic_mode` is None).
+            episode_seeds: ``(B,)`` integers: the reset seed of the episode each row is in, or
+                -1 for a row whose action will be discarded (a finished slot: nothing is drawn
+                for it). Each episode then samples from its own generator (see
+                :class:`RowGenerators`); None: all rows share the :meth:`seed` generator.
 
         Returns:
             ``(B, action_dim)`` float32 for Box actions, ``(B,)`` int64 for Discrete ones.
 
         Raises:
-            SpaceMismatchError: ``obs`` is not a batch of the policy's observation shape.
+            SpaceMismatchError: ``obs`` is not a batch of the policy's observation shape, or
+                ``rewards`` / ``episode_seeds`` do not have one entry (seeds: an integer >= -1)
+                per row.
         """
         arr = self._check_batch(obs)
         if rewards is not None:
@@ -94,17 +179,29 @@ class Policy(ABC):
             if rewards.shape[0] != arr.shape[0]:
                 raise SpaceMismatchError((arr.shape[0],), rewards.shape,
                                          "rewards must have one entry per observation row")
+        seeds = None
+        if episode_seeds is not None:
+            seeds = np.asarray(episode_seeds)
+            if seeds.shape != (arr.shape[0],):
+                raise SpaceMismatchError((arr.shape[0],), seeds.shape,
+                                         "episode_seeds must have one entry per observation row")
+            if seeds.dtype.kind not in "iu" or (seeds < -1).any():
+                raise SpaceMismatchError("integers >= -1", seeds.tolist(),
+                                         "episode_seeds: each row's episode reset seed, or -1")
+            seeds = seeds.astype(np.int64)
+        self._rng.update(seeds, arr.shape[0])
         return self._act(arr, rewards, deterministic)
 
     @abstractmethod
     def _act(self, obs: np.ndarray, rewards: np.ndarray | None, deterministic: bool) -> np.ndarray:
         """Backend-specific action computation on a validated batch."""
 
-    def reset(self, mask: Any = None) -> None:  # noqa: B027 - stateless default is a no-op
+    def reset(self, mask: Any = None) -> None:
         """Start new episodes: all rows (``mask=None``) or the rows where ``mask`` is True.
 
-        Stateless policies ignore it.
+        Stateless policies only mark those rows' generators to be re-seeded.
         """
+        self._rng.forget(mask)
 
     def to_d3rlpy(self) -> Any:
         """The live d3rlpy algorithm behind this policy (for fine-tuning).

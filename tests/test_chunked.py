@@ -307,3 +307,31 @@ def test_correctness_bar_on_the_scripted_demo_data(tmp_path, algorithm, dataset)
     assert r.returncode == 0, r.stderr[-3000:]
     score = json.loads(r.stdout.strip().splitlines()[-1])["score"]
     assert score > 0.5, f"{algorithm} on {dataset}: normalized score {score:.3f}"
+
+
+def test_chunked_sampling_is_per_episode_whatever_num_envs(minari_dir, tmp_path):
+    """Diffusion samples its initial noise (in both modes), VQ-BeT its codes (stochastic mode),
+    from each episode's own generator: the same per-episode returns with 1 or 3 envs, and
+    VQ-BeT's sampling is not a no-op. ACT has no sampler, and the result says so."""
+    from eval_harness import Protocol, evaluate
+
+    zoo = tmp_path / "zoo"
+    for algorithm in ("diffusion", "vqbet"):
+        pid, _ = train_and_publish(algorithm, CONTINUOUS, d3rlpy_kwargs={"batch_size": 16, "model": "small"},
+                                   steps=6, evaluate=False, zoo=zoo, trial=1)
+        runs = {(det, n): evaluate(pid, Protocol(episodes=6, seed=5, num_envs=n, deterministic=det), zoo=zoo,
+                                   progress=False) for det in (True, False) for n in (1, 3)}
+        assert runs[False, 1].returns == runs[False, 3].returns, algorithm
+        assert runs[True, 1].returns == runs[True, 3].returns, algorithm
+        assert runs[False, 3].stochastic.startswith("sampled: ") and runs[True, 3].stochastic is None
+        assert evaluate(pid, Protocol(episodes=6, seed=6, num_envs=3, deterministic=False), zoo=zoo,
+                        progress=False).returns[:5] == runs[False, 3].returns[1:]  # episode = its seed
+        if algorithm == "vqbet":
+            assert runs[True, 3].returns != runs[False, 3].returns
+        else:  # sampling is Diffusion Policy's only mode
+            assert runs[True, 3].returns == runs[False, 3].returns
+    pid, _ = train_and_publish("act", CONTINUOUS, hyperparameters={"chunk_size": 8, "action_horizon": 4},
+                               d3rlpy_kwargs=TINY, steps=3, evaluate=False, zoo=zoo, trial=0)
+    sampled = evaluate(pid, Protocol(episodes=3, seed=5, num_envs=2, deterministic=False), zoo=zoo, progress=False)
+    assert sampled.stochastic == "not available: ACT decodes with the latent at the prior mean (0); it has no sampler"
+    assert sampled.returns == evaluate(pid, Protocol(episodes=3, seed=5, num_envs=2), zoo=zoo, progress=False).returns

@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import ATARI, CONTINUOUS, DISCRETE, ROOT
+from conftest import ALGO_CASES, ATARI, CONTINUOUS, DISCRETE, ROOT
 
 import jumpstart_zoo as jz
 from eval_harness import EnvMismatchError, Protocol, ProtocolError, evaluate, load_protocol
@@ -113,12 +113,59 @@ def test_stateful_dt_is_reset_per_sub_env(zoo):
     assert many.returns == one.returns
 
 
-def test_stochastic_protocol_is_reproducible(zoo):
-    pid = f"cql/{DISCRETE}/seed-0"
-    p = Protocol(episodes=4, num_envs=2, deterministic=False, seed=5)
-    a = evaluate(pid, p, zoo=zoo, progress=False)
-    b = evaluate(pid, p, zoo=zoo, progress=False)
-    assert a.returns == b.returns and a.protocol_id != Protocol(episodes=4, num_envs=2, seed=5).id
+def test_stochastic_returns_are_per_episode_whatever_num_envs(zoo):
+    """Each episode samples from its own generator, seeded with its reset seed: the same
+    per-episode returns with 1 or 3 envs, other returns than the greedy ones, and a rerun
+    repeats them (CQL: d3rlpy's squashed Gaussian; DT: a softmax over its logits)."""
+    for pid in (f"cql/{CONTINUOUS}/seed-0", f"dt/{DISCRETE}/seed-0"):
+        stochastic = Protocol(episodes=6, seed=5, num_envs=3, deterministic=False)
+        many = evaluate(pid, stochastic, zoo=zoo, progress=False)
+        one = evaluate(pid, Protocol(episodes=6, seed=5, num_envs=1, deterministic=False), zoo=zoo,
+                       progress=False)
+        assert one.returns == many.returns, pid
+        assert many.stochastic.startswith("sampled: ") and many.evaluation_doc()["stochastic"] == many.stochastic
+        greedy = evaluate(pid, Protocol(episodes=6, seed=5, num_envs=3), zoo=zoo, progress=False)
+        assert greedy.returns != many.returns, pid  # sampling is not a no-op
+        assert greedy.stochastic is None and "stochastic" not in greedy.evaluation_doc()
+        assert evaluate(pid, stochastic, zoo=zoo, progress=False).returns == many.returns
+        assert many.protocol_id != greedy.protocol_id
+
+
+def test_policies_without_a_stochastic_mode_say_so(zoo):
+    """d3rlpy's BC (BCP), BCQ, discrete CQL (DQN), ReBRAC (TD3) sample their greedy action and
+    continuous DT outputs one action: no stochastic mode, and the result says so."""
+    sampling = []
+    for algo, ds, _ in ALGO_CASES:
+        p = jz.load(f"{algo}/{ds}/seed-0", zoo=zoo)
+        if p.stochastic_mode is not None:
+            sampling.append((algo, ds))
+        else:
+            assert p.no_stochastic_reason
+    assert sorted(sampling) == [("cql", CONTINUOUS), ("dt", DISCRETE), ("iql", CONTINUOUS)]
+    pid = f"bc/{DISCRETE}/seed-0"
+    r = evaluate(pid, Protocol(episodes=3, num_envs=2, deterministic=False), zoo=zoo, progress=False)
+    assert r.stochastic == "not available: d3rlpy's BCBaseImpl samples the greedy action (sample_action == predict)"
+    assert r.to_dict()["stochastic"] == r.evaluation_doc()["stochastic"] == r.stochastic
+    assert r.returns == evaluate(pid, Protocol(episodes=3, num_envs=2), zoo=zoo, progress=False).returns
+
+
+def test_episode_seeds_give_each_row_its_own_generator_and_are_checked(zoo):
+    policy = jz.load(f"iql/{CONTINUOUS}/seed-0", zoo=zoo)
+    obs = np.random.default_rng(0).normal(size=(3, 4)).astype(np.float32)
+    both = policy.act(obs[:2], deterministic=False, episode_seeds=[5, -1])
+    assert np.array_equal(both[1], policy.act(obs[1:2])[0])  # a finished slot draws nothing: greedy
+    policy.reset()  # a row re-seeds when its episode starts, so the same seed repeats its samples
+    alone = policy.act(obs[:1], deterministic=False, episode_seeds=[5])
+    assert np.array_equal(both[0], alone[0]) and not np.array_equal(alone[0], policy.act(obs[:1])[0])
+    later = policy.act(obs[:1], deterministic=False, episode_seeds=[5])  # same episode: the stream goes on
+    assert not np.array_equal(later, alone)
+    policy.reset()
+    moved = policy.act(obs[[2, 0]], deterministic=False, episode_seeds=[9, 5])  # episode 5 on row 1
+    assert np.array_equal(moved[1], alone[0])
+    with pytest.raises(SpaceMismatchError, match="one entry per observation row"):
+        policy.act(obs, deterministic=False, episode_seeds=[1, 2])
+    with pytest.raises(SpaceMismatchError, match=r"\[1, -2, 3\]"):
+        policy.act(obs, deterministic=False, episode_seeds=[1, -2, 3])
 
 
 def test_bad_inputs_are_typed_and_leave_nothing(zoo, run_dirs, tmp_path):

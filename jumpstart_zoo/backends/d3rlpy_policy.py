@@ -17,18 +17,76 @@ def _as_input(obs: np.ndarray) -> np.ndarray:
     return obs if obs.dtype == np.uint8 else obs.astype(np.float32, copy=False)
 
 
+#: d3rlpy implementation classes whose ``inner_sample_action`` returns the greedy action
+#: (d3rlpy 2.8: BC and BCP, BCQ, DQN-based ones like discrete CQL, DDPG/TD3-based ones like
+#: ReBRAC, PLAS): their ``sample_action`` equals ``predict``.
+_GREEDY_SAMPLERS = frozenset({"BCBaseImpl", "BCQImpl", "DQNImpl", "DDPGImpl", "PLASImpl",
+                              "PLASWithPerturbationImpl"})
+
+
+def _sampler_owner(impl: Any) -> str:
+    """Name of the class in ``impl``'s MRO that defines ``inner_sample_action``."""
+    for cls in type(impl).__mro__:
+        if "inner_sample_action" in vars(cls):
+            return cls.__name__
+    return type(impl).__name__
+
+
 class D3rlpyPolicy(Policy):
-    """A stateless d3rlpy policy: ``predict`` (greedy) or ``sample_action`` (stochastic)."""
+    """A stateless d3rlpy policy: ``predict`` (greedy) or ``sample_action`` (stochastic).
+
+    ``deterministic=False`` runs d3rlpy's own ``sample_action`` one row at a time, each under a
+    torch seed drawn from that row's generator (:class:`~jumpstart_zoo.policy.RowGenerators`),
+    inside ``torch.random.fork_rng`` so torch's global RNG is left as it was. A row without a
+    generator (a finished slot) gets ``predict``. Algorithms whose sampler is the greedy action
+    (:data:`_GREEDY_SAMPLERS`) have no stochastic mode and always ``predict``.
+    """
 
     def __init__(self, algo: Any, config: dict[str, Any], *, policy_id: str | None = None,
                  files: dict[str, str] | None = None):
         super().__init__(config, policy_id=policy_id, files=files)
         self._algo = algo
+        self._sampler = _sampler_owner(algo.impl)
+
+    @property
+    def stochastic_mode(self) -> str | None:
+        """``sample_action`` of d3rlpy's sampler class, or None for a greedy sampler."""
+        if self._sampler in _GREEDY_SAMPLERS:
+            return None
+        return f"d3rlpy {self._sampler}.sample_action, per episode generator"
+
+    @property
+    def no_stochastic_reason(self) -> str:
+        """Names d3rlpy's class whose ``sample_action`` is ``predict``."""
+        return f"d3rlpy's {self._sampler} samples the greedy action (sample_action == predict)"
 
     def _act(self, obs: np.ndarray, rewards: np.ndarray | None, deterministic: bool) -> np.ndarray:
         x = _as_input(obs)
-        out = self._algo.predict(x) if deterministic else self._algo.sample_action(x)
+        if deterministic or self.stochastic_mode is None:
+            out = self._algo.predict(x)
+        else:
+            out = self._sample_rows(x)
         return out.astype(np.int64) if self.is_discrete else out.astype(np.float32, copy=False)
+
+    def _sample_rows(self, x: np.ndarray) -> np.ndarray:
+        """``sample_action`` row by row, row ``j`` seeded from its generator (``(B, ...)``)."""
+        import torch
+
+        device = torch.device(str(self._algo.impl.device))
+        cuda = [device.index or 0] if device.type == "cuda" else []
+        rows = []
+        for j, gen in enumerate(self._rng.current()):
+            if gen is None:
+                rows.append(self._algo.predict(x[j:j + 1]))
+                continue
+            seed = int(torch.randint(0, 2**62, (), generator=gen))
+            with torch.random.fork_rng(devices=cuda):
+                torch.default_generator.manual_seed(seed)
+                if cuda:
+                    with torch.cuda.device(cuda[0]):
+                        torch.cuda.manual_seed(seed)
+                rows.append(self._algo.sample_action(x[j:j + 1]))
+        return np.concatenate(rows)
 
     def to_d3rlpy(self) -> Any:
         """The d3rlpy algorithm itself (same object: fine-tuning changes this policy too)."""
@@ -68,7 +126,8 @@ class DecisionTransformerPolicy(Policy):
     returns-to-go bookkeeping, same padding), but all rows go through the transformer in one
     forward pass. The target return comes from ``config["inference"]["target_return"]``.
     Pass ``rewards`` (the reward received on arriving at each observation; 0 after a reset)
-    to every ``act`` call.
+    to every ``act`` call. ``deterministic=False`` (discrete actions only) samples each row's
+    action from the softmax of its logits with that row's generator.
     """
 
     stateful = True
@@ -84,14 +143,20 @@ class DecisionTransformerPolicy(Policy):
         self._max_timestep = int(algo.config.max_timestep)
         self._pad: Any = 0 if self.is_discrete else np.zeros(algo.impl.action_size, dtype=np.float32)
         self._rows: list[_History] = []
-        self._rng = np.random.default_rng(0)
 
-    def seed(self, seed: int) -> None:
-        """Seed the softmax sampler used by ``deterministic=False`` on discrete actions."""
-        self._rng = np.random.default_rng(seed)
+    @property
+    def stochastic_mode(self) -> str | None:
+        """Discrete actions: a softmax sample of the action logits; continuous ones: None."""
+        return "softmax over the action logits, per episode generator" if self.is_discrete else None
+
+    @property
+    def no_stochastic_reason(self) -> str:
+        """Continuous DT outputs one action, not a distribution."""
+        return "d3rlpy's continuous Decision Transformer outputs one action, not a distribution"
 
     def reset(self, mask: Any = None) -> None:
         """Clear the context of all rows, or of the rows where ``mask`` is True."""
+        super().reset(mask)
         if mask is None:
             self._rows = []
             return
@@ -160,13 +225,12 @@ class DecisionTransformerPolicy(Policy):
             out = impl.modules.transformer(t_obs, t_actions, t_rtg, t_timesteps, 1 - t_masks)
             if self.is_discrete:
                 logits = out[1][:, -1].cpu().numpy()
-                if deterministic:
-                    actions: np.ndarray = logits.argmax(axis=1).astype(np.int64)
-                else:
-                    z = logits - logits.max(axis=1, keepdims=True)
-                    p = np.exp(z) / np.exp(z).sum(axis=1, keepdims=True)
-                    actions = np.array([self._rng.choice(p.shape[1], p=pi) for pi in p],
-                                       dtype=np.int64)
+                actions: np.ndarray = logits.argmax(axis=1).astype(np.int64)
+                if not deterministic:
+                    probs = torch.softmax(torch.as_tensor(logits, dtype=torch.float64), dim=1)
+                    for j, gen in enumerate(self._rng.current()):
+                        if gen is not None:  # finished slots keep argmax: nothing drawn
+                            actions[j] = int(torch.multinomial(probs[j], 1, generator=gen))
             else:
                 a = out[:, -1]
                 if cfg.action_scaler:

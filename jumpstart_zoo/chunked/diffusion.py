@@ -13,7 +13,11 @@
 - Training: epsilon prediction, MSE over unmasked chunk steps; the ``squaredcos_cap_v2``
   (cosine) schedule with ``diffusion_steps`` steps; actions scaled to [-1, 1].
 - Sampling: DDIM (η = 0) on ``inference_steps`` evenly spaced steps of the schedule, the
-  predicted clean chunk clipped to [-1, 1], the noise drawn from the policy's seeded generator.
+  predicted clean chunk clipped to [-1, 1], each row's initial noise drawn fresh for every plan
+  from that row's generator. Sampling is the model's only inference mode
+  (:attr:`DiffusionModel.always_samples`): one fixed initial noise for every plan, a
+  deterministic map from observation to chunk, scored 0.10 against 0.65 with fresh noise on
+  the pendulum demo (1500 steps, 10 episodes).
 
 The training loop keeps an EMA of the weights (:class:`EMA`); the EMA weights are what is
 exported, evaluated and loaded.
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -88,7 +93,15 @@ class DiffusionModel(nn.Module):
         kernel_size, n_groups, step_embed_dim: conv kernel, GroupNorm groups, step embedding.
         diffusion_steps: training schedule length T.
         inference_steps: DDIM steps at inference (<= T).
+
+    Attributes:
+        stochastic_mode: what ``predict`` with generators samples (the policy reports it).
+        always_samples: True: the policy passes generators for deterministic actions too.
     """
+
+    stochastic_mode = ("DDIM from fresh initial noise per plan, per episode generator "
+                       "(Diffusion Policy samples under deterministic=True too)")
+    always_samples = True
 
     def __init__(self, obs_dim: int, act_dim: int, chunk_size: int, *, down_dims: list[int],
                  kernel_size: int, n_groups: int, step_embed_dim: int, diffusion_steps: int,
@@ -153,12 +166,25 @@ class DiffusionModel(nn.Module):
         return mse, {"mse": float(mse.detach())}
 
     @torch.no_grad()
-    def predict(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """DDIM (η = 0) samples ``(B, H, A)`` in [-1, 1]."""
+    def predict(self, obs: torch.Tensor,
+                generators: Sequence[torch.Generator | None] | None = None) -> torch.Tensor:
+        """DDIM (η = 0) samples ``(B, H, A)`` in [-1, 1] for conditioning ``obs (B, D)``.
+
+        Args:
+            obs: the scaled observations.
+            generators: per row, the generator its initial noise is drawn from (None for a
+                row: zeros, nothing drawn — a row whose chunk is discarded); None: torch's
+                global generator for all rows.
+        """
         b = obs.shape[0]
         ratio = self.diffusion_steps // self.inference_steps
         steps = (torch.arange(self.inference_steps) * ratio).flip(0)
-        x = torch.randn(b, self.chunk_size, self.act_dim, generator=generator)
+        shape = (self.chunk_size, self.act_dim)
+        if generators is None:
+            x = torch.randn(b, *shape)
+        else:
+            x = torch.stack([torch.zeros(shape) if g is None else torch.randn(shape, generator=g)
+                             for g in generators])
         for t in steps.tolist():
             eps = self(x, torch.full((b,), t, dtype=torch.long), obs)
             ab = self.alphas_cumprod[t]

@@ -6,6 +6,14 @@ A row whose queue is empty is re-planned — all such rows in one forward pass �
 ``reset(mask)`` empties the queues of the rows whose episode ended, so a new episode always starts
 with a fresh plan.
 
+``deterministic`` (see :meth:`Policy.act`): a model with a sampler (``model.stochastic_mode``:
+Diffusion Policy's initial noise, VQ-BeT's codes) gets, with ``deterministic=False``, one
+generator per re-planned row — its episode's own (:class:`~jumpstart_zoo.policy.RowGenerators`),
+so a plan never depends on the other rows — and with ``deterministic=True`` none (VQ-BeT: the
+most likely codes), unless sampling is its only mode (``model.always_samples``: Diffusion
+Policy, whose deterministic actions are thus reproducible per episode too). ACT has no
+sampler: its latent is the prior's mean in both modes.
+
 A model that reads an observation history (``model.obs_steps`` > 1: VQ-BeT's GPT) gets, per row,
 the last ``obs_steps`` normalized observations, updated on every ``act``; at the start of an
 episode the first observation is repeated, exactly as the training sampler pads histories.
@@ -31,9 +39,10 @@ __all__ = ["ChunkedPolicy"]
 
 
 class ChunkedPolicy(Policy):
-    """Wraps a chunked model: ``predict(obs, generator) -> (B, H, A)`` in model space.
+    """Wraps a chunked model: ``predict(obs) -> (B, H, A)`` in model space.
 
-    ``obs`` is ``(B, D)``, or ``(B, model.obs_steps, D)`` for a model that reads a history.
+    ``obs`` is ``(B, D)``, or ``(B, model.obs_steps, D)`` for a model that reads a history. A
+    model with a ``stochastic_mode`` also takes ``predict(obs, generators=[one per row])``.
 
     Args:
         model: the built model, in eval mode.
@@ -45,8 +54,6 @@ class ChunkedPolicy(Policy):
     def __init__(self, model: Any, config: dict[str, Any], *, policy_id: str | None = None,
                  files: dict[str, str] | None = None):
         super().__init__(config, policy_id=policy_id, files=files)
-        import torch
-
         bc = config["backend_config"]
         self.model = model
         self.normalizer = Normalizer.from_dict(bc["normalizer"])
@@ -67,14 +74,22 @@ class ChunkedPolicy(Policy):
         self._t: list[int] = []
         self.obs_steps = int(getattr(model, "obs_steps", 1))
         self._obs_hist: list[deque[np.ndarray]] = []
-        self._generator = torch.Generator().manual_seed(0)
 
-    def seed(self, seed: int) -> None:
-        """Seed the model's sampler (Diffusion Policy's noise); ACT's inference is deterministic."""
-        self._generator.manual_seed(int(seed))
+    @property
+    def stochastic_mode(self) -> str | None:
+        """The model's sampler (Diffusion, VQ-BeT), or None (ACT)."""
+        return getattr(self.model, "stochastic_mode", None)
+
+    @property
+    def no_stochastic_reason(self) -> str:
+        """Why the model has no sampler."""
+        if self.algorithm == "act":
+            return "ACT decodes with the latent at the prior mean (0); it has no sampler"
+        return f"the {self.algorithm} model has no sampler"
 
     def reset(self, mask: Any = None) -> None:
         """Forget the plans of all rows, or of the rows where ``mask`` is True."""
+        super().reset(mask)
         if mask is None:
             self._queues, self._history, self._t, self._obs_hist = [], [], [], []
             return
@@ -97,14 +112,27 @@ class ChunkedPolicy(Policy):
                 hist.append(row)
         return np.stack([np.stack(h) for h in self._obs_hist])
 
-    def _plan(self, x: np.ndarray) -> np.ndarray:
-        """Chunks ``(B, H, A)`` in action units for model-space inputs (see :meth:`_observe`)."""
+    def _generators(self, rows: list[int], deterministic: bool) -> list[Any] | None:
+        """The generators ``rows`` plan with; None: the model's deterministic plan."""
+        always = bool(getattr(self.model, "always_samples", False))
+        if self.stochastic_mode is None or (deterministic and not always):
+            return None
+        gens = self._rng.current()
+        return [gens[r] for r in rows]
+
+    def _plan(self, x: np.ndarray, generators: list[Any] | None = None) -> np.ndarray:
+        """Chunks ``(B, H, A)`` in action units for model-space inputs (see :meth:`_observe`).
+
+        ``generators``: per row of ``x``, the generator its chunk is sampled with (None for a
+        row: the deterministic plan); None: every row's deterministic plan.
+        """
         import torch
 
-        x = torch.as_tensor(x)
+        t = torch.as_tensor(x)
         with torch.no_grad():
-            out = self.model.predict(x, generator=self._generator).cpu().numpy()
-        return self.normalizer.unactions(out, self.action_mode)
+            out = (self.model.predict(t) if generators is None
+                   else self.model.predict(t, generators=generators))
+        return self.normalizer.unactions(out.cpu().numpy(), self.action_mode)
 
     def _act(self, obs: np.ndarray, rewards: np.ndarray | None, deterministic: bool) -> np.ndarray:
         b = obs.shape[0]
@@ -118,17 +146,19 @@ class ChunkedPolicy(Policy):
                                      "batch size changed mid-episode; call reset() first")
         x = self._observe(obs)
         if self.ensemble_coeff is not None:
-            return self._act_ensembled(x)
+            return self._act_ensembled(x, deterministic)
         need = [i for i in range(b) if not self._queues[i]]
         if need:
-            chunks = self._plan(x[need])
+            gens = self._generators(need, deterministic)
+            chunks = self._plan(x[need]) if gens is None else self._plan(x[need], gens)
             for row, chunk in zip(need, chunks, strict=True):
                 self._queues[row].extend(chunk[: self.action_horizon])
         out = np.stack([q.popleft() for q in self._queues])
         return np.clip(out, self._low, self._high).astype(np.float32)
 
-    def _act_ensembled(self, x: np.ndarray) -> np.ndarray:
-        chunks = self._plan(x)
+    def _act_ensembled(self, x: np.ndarray, deterministic: bool) -> np.ndarray:
+        gens = self._generators(list(range(x.shape[0])), deterministic)
+        chunks = self._plan(x) if gens is None else self._plan(x, gens)
         out = np.empty((x.shape[0], chunks.shape[-1]), dtype=np.float32)
         m = float(self.ensemble_coeff)
         for i, chunk in enumerate(chunks):

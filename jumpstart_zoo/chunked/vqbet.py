@@ -14,11 +14,14 @@ used; or, with ``obs_model="mlp"``, an MLP over the current observation — pred
 and a continuous offset added to the decoded chunk (L1 to the residual the codes leave,
 ``offset_loss_weight``); the offset head trains with its own ``offset_learning_rate``.
 
-Inference: the most likely code per level, decoded, plus the offset.
+Inference: the most likely code per level, decoded, plus the offset. Stochastic inference
+samples each level's code from its head's softmax (the levels' heads are independent given the
+observation features), with the row's generator, as LeRobot samples codes.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -87,7 +90,12 @@ class VQBeTModel(nn.Module):
             ``n_obs_steps`` 1; the model of artifacts written before the GPT existed).
         n_obs_steps, gpt_layers, gpt_heads: the GPT's history length, depth and heads (width
             ``obs_hidden``).
+
+    Attributes:
+        stochastic_mode: what ``predict`` with generators samples (the policy reports it).
     """
+
+    stochastic_mode = "codes sampled from each level's softmax, per episode generator"
 
     def __init__(self, obs_dim: int, act_dim: int, chunk_size: int, *, n_codes: int, n_levels: int,
                  embed_dim: int, vae_hidden: int, obs_hidden: int, decay: float,
@@ -201,8 +209,21 @@ class VQBeTModel(nn.Module):
         return self.vae_loss(chunk, mask, hp) if stage == "vqvae" else self.prior_loss(obs, chunk, mask, hp)
 
     @torch.no_grad()
-    def predict(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Chunks ``(B, H, A)``: the most likely code per level, decoded, plus the offset."""
+    def predict(self, obs: torch.Tensor,
+                generators: Sequence[torch.Generator | None] | None = None) -> torch.Tensor:
+        """Chunks ``(B, H, A)``: a code per level, decoded, plus the offset.
+
+        Args:
+            obs: ``(B, n_obs_steps, D)`` histories, or ``(B, D)``.
+            generators: per row, the generator its codes are sampled with (each level's
+                softmax); a None row, or ``generators=None``, takes the most likely codes.
+        """
         h, logits = self._heads(obs)
         codes = torch.stack([lg.argmax(dim=-1) for lg in logits], dim=1)
+        if generators is not None:
+            for j, gen in enumerate(generators):
+                if gen is None:
+                    continue
+                for lvl, lg in enumerate(logits):
+                    codes[j, lvl] = torch.multinomial(torch.softmax(lg[j], dim=-1), 1, generator=gen)[0]
         return self.decode_codes(codes) + self._offset(h, codes)
