@@ -5,6 +5,7 @@ that nothing outside the zoo was read (no outside sha256 in any message) or chan
 """
 
 import json
+import os
 import subprocess
 import sys
 
@@ -308,3 +309,187 @@ def test_manifest_replaced_in_a_loop_is_never_read_torn(zoo, tmp_path):
     total, errors = _collect_readers(procs)
     print(f"manifest reads: {total} during {writes} replacements, errors: {len(errors)}")
     assert errors == [] and total >= 1000 and writes > 20, (total, writes, errors)
+
+
+# -- red-team findings: forged files with consistent hashes, bombs, FIFOs, odd types ------------
+
+SHORTS = {"model": "model.safetensors", "config": "config.json", "provenance": "provenance.json",
+          "card": "README.md"}
+
+
+def _forge(zoo, pid, name, data, size=None):
+    """Replace one artifact file and make the manifest agree (hashes, size, folder): a careful forger."""
+    import hashlib
+    import shutil
+
+    from jumpstart_zoo.artifacts.layout import artifact_path
+
+    table = read_manifest(zoo / MANIFEST_RELPATH)
+    i = table.column("policy_id").to_pylist().index(pid)
+    row = {k: table.column(k)[i].as_py() for k in table.column_names}
+    old = zoo / row["artifact_path"]
+    short = next(s for s, n in SHORTS.items() if n == name)
+    if data is not None:
+        (old / name).write_bytes(data)
+        row[f"{short}_sha256"] = hashlib.sha256(data).hexdigest()
+        row[f"{short}_size"] = len(data)
+    if size is not None:
+        row[f"{short}_size"] = size
+    new = artifact_path(pid, {s: row[f"{s}_sha256"] for s in SHORTS})
+    if zoo / new != old:
+        shutil.move(old, zoo / new)
+    for column in (f"{short}_sha256", f"{short}_size", "artifact_path"):
+        field = table.schema.field(column)
+        values = table.column(column).to_pylist()
+        values[i] = row[column] if column != "artifact_path" else new
+        table = table.set_column(table.column_names.index(column), field, pa.array(values, field.type))
+    write_manifest_atomic(table, zoo / MANIFEST_RELPATH)
+    return zoo / new
+
+
+def _json_file(zoo, pid, name, edit):
+    path = artifact_folder(zoo, pid) / name
+    doc = json.loads(path.read_text())
+    edit(doc)
+    return _forge(zoo, pid, name, json.dumps(doc).encode())
+
+
+@pytest.mark.parametrize(("name", "edit", "match"), [
+    ("provenance.json", lambda d: d["dataset"].update(name=["x"]), "dataset must be"),
+    ("provenance.json", lambda d: d.update(extra=json.loads("[" * 200 + "]" * 200)), "nested deeper"),
+    ("provenance.json", lambda d: d.update(trial=2**70), "64-bit"),
+    ("provenance.json", lambda d: d["dataset"].update(name=DISCRETE), "dataset is"),
+    ("config.json", lambda d: d.update(backend=[]), "unknown backend"),
+    ("config.json", lambda d: d.update(preprocessing={"recipe": [1]}), "preprocessing"),
+    ("config.json", lambda d: d["action_space"].update(shape=[-3]), "shape"),
+    ("config.json", lambda d: d.update(schema_version=True), "schema_version"),
+])
+def test_forged_json_with_consistent_hashes_is_refused(zoo, name, edit, match):
+    _json_file(zoo, PID, name, edit)
+    call = jz.info if name == "provenance.json" else jz.load
+    with pytest.raises(ArtifactError, match=match):
+        call(PID, zoo=zoo)
+
+
+def test_config_asking_for_a_huge_network_allocates_nothing(zoo):
+    def wide(d):
+        d["backend_config"]["config"]["params"]["actor_encoder_factory"] = {
+            "type": "vector", "params": {"hidden_units": [20000, 20000]}}
+    folder = _json_file(zoo, PID, "config.json", wide)
+    # the safetensors header records the config's hash: forge it too, so only the shapes differ
+    from safetensors.torch import load_file, save_file
+
+    cfg = (folder / "config.json").read_bytes()
+    from jumpstart_zoo.hashing import sha256_bytes
+
+    tensors = load_file(str(folder / "model.safetensors"))
+    tmp = folder.parent / "m.safetensors"
+    save_file(tensors, str(tmp), metadata={"format": "jumpstart-zoo", "config_sha256": sha256_bytes(cfg),
+                                           "backend": "d3rlpy"})
+    data = tmp.read_bytes()
+    tmp.unlink()
+    _forge(zoo, PID, "model.safetensors", data)
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(ArtifactError, match="nothing was allocated"):
+        jz.load(PID, zoo=zoo)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 500_000  # < 500 MB
+
+
+def test_sparse_giant_file_is_refused_by_its_listed_size(zoo):
+    path = artifact_folder(zoo, PID) / "config.json"
+    with open(path, "r+b") as f:
+        f.truncate(3 << 30)  # 3 GiB, sparse: nothing on disk
+    _forge(zoo, PID, "config.json", None, size=3 << 30)
+    with pytest.raises(ArtifactError, match="at most"):
+        jz.info(PID, zoo=zoo)
+
+
+def test_manifest_dictionary_bomb_is_refused_before_it_expands(zoo):
+    table = read_manifest(zoo / MANIFEST_RELPATH)
+    big = "A" * (5 << 20)
+    rows = [{**{k: table.column(k)[0].as_py() for k in table.column_names},
+             "policy_id": f"bc/{DISCRETE}/seed-{i + 1}", "algorithm": "bc", "dataset": DISCRETE,
+             "selector": f"seed-{i + 1}", "status": "failed", "failure": big, "artifact_path": None}
+            for i in range(100)]
+    import pyarrow.parquet as pq
+
+    pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), zoo / MANIFEST_RELPATH,
+                   compression="zstd", use_dictionary=True)
+    assert (zoo / MANIFEST_RELPATH).stat().st_size < 200_000  # 100 × 5 MiB inside
+    with pytest.raises(ManifestError, match="column failure holds a value of"):
+        jz.list_policies(zoo=zoo)
+
+
+@pytest.mark.parametrize("what", ["manifest", "config"])
+def test_fifo_planted_as_a_file_does_not_hang(zoo, what):
+    target = zoo / MANIFEST_RELPATH if what == "manifest" else artifact_folder(zoo, PID) / "config.json"
+    target.unlink()
+    os.mkfifo(target)
+    code = (f"import jumpstart_zoo as jz\ntry:\n    jz.info({PID!r}, zoo={str(zoo)!r})\n"
+            "except jz.JumpStartZooError as e:\n    print(type(e).__name__)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=ROOT)
+    assert proc.stdout.strip() in ("ManifestError", "ArtifactError"), proc.stderr[-2000:]
+
+
+def test_out_of_range_timestamp_and_nulls_are_row_errors(zoo):
+    import pyarrow.parquet as pq
+
+    table = read_manifest(zoo / MANIFEST_RELPATH)
+    col = table.column("created_at").cast(pa.int64()).to_pylist()
+    col[0] = 2**62
+    bad = table.set_column(table.column_names.index("created_at"), table.schema.field("created_at"),
+                           pa.array(col, pa.int64()).cast(pa.timestamp("us", tz="UTC")))
+    write_manifest_atomic(bad, zoo / MANIFEST_RELPATH)
+    with pytest.raises(ManifestError, match="created_at"):
+        jz.list_policies(zoo=zoo)
+    loose = pa.schema([f.with_nullable(True) for f in table.schema], metadata=table.schema.metadata)
+    values = table.column("backend").to_pylist()
+    values[0] = None
+    nulled = pa.Table.from_arrays([pa.array(values) if n == "backend" else table.column(n)
+                                   for n in table.column_names], schema=loose)
+    pq.write_table(nulled, zoo / MANIFEST_RELPATH)
+    with pytest.raises(ManifestError, match="backend = None is null"):
+        jz.list_policies(zoo=zoo)
+
+
+def test_symlinked_manifests_folder_is_not_followed(zoo, tmp_path):
+    import shutil
+
+    outside = tmp_path / "outside_manifests"
+    shutil.move(zoo / "manifests", outside)
+    (zoo / "manifests").symlink_to(outside, target_is_directory=True)
+    with pytest.raises(ManifestError, match="is a symlink"):
+        jz.list_policies(zoo=zoo)
+
+
+def test_markup_and_control_characters_in_data_print_inert(zoo):
+    i = _iql_index(zoo)
+    _rewrite(zoo, "collection", lambda vs: [("[/bad]\x1b]0;pwned\x07" if k == i else v)
+                                            for k, v in enumerate(vs)])
+    exe = str(ROOT / ".venv/bin/jumpstart-zoo") if (ROOT / ".venv/bin/jumpstart-zoo").exists() \
+        else str(__import__("pathlib").Path(sys.executable).with_name("jumpstart-zoo"))
+    proc = subprocess.run([exe, "list", "--zoo", str(zoo)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "[/bad]" in proc.stdout and "\x1b]0;" not in proc.stdout
+
+
+def test_crafted_evaluations_rows_are_refused(zoo):
+    import datetime as dt
+
+    from jumpstart_zoo.manifest.evaluations import EVALUATIONS_RELPATH, evaluations_schema
+
+    row = {"policy_id": PID, "protocol_id": "p", "protocol": "{}", "normalized_score": float("nan"),
+           "return_mean": 1.0, "return_std": 0.0, "n_episodes": 1, "returns": [1.0], "lengths": [1],
+           "seeds": [0], "created_at": dt.datetime(2026, 1, 1, tzinfo=dt.UTC)}
+    table = pa.Table.from_pylist([row], schema=evaluations_schema())
+    write_manifest_atomic(table, zoo / EVALUATIONS_RELPATH)
+    with pytest.raises(ManifestError, match="normalized_score is not a finite number"):
+        jz.list_policies(zoo=zoo, protocol="p")
+    ok = {**row, "normalized_score": 0.5}
+    write_manifest_atomic(pa.Table.from_pylist([ok, ok], schema=evaluations_schema()),
+                          zoo / EVALUATIONS_RELPATH)
+    with pytest.raises(ManifestError, match="appears twice"):
+        jz.list_policies(zoo=zoo, protocol="p")

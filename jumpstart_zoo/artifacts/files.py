@@ -79,7 +79,7 @@ def _check_document(doc: Any, where: str, name: str, version: int, required: set
     """A JSON object of the expected schema version with every required key."""
     if not isinstance(doc, dict):
         raise ArtifactError(where, f"{name} must hold a JSON object")
-    if doc.get("schema_version") != version:
+    if isinstance(doc.get("schema_version"), bool) or doc.get("schema_version") != version:
         raise ArtifactError(where, f"{name} schema_version {doc.get('schema_version')!r} is not {version}")
     missing = required - set(doc)
     if missing:
@@ -97,25 +97,52 @@ def validate_config(cfg: Any, where: str) -> dict[str, Any]:
     unknown = set(cfg) - _CONFIG_KEYS
     if unknown:
         raise ArtifactError(where, f"config.json has unknown keys {sorted(unknown)}")
-    if cfg["algorithm"] not in ids.ALGORITHMS:
-        raise ArtifactError(where, f"unknown algorithm '{cfg['algorithm']}'; valid: "
+    if not isinstance(cfg["algorithm"], str) or cfg["algorithm"] not in ids.ALGORITHMS:
+        raise ArtifactError(where, f"unknown algorithm {_short(cfg['algorithm'])}; valid: "
                                    + ", ".join(ids.ALGORITHMS))
-    space = cfg["action_space"]
-    if not isinstance(space, dict) or space.get("type") not in ("box", "discrete"):
-        raise ArtifactError(where, "action_space must be {'type': 'box'|'discrete', ...}")
-    if space["type"] == "box" and not {"shape", "low", "high"} <= set(space):
-        raise ArtifactError(where, "a box action_space needs shape, low and high")
-    if space["type"] == "discrete" and not isinstance(space.get("n"), int):
-        raise ArtifactError(where, "a discrete action_space needs an integer n")
+    from ..backends import backend_names
+
+    if not isinstance(cfg["backend"], str) or cfg["backend"] not in backend_names():
+        raise ArtifactError(where, f"unknown backend {_short(cfg['backend'])}; valid: "
+                                   + ", ".join(backend_names()))
+    _check_action_space(cfg["action_space"], where)
     shape = cfg["observation_shape"]
     if not (isinstance(shape, list) and shape and all(isinstance(d, int) and d > 0 for d in shape)):
         raise ArtifactError(where, f"observation_shape must be a list of positive ints, got {shape!r}")
     if not isinstance(cfg["hyperparameters"], dict):
         raise ArtifactError(where, "hyperparameters must be a JSON object")
     prep = cfg["preprocessing"]
-    if not isinstance(prep, dict) or "recipe" not in prep:
+    if (not isinstance(prep, dict) or not isinstance(prep.get("recipe"), str)
+            or not isinstance(prep.get("params", {}), dict)):
         raise ArtifactError(where, "preprocessing must be {'recipe': <id>, 'params': {...}}")
+    if not isinstance(cfg["backend_config"], dict) or not isinstance(cfg["inference"], dict):
+        raise ArtifactError(where, "backend_config and inference must be JSON objects")
     return cfg
+
+
+def _check_action_space(space: Any, where: str) -> None:
+    """``{"type": "box", "shape": [d], "low": [...], "high": [...]}`` or ``{"type": "discrete", "n": k}``."""
+    if not isinstance(space, dict) or space.get("type") not in ("box", "discrete"):
+        raise ArtifactError(where, "action_space must be {'type': 'box'|'discrete', ...}")
+    if space["type"] == "discrete":
+        n = space.get("n")
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 1 << 20:
+            raise ArtifactError(where, f"a discrete action_space needs an integer n in [1, 2^20], "
+                                       f"got {_short(n)}")
+        return
+    if not {"shape", "low", "high"} <= set(space):
+        raise ArtifactError(where, "a box action_space needs shape, low and high")
+    shape = space["shape"]
+    if not (isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int)
+            and not isinstance(shape[0], bool) and 1 <= shape[0] <= 1 << 16):
+        raise ArtifactError(where, f"a box action_space shape is [d] with 1 <= d <= 65536, got "
+                                   f"{_short(shape)}")
+    for bound in ("low", "high"):
+        values = space[bound]
+        if not (isinstance(values, list) and len(values) == shape[0]
+                and all(_is_number(v) or (isinstance(v, float) and math.isinf(v)) for v in values)):
+            raise ArtifactError(where, f"a box action_space {bound} must be {shape[0]} numbers, got "
+                                       f"{_short(values)}")
 
 
 def validate_provenance(prov: Any, where: str) -> dict[str, Any]:
@@ -127,7 +154,7 @@ def validate_provenance(prov: Any, where: str) -> dict[str, Any]:
     """
     _check_document(prov, where, PROVENANCE_FILE, PROVENANCE_SCHEMA_VERSION, _PROVENANCE_REQUIRED)
     ds = prov["dataset"]
-    if not isinstance(ds, dict) or "name" not in ds:
+    if not isinstance(ds, dict) or not isinstance(ds.get("name"), str):
         raise ArtifactError(where, "provenance dataset must be {'name': <short name>, ...}")
     try:
         catalog.get(ds["name"])
@@ -135,13 +162,16 @@ def validate_provenance(prov: Any, where: str) -> dict[str, Any]:
         raise ArtifactError(where, str(exc)) from None
     for key in ("trial", "seed"):
         v = prov.get(key)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
-            raise ArtifactError(where, f"provenance {key} must be a non-negative integer, got {v!r}")
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= _INT64):
+            raise ArtifactError(where, f"provenance {key} must be a non-negative 64-bit integer, "
+                                       f"got {_short(v)}")
     created = prov["created_at"]
     try:
         if not isinstance(created, str):
             raise ValueError
-        _dt.datetime.fromisoformat(created)
+        when = _dt.datetime.fromisoformat(created)
+        if not 1970 <= when.year <= 9000:
+            raise ValueError
     except ValueError:
         raise ArtifactError(where, f"provenance created_at must be an ISO 8601 timestamp string, "
                                    f"got {_short(created)}") from None
@@ -158,8 +188,12 @@ def validate_provenance(prov: Any, where: str) -> dict[str, Any]:
             raise ArtifactError(where, f"provenance {key} must be a string, got {_short(prov[key])}")
     for key in ("gradient_steps", "epochs"):
         v = prov.get(key)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
-            raise ArtifactError(where, f"provenance {key} must be a non-negative integer, got {v!r}")
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= _INT64):
+            raise ArtifactError(where, f"provenance {key} must be a non-negative 64-bit integer, "
+                                       f"got {_short(v)}")
+    if prov.get("wall_time_s") is not None and not _is_number(prov["wall_time_s"]):
+        raise ArtifactError(where, f"provenance wall_time_s must be a finite number, got "
+                                   f"{_short(prov['wall_time_s'])}")
     return prov
 
 
@@ -199,6 +233,9 @@ def _check_evaluation(ev: Any, where: str) -> None:
 
 #: Largest config.json / provenance.json read (bytes).
 MAX_JSON_BYTES = 16 * 2**20
+#: Deepest JSON nesting accepted in an artifact file (d3rlpy configs need about 8).
+MAX_JSON_DEPTH = 32
+_INT64 = 2**63 - 1
 
 
 def parse_json(data: bytes, where: str) -> Any:
@@ -207,9 +244,27 @@ def parse_json(data: bytes, where: str) -> Any:
         raise ValueError(f"{name} is not JSON")
 
     try:
-        return json.loads(data, parse_constant=no_constants)
+        doc = json.loads(data, parse_constant=no_constants)
     except (json.JSONDecodeError, UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise ArtifactError(where, f"not valid JSON: {str(exc)[:200]}") from None
+    if _depth(doc) > MAX_JSON_DEPTH:
+        raise ArtifactError(where, f"JSON nested deeper than {MAX_JSON_DEPTH} levels")
+    return doc
+
+
+def _depth(doc: Any) -> int:
+    """Nesting depth of a parsed JSON document (iterative: no recursion on crafted input)."""
+    deepest, stack = 0, [(doc, 1)]
+    while stack:
+        node, d = stack.pop()
+        deepest = max(deepest, d)
+        if d > MAX_JSON_DEPTH:
+            return d
+        if isinstance(node, dict):
+            stack.extend((v, d + 1) for v in node.values())
+        elif isinstance(node, list):
+            stack.extend((v, d + 1) for v in node)
+    return deepest
 
 
 def read_json(path: Path) -> Any:

@@ -16,6 +16,7 @@ from typing import Any
 from ..errors import ArtifactError, UnknownAlgorithm
 from ..policy import Policy
 from .base import Backend, Exported
+from .shape_check import check_planned_shapes
 
 __all__ = ["D3RLPY_CONFIG_TYPES", "D3rlpyBackend", "d3rlpy_config_type"]
 
@@ -139,9 +140,18 @@ class D3rlpyBackend(Backend):
             raise ArtifactError(where, "backend_config observation_shape "
                                        f"{bc.get('observation_shape')} != {config['observation_shape']}")
         try:
-            algo = LearnableConfigWithShape.deserialize(json.dumps(bc)).create(device=device)
+            shaped = LearnableConfigWithShape.deserialize(json.dumps(bc))
+            with torch.device("meta"):  # d3rlpy builds modules, then moves them: build on meta
+                planned = shaped.create(device="meta")
+            assert planned.impl is not None
+            check_planned_shapes(planned.impl.modules.create_checkpointer("meta").modules,
+                                 tensors, where)
+            algo = shaped.create(device=device)
+        except ArtifactError:
+            raise
         except Exception as exc:  # d3rlpy raises assorted errors on bad configs
-            raise ArtifactError(where, f"d3rlpy cannot rebuild backend_config: {exc}") from None
+            raise ArtifactError(where, f"d3rlpy cannot rebuild backend_config: "
+                                       f"{type(exc).__name__}: {str(exc)[:300]}") from None
         assert algo.impl is not None
         used: set[str] = set()
         for key, obj in algo.impl.modules.create_checkpointer(device).modules.items():

@@ -57,10 +57,19 @@ class ChunkedBackend(Backend):
         Raises:
             ArtifactError: unknown algorithm, bad sizes, or missing/unexpected tensors.
         """
+        import torch
+
+        from ..backends.shape_check import check_planned_shapes
+
         bc = config.get("backend_config") or {}
         try:
+            with torch.device("meta"):
+                planned = build_model(bc)
+            check_planned_shapes({"": planned}, tensors, "config.json")
             model = build_model(bc)
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
+            if isinstance(exc, ArtifactError):
+                raise
             raise ArtifactError("config.json", f"invalid chunked backend config: {exc}") from None
         try:
             model.load_state_dict(tensors, strict=True)

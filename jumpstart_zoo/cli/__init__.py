@@ -47,6 +47,10 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Machine-readable JSON on 
 EXIT_CODES: list[tuple[type[BaseException], int]] = [
     (JumpStartZooError, 2),
     (FileNotFoundError, 2),
+    (FileExistsError, 2),       # e.g. --zoo or --mcap under a path that is a file
+    (NotADirectoryError, 2),
+    (IsADirectoryError, 2),
+    (PermissionError, 2),
 ]
 
 
@@ -68,13 +72,21 @@ def _print_published(ids: list[str], as_json: bool) -> None:
             console.print(f"published {pid}")
 
 
+_CONTROL = dict.fromkeys([*range(0x20), 0x7F], "?")
+
+
+def _text(v: Any) -> str:
+    """Data shown on the terminal: control characters replaced, rich markup escaped."""
+    return escape(str(v).translate(_CONTROL))
+
+
 def _cell(v: Any, digits: int | None = None) -> str:
-    """A table cell: '—' for missing values, floats to ``digits`` places."""
+    """A table cell: '—' for missing values, floats to ``digits`` places, text made inert."""
     if v is None or (isinstance(v, float) and v != v):
         return "—"
     if digits is not None and isinstance(v, (int, float)):
         return f"{v:.{digits}f}"
-    return str(v)
+    return _text(v)
 
 
 @app.command("list")
@@ -113,9 +125,9 @@ def list_cmd(
                 "protocol_id", "aliases"):
         table.add_column(col)
     for r in df.itertuples(index=False):
-        table.add_row(r.policy_id, r.collection, r.expert_source, _cell(r.normalized_score, 3),
-                      _cell(r.return_mean, 1), _cell(r.protocol_id),
-                      ",".join(r.aliases) if r.aliases is not None else "")
+        table.add_row(_cell(r.policy_id), _cell(r.collection), _cell(r.expert_source),
+                      _cell(r.normalized_score, 3), _cell(r.return_mean, 1), _cell(r.protocol_id),
+                      _text(",".join(r.aliases)) if r.aliases is not None else "")
     console.print(table)
 
 
@@ -133,19 +145,21 @@ def info_cmd(policy_id: Annotated[str, typer.Argument(help="e.g. iql/antmaze-lar
         sys.stdout.write(json.dumps(card.to_dict(), indent=1, default=str) + "\n")
         return
     row = card.row
-    console.print(f"[bold]{card.policy_id}[/bold]  ({card.zoo})")
+    console.print(f"[bold]{_text(card.policy_id)}[/bold]  ({_text(card.zoo)})")
     if card.requested != card.policy_id:
-        console.print(f"  resolved from {card.requested}")
+        console.print(f"  resolved from {_text(card.requested)}")
     for key in ("collection", "expert_source", "minari_id", "backend", "trial", "seed",
                 "aliases", "normalized_score", "return_mean", "protocol_id", "gradient_steps",
                 "created_at"):
-        console.print(f"  {key}: {row.get(key)}")
-    console.print("  hyperparameters: " + json.dumps(card.config["hyperparameters"], sort_keys=True))
-    console.print(f"  dataset sha256: {card.provenance['dataset'].get('sha256')}")
-    console.print("  libraries: " + ", ".join(f"{k}={v}" for k, v in card.provenance["libraries"].items()))
+        console.print(f"  {key}: {_text(row.get(key))}")
+    console.print("  hyperparameters: " + _text(json.dumps(card.config["hyperparameters"],
+                                                           sort_keys=True)))
+    console.print(f"  dataset sha256: {_text(card.provenance['dataset'].get('sha256'))}")
+    console.print("  libraries: " + _text(", ".join(f"{k}={v}" for k, v in
+                                                    card.provenance["libraries"].items())))
     files = Table("file", "sha256", "bytes")
     for f in card.files:
-        files.add_row(f["name"], f["sha256"][:16] + "…", str(f["size"]))
+        files.add_row(_text(f["name"]), _text(f["sha256"][:16]) + "…", str(f["size"]))
     console.print(files)
 
 

@@ -74,10 +74,11 @@ def load_dataset(name: str, *, download: bool = False) -> Any:
                    "generate it" if entry.collection == "Demo" else "pass download=True")
             raise FileNotFoundError(f"dataset {entry.minari_id} is not in {root}; {how}")
         if local:
-            _check_metadata_file(entry.minari_id, meta)
+            _check_dataset_files(entry.minari_id, meta)
         try:
             return minari.load_dataset(entry.minari_id, download=download)
-        except (ValueError, TypeError, KeyError, AttributeError, OSError) as exc:
+        except (ValueError, TypeError, KeyError, AttributeError, OSError, AssertionError,
+                RecursionError) as exc:
             root_cause = exc
             while root_cause.__cause__ is not None:  # Minari wraps the parser's own message
                 root_cause = root_cause.__cause__
@@ -85,13 +86,19 @@ def load_dataset(name: str, *, download: bool = False) -> Any:
             raise DatasetError(entry.minari_id, str(meta), f"Minari cannot open it: {text}") from None
 
 
-def _check_metadata_file(minari_id: str, path: Path) -> None:
-    """A regular file (no symlink) of at most :data:`MAX_METADATA_BYTES`, before Minari reads it."""
+def _check_dataset_files(minari_id: str, path: Path) -> None:
+    """Check a local dataset's files before Minari reads anything.
+
+    Every file of ``data/`` is a regular file (no symlink, no FIFO that would hang a read) and
+    ``metadata.json`` has at most :data:`MAX_METADATA_BYTES`.
+    """
     import stat
 
+    for entry in path.parent.iterdir():
+        if not stat.S_ISREG(entry.lstat().st_mode):
+            raise DatasetError(minari_id, str(entry), "is not a regular file (a symlink, FIFO or "
+                                                      "device); dataset files are read as data only")
     st = path.lstat()
-    if not stat.S_ISREG(st.st_mode):
-        raise DatasetError(minari_id, str(path), "metadata.json is not a regular file")
     if st.st_size > MAX_METADATA_BYTES:
         raise DatasetError(minari_id, str(path), f"metadata.json is {st.st_size} bytes, more than "
                                                  f"the {MAX_METADATA_BYTES} allowed")

@@ -125,9 +125,15 @@ def read_d3(path: str | Path) -> tuple[dict[str, Any], dict[str, Any], str]:
 
 def _build(config: dict[str, Any], device: str) -> tuple[Any, dict[str, Any]]:
     """The algorithm a config describes, and its checkpointed objects by name."""
+    import contextlib
+
+    import torch
     from d3rlpy.base import LearnableConfigWithShape
 
-    algo = LearnableConfigWithShape.deserialize(json.dumps(config)).create(device=device)
+    # d3rlpy builds modules on the default device, then moves them: for "meta", build there
+    where = torch.device("meta") if device == "meta" else contextlib.nullcontext()
+    with where:
+        algo = LearnableConfigWithShape.deserialize(json.dumps(config)).create(device=device)
     if algo.impl is None:
         raise ValueError("the config builds no implementation")
     return algo, algo.impl.modules.create_checkpointer(device).modules

@@ -62,6 +62,44 @@ def read_evaluations(zoo: str | Path) -> pa.Table:
     table = read[0]
     if not table.schema.equals(evaluations_schema(), check_metadata=False):
         raise ManifestError(f"{path} does not have the evaluations schema of this version")
+    return _validated(table, str(path))
+
+
+def _validated(table: pa.Table, source: str) -> pa.Table:
+    """Check evaluation rows as data, then return the table.
+
+    No nulls where a value is required, finite scores, counts that agree, one row per
+    (policy id, protocol id).
+
+    Raises:
+        ManifestError: names the first bad row and column.
+    """
+    def fail(mask: Any, column: str, why: str) -> None:
+        mask = pc.fill_null(mask, True)
+        if pc.any(mask).as_py():
+            i = pc.index(mask, True).as_py()
+            raise ManifestError(f"{source}: row {i} ({table.column('policy_id')[i]}): column "
+                                f"{column} {why}")
+
+    if table.num_rows == 0:
+        return table
+    for f in table.schema:
+        if not f.nullable and table.column(f.name).null_count:
+            fail(pc.is_null(table.column(f.name)), f.name, "is null")
+    for name in ("normalized_score", "return_mean", "return_std", "r_random", "r_expert",
+                 "steps_per_s"):
+        fail(pc.invert(pc.fill_null(pc.is_finite(table.column(name)), True)), name,
+             "is not a finite number")
+    n = table.column("n_episodes")
+    fail(pc.less(n, 0), "n_episodes", "is negative")
+    for name in ("returns", "lengths", "seeds"):
+        fail(pc.not_equal(pc.list_value_length(table.column(name)), n), name,
+             "does not hold n_episodes values")
+    keys = pc.binary_join_element_wise(table.column("policy_id"), table.column("protocol_id"), "\x00")
+    if pc.count_distinct(keys).as_py() != table.num_rows:
+        counts = pc.value_counts(keys)
+        dupes = counts.filter(pc.greater(counts.field("counts"), 1)).field("values")
+        fail(pc.is_in(keys, value_set=dupes), "policy_id", "appears twice for one protocol")
     return table
 
 

@@ -101,7 +101,7 @@ def filter_table(
     if top is not None:
         if top < 1:
             raise ManifestError(f"top must be >= 1, got {top}")
-        table = table.slice(0, top)
+        table = table.slice(0, min(int(top), table.num_rows))
     return table
 
 

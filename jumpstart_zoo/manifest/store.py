@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ..errors import ManifestError, ZooLocked
@@ -34,6 +35,13 @@ LOCK_NAME = ".zoo.lock"
 LOCK_TIMEOUT_S = 600.0
 #: Largest table file read (bytes); the study's 162,864-row manifest is far below it.
 MAX_TABLE_BYTES = 1 << 30
+#: Most rows a table may declare (the study's manifest has 162,864).
+MAX_TABLE_ROWS = 10_000_000
+#: Most bytes the text of a table may decode to: a dictionary-encoded column stores a value
+#: once and repeats it per row, so a small file could otherwise expand to gigabytes.
+MAX_TEXT_BYTES = 1 << 30
+#: Longest single text value (bytes).
+MAX_TEXT_VALUE_BYTES = 1 << 20
 
 #: ``(st_dev, st_ino, st_mtime_ns, st_size)`` of the file a table was read from.
 FileKey = tuple[int, int, int, int]
@@ -73,8 +81,11 @@ def read_table_bytes(path: str | Path, what: str = "manifest") -> tuple[pa.Table
         ManifestError: not a regular file, larger than :data:`MAX_TABLE_BYTES`, or not Parquet.
     """
     path = Path(path)
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    if path.parent.is_symlink():
+        raise ManifestError(f"{path.parent} is a symlink; a zoo's tables are read from its own "
+                            "manifests/ folder")
+    try:  # O_NONBLOCK: a FIFO planted as the file must not hang the open
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
     except FileNotFoundError:
         return None
     except OSError as exc:  # ELOOP: a symlink
@@ -94,11 +105,69 @@ def read_table_bytes(path: str | Path, what: str = "manifest") -> tuple[pa.Table
     if len(data) != st.st_size:
         raise ManifestError(f"{path} changed size while it was read")
     try:
-        table = pq.read_table(pa.BufferReader(data))
-    except (pa.ArrowException, OSError, ValueError) as exc:
+        table = _parse_bounded(data, str(path), what)
+    except ManifestError:
+        raise
+    except (pa.ArrowException, OSError, ValueError, KeyError, TypeError) as exc:
         raise ManifestError(f"{path} is not a readable Parquet {what}: "
                             f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
     return table, (st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size)
+
+
+def _text_columns(schema: pa.Schema) -> list[str]:
+    return [f.name for f in schema
+            if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)
+            or (pa.types.is_list(f.type) and pa.types.is_string(f.type.value_type))]
+
+
+def _parse_bounded(data: bytes, source: str, what: str) -> pa.Table:
+    """Parse Parquet bytes with text kept dictionary-encoded until its decoded size is known.
+
+    Raises:
+        ManifestError: more rows than :data:`MAX_TABLE_ROWS`, a text value longer than
+            :data:`MAX_TEXT_VALUE_BYTES`, or text decoding to more than :data:`MAX_TEXT_BYTES`.
+    """
+    probe = pq.ParquetFile(pa.BufferReader(data))
+    rows = probe.metadata.num_rows
+    if rows > MAX_TABLE_ROWS:
+        raise ManifestError(f"{source} declares {rows} rows, more than the {MAX_TABLE_ROWS} a "
+                            f"{what} may have")
+    text = _text_columns(probe.schema_arrow)
+    leaves = [probe.schema.column(i).path for i in range(len(probe.schema))
+              if probe.schema.column(i).physical_type == "BYTE_ARRAY"
+              and probe.schema.column(i).path.split(".")[0] in text]
+    table = pq.ParquetFile(pa.BufferReader(data), read_dictionary=leaves).read()
+    total = 0
+    for name in text:
+        for chunk in table.column(name).chunks:
+            values = chunk.values if pa.types.is_list(chunk.type) else chunk
+            if pa.types.is_dictionary(values.type):
+                lengths = pc.binary_length(values.dictionary)
+                longest = pc.max(lengths).as_py() or 0
+                total += pc.sum(pc.take(lengths, values.indices)).as_py() or 0
+            else:
+                lengths = pc.binary_length(values)
+                longest = pc.max(lengths).as_py() or 0
+                total += pc.sum(lengths).as_py() or 0
+            if longest > MAX_TEXT_VALUE_BYTES:
+                raise ManifestError(f"{source}: column {name} holds a value of {longest} bytes, "
+                                    f"more than the {MAX_TEXT_VALUE_BYTES} allowed")
+            if total > MAX_TEXT_BYTES:
+                raise ManifestError(f"{source}: its text decodes to more than {MAX_TEXT_BYTES} "
+                                    "bytes")
+    columns = [pc.cast(table.column(f.name), _plain(f.type)) if f.name in text else table.column(f.name)
+               for f in table.schema]
+    fields = [pa.field(f.name, _plain(f.type), f.nullable) for f in table.schema]
+    return pa.Table.from_arrays(columns, schema=pa.schema(fields, metadata=table.schema.metadata))
+
+
+def _plain(kind: pa.DataType) -> pa.DataType:
+    """The type with dictionary encoding removed (``dictionary<string>`` → ``string``)."""
+    if pa.types.is_dictionary(kind):
+        return kind.value_type
+    if pa.types.is_list(kind) and pa.types.is_dictionary(kind.value_type):
+        return pa.list_(kind.value_type.value_type)
+    return kind
 
 
 def read_manifest_keyed(path: str | Path, *, missing_ok: bool = True) -> tuple[pa.Table, FileKey | None]:

@@ -21,6 +21,7 @@ policy id, shortened) and the column.
 
 from __future__ import annotations
 
+import datetime as _dt
 from collections.abc import Mapping
 from typing import Any
 
@@ -54,7 +55,10 @@ def _fail(table: pa.Table, bad: pa.ChunkedArray | pa.Array, column: str, source:
         return
     i = pc.index(mask, True).as_py()
     pid = table.column("policy_id")[i].as_py() if "policy_id" in table.column_names else None
-    value = table.column(column)[i].as_py()
+    try:
+        value = table.column(column)[i].as_py()
+    except (ValueError, OverflowError):  # e.g. a timestamp outside Python's datetime range
+        value = table.column(column).cast(pa.int64())[i].as_py()
     raise ManifestError(f"{source}: row {i} ({_shown(pid)}): column {column} = {_shown(value)} "
                         f"{why}")
 
@@ -67,6 +71,15 @@ def validate_table(table: pa.Table, source: str) -> pa.Table:
     """
     if table.num_rows == 0:
         return table
+    for f in table.schema:
+        if not f.nullable and table.column(f.name).null_count:
+            _fail(table, pc.is_null(table.column(f.name)), f.name, source,
+                  "is null in a column that requires a value")
+    created = table.column("created_at")
+    lo = pa.scalar(_dt.datetime(1970, 1, 1, tzinfo=_dt.UTC), created.type)
+    hi = pa.scalar(_dt.datetime(9000, 1, 1, tzinfo=_dt.UTC), created.type)
+    _fail(table, pc.or_(pc.less(created, lo), pc.greater(created, hi)), "created_at", source,
+          "is not a timestamp between 1970 and 9000")
     pid = table.column("policy_id")
     _fail(table, pc.invert(pc.match_substring_regex(pid, _ID_RE)), "policy_id", source,
           "is not '<algorithm>/<dataset>/trial-<n>|seed-<k>' with a known algorithm")

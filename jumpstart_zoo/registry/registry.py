@@ -237,6 +237,7 @@ class Registry:
 
         row, folder, data = self._read_policy(policy_id, (CONFIG_FILE, MODEL_FILE))
         config = _parsed(validate_config, data, folder, CONFIG_FILE)
+        _agrees(row, config, None, folder)
         tensors = read_tensors(data[MODEL_FILE], data[CONFIG_FILE], f"{folder}/{MODEL_FILE}")
         backend = get_backend(config["backend"])
         module = backend.build(config, tensors, device=device)
@@ -252,6 +253,7 @@ class Registry:
         row, folder, data = self._read_policy(policy_id, (CONFIG_FILE, PROVENANCE_FILE))
         config = _parsed(validate_config, data, folder, CONFIG_FILE)
         provenance = _parsed(validate_provenance, data, folder, PROVENANCE_FILE)
+        _agrees(row, config, provenance, folder)
         local = self.root.fetch(row["artifact_path"]) if isinstance(self.root, LocalRoot) else None
         files = [{"name": name, "path": str(local / name) if local else f"{folder}/{name}",
                   "sha256": row[f"{short}_sha256"], "size": row[f"{short}_size"]}
@@ -266,6 +268,26 @@ class Registry:
             return data.decode("utf-8")
         except UnicodeDecodeError:
             raise ArtifactError(CARD_FILE, "the model card is not UTF-8 text") from None
+
+
+def _agrees(row: dict[str, Any], config: dict[str, Any], provenance: dict[str, Any] | None,
+            folder: str) -> None:
+    """The files say what the manifest row says: same algorithm, backend and dataset.
+
+    Raises:
+        ArtifactError: names the file and both values.
+    """
+    from .. import catalog
+
+    for key in ("algorithm", "backend"):
+        if config[key] != row[key]:
+            raise ArtifactError(f"{folder}/{CONFIG_FILE}", f"{key} is {config[key]!r} but the "
+                                                           f"manifest row says {row[key]!r}")
+    if provenance is not None:
+        name = catalog.get(provenance["dataset"]["name"]).dataset
+        if name != row["dataset"]:
+            raise ArtifactError(f"{folder}/{PROVENANCE_FILE}", f"dataset is {name!r} but the "
+                                                               f"manifest row says {row['dataset']!r}")
 
 
 def _parsed(validator: Callable[[Any, str], dict[str, Any]], data: dict[str, bytes], folder: str,

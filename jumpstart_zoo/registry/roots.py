@@ -11,6 +11,7 @@ honoured exactly as huggingface_hub implements them.
 from __future__ import annotations
 
 import os
+import re
 from abc import ABC, abstractmethod
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from .safe_read import read_listed_file
 __all__ = ["ZooRoot", "LocalRoot", "HfRoot", "open_root", "HF_PREFIX"]
 
 HF_PREFIX = "hf://"
+_HF_REPO_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,95}/[A-Za-z0-9][A-Za-z0-9._-]{0,95}$")
 
 
 class ZooRoot(ABC):
@@ -85,8 +87,9 @@ class HfRoot(ZooRoot):
     writable = False
 
     def __init__(self, repo_id: str, revision: str | None = None):
-        if repo_id.count("/") != 1 or not all(repo_id.split("/")):
-            raise ZooNotFound(f"{HF_PREFIX}{repo_id}", "an hf:// zoo is 'hf://<org>/<name>'")
+        if not _HF_REPO_RE.match(repo_id) or ".." in repo_id:
+            raise ZooNotFound(f"{HF_PREFIX}{repo_id}", "an hf:// zoo is 'hf://<org>/<name>' (letters, "
+                                                       "digits, '-', '_', '.'; at most 96 each)")
         self.repo_id = repo_id
         self.revision = revision
         self.url = f"{HF_PREFIX}{repo_id}"
@@ -111,6 +114,10 @@ class HfRoot(ZooRoot):
                                          "or no network)")
         if isinstance(exc, EntryNotFoundError):
             return ZooNotFound(self.url, f"{what} is not in the repository")
+        from huggingface_hub.errors import HFValidationError
+
+        if isinstance(exc, HFValidationError):
+            return ZooNotFound(self.url, f"huggingface_hub refuses it: {str(exc).splitlines()[0][:200]}")
         return exc
 
     def manifest_path(self) -> Path:

@@ -16,12 +16,21 @@ from pathlib import Path
 
 from ..errors import ArtifactError, IntegrityError
 
-__all__ = ["read_listed_file"]
+__all__ = ["MAX_FILE_BYTES", "read_listed_file"]
+
+#: Largest artifact file read, by name (bytes): the study's largest model (Diffusion Policy,
+#: about 16M parameters) is under 100 MB; JSON files and the card are small.
+MAX_FILE_BYTES: dict[str, int] = {"model.safetensors": 2 << 30, "config.json": 16 << 20,
+                                  "provenance.json": 16 << 20, "README.md": 16 << 20}
 
 
 def _open_bounded(path: Path, size: int) -> bytes:
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    cap = MAX_FILE_BYTES.get(path.name, 16 << 20)
+    if not 0 <= size <= cap:
+        raise ArtifactError(str(path), f"the manifest lists {size} bytes; a {path.name} may have "
+                                       f"at most {cap}")
+    try:  # O_NONBLOCK: a FIFO planted as the file must not hang the open
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
     except FileNotFoundError:
         raise ArtifactError(str(path), "file listed in the manifest is missing") from None
     except OSError as exc:
@@ -34,20 +43,21 @@ def _open_bounded(path: Path, size: int) -> bytes:
         if st.st_size != size:
             raise IntegrityError(str(path), str(size), str(st.st_size),
                                  detail=f"size is {st.st_size} bytes, the manifest records {size}")
-        chunks, left = [], size
-        while left > 0:
-            chunk = os.read(fd, min(left, 1 << 24))
-            if not chunk:
-                break
-            chunks.append(chunk)
-            left -= len(chunk)
-        data = b"".join(chunks)
+        buf = bytearray(size)
+        view, got = memoryview(buf), 0
+        with os.fdopen(os.dup(fd), "rb", buffering=0) as f:
+            while got < size:
+                n = f.readinto(view[got:])
+                if not n:
+                    break
+                got += n
+        view.release()
     finally:
         os.close(fd)
-    if len(data) != size:
-        raise IntegrityError(str(path), str(size), str(len(data)),
-                             detail=f"{len(data)} bytes could be read, the manifest records {size}")
-    return data
+    if got != size:
+        raise IntegrityError(str(path), str(size), str(got),
+                             detail=f"{got} bytes could be read, the manifest records {size}")
+    return bytes(buf)
 
 
 def _check_dirs(base: Path, parts: list[str]) -> Path:
