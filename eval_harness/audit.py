@@ -18,6 +18,7 @@ Two levels:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -30,7 +31,7 @@ import numpy as np
 
 from .errors import AuditError
 from .mcap_log import LoggedRun, read_log
-from .protocol import Protocol
+from .protocol import STUDY_PROTOCOL, Protocol
 
 __all__ = ["AuditReport", "audit", "ARTIFACT_NAMES"]
 
@@ -38,6 +39,8 @@ __all__ = ["AuditReport", "audit", "ARTIFACT_NAMES"]
 ARTIFACT_NAMES = ("config.json", "model.safetensors", "provenance.json", "README.md")
 _HEX64 = re.compile(r"[0-9a-f]{64}")
 _REL = 1e-12
+#: The time limit replay allows when the env has none of its own (the study's longest, Atari's).
+MAX_REPLAY_EPISODE_STEPS = 27_000
 
 
 @dataclass
@@ -123,6 +126,25 @@ def _check_references(log: LoggedRun, claimed: dict[str, Any]) -> list[str]:
     return problems
 
 
+def _check_claimed_ids(log: LoggedRun, claimed: dict[str, Any], protocol_doc: dict[str, Any],
+                       protocol: Protocol) -> list[str]:
+    """The result's copies of the protocol, its id and the env id against the evaluation record."""
+    problems = []
+    theirs = claimed.get("protocol", protocol_doc)
+    problems += [_differs(f"result protocol {field} (the evaluation record's)",
+                          theirs.get(field, "(absent)"), protocol_doc.get(field, "(absent)"))
+                 for field in sorted(set(theirs) | set(protocol_doc), key=str)
+                 if theirs.get(field, "(absent)") != protocol_doc.get(field, "(absent)")]
+    if "protocol_id" in claimed and claimed["protocol_id"] != protocol.id:
+        problems.append(_differs("result protocol_id (the id of the logged protocol)",
+                                 claimed["protocol_id"], protocol.id))
+    env_id = (log.evaluation_json("env_spec") or {}).get("id")
+    if "env_id" in claimed and claimed["env_id"] != env_id:
+        problems.append(_differs("result env_id (the logged env spec's id)", claimed["env_id"],
+                                 env_id))
+    return problems
+
+
 def _check_log(log: LoggedRun) -> list[str]:
     """Consistency of the log with itself (see the module docstring: not a proof)."""
     problems: list[str] = []
@@ -133,7 +155,9 @@ def _check_log(log: LoggedRun) -> list[str]:
     extra = sorted(set(log.steps) - set(range(len(returns))))
     if extra:
         problems.append(f"episodes {extra} are logged but not in the result")
-    protocol = Protocol.from_dict(json.loads(log.evaluation["protocol"]), "log")
+    protocol_doc = log.evaluation_json("protocol")
+    protocol = Protocol.from_dict(protocol_doc, "log")
+    problems += _check_claimed_ids(log, claimed, protocol_doc, protocol)
     if len(returns) != protocol.episodes:
         problems.append(f"the result has {len(returns)} episodes, the protocol {protocol.episodes}")
     if seeds != [protocol.seed + i for i in range(len(seeds))]:
@@ -143,6 +167,10 @@ def _check_log(log: LoggedRun) -> list[str]:
         mean = sum(returns) / len(returns)
         if not math.isclose(mean, claimed["return_mean"], rel_tol=_REL, abs_tol=1e-9):
             problems.append(f"return_mean {claimed['return_mean']!r} != mean of returns {mean!r}")
+        std = float(np.std(returns))
+        if claimed.get("return_std") is not None and not math.isclose(
+                std, claimed["return_std"], rel_tol=1e-9, abs_tol=1e-9):
+            problems.append(f"return_std {claimed['return_std']!r} != std of returns {std!r}")
         lo, hi, score = claimed.get("r_random"), claimed.get("r_expert"), claimed["normalized_score"]
         if lo is not None and hi is not None and hi != lo:
             want = (mean - lo) / (hi - lo)
@@ -247,10 +275,48 @@ def _compare_steps(log: LoggedRun, again: LoggedRun) -> list[str]:
     if not _close(claimed["normalized_score"], redone["normalized_score"]):
         problems.append(_differs("normalized_score (from the recomputed references)",
                                  claimed["normalized_score"], redone["normalized_score"]))
+    return problems + _compare_result(claimed, redone)
+
+
+_COMPARED = ("returns", "lengths", "r_random", "r_expert", "normalized_score")
+
+
+def _compare_result(claimed: dict[str, Any], redone: dict[str, Any]) -> list[str]:
+    """Every other key of the result record: the log's claim against the replay's own result."""
+    problems = []
+    for key in sorted((set(claimed) | set(redone)) - set(_COMPARED)):
+        c, r = claimed.get(key, "(absent)"), redone.get(key, "(absent)")
+        numbers = all(isinstance(v, int | float) and not isinstance(v, bool) for v in (c, r))
+        if (not _close(c, r)) if numbers else c != r:
+            problems.append(_differs(f"result {key}", c, r))
     return problems
 
 
-def _replay(log: LoggedRun, zoo: Any, path: str) -> list[str]:
+def _replay_cost(log: LoggedRun, protocol: Protocol) -> list[str]:
+    """Refuse a replay costlier than the study's (the log's protocol picks what replay runs).
+
+    More than the study's episode count, or a time limit above the env's own (``allow_long``
+    lifts this).
+    """
+    from .envs import env_info
+
+    problems = []
+    if protocol.episodes > STUDY_PROTOCOL.episodes:
+        problems.append(f"the log's protocol asks replay to run {protocol.episodes} episodes, over "
+                        f"the study's {STUDY_PROTOCOL.episodes}; pass allow_long (--allow-long) "
+                        "to replay it anyway")
+    if protocol.max_episode_steps is not None:
+        own = env_info(log.evaluation["dataset"],
+                       dataclasses.replace(protocol, max_episode_steps=None)).max_episode_steps
+        limit = own or MAX_REPLAY_EPISODE_STEPS
+        if protocol.max_episode_steps > limit:
+            problems.append(f"the log's protocol sets max_episode_steps {protocol.max_episode_steps},"
+                            f" over the env's own limit {limit}; pass allow_long (--allow-long) to "
+                            "replay it anyway")
+    return problems
+
+
+def _replay(log: LoggedRun, zoo: Any, path: str, allow_long: bool = False) -> list[str]:
     from jumpstart_zoo.errors import IntegrityError
     from jumpstart_zoo.ids import parse_policy_id
     from jumpstart_zoo.registry.registry import registry_for
@@ -260,6 +326,8 @@ def _replay(log: LoggedRun, zoo: Any, path: str) -> list[str]:
     problems = _check_artifacts(log)
     pid = log.evaluation["policy_id"]
     protocol = Protocol.from_dict(json.loads(log.evaluation["protocol"]), path)
+    if not allow_long and (too_long := _replay_cost(log, protocol)):
+        return problems + too_long
     with tempfile.TemporaryDirectory() as tmp:
         try:
             # an empty references cache: the references are recomputed, never read back
@@ -273,7 +341,8 @@ def _replay(log: LoggedRun, zoo: Any, path: str) -> list[str]:
     return list(dict.fromkeys(problems))  # one line per distinct problem, in order
 
 
-def audit(path: str | Path, *, replay: bool = False, zoo: Any = None) -> AuditReport:
+def audit(path: str | Path, *, replay: bool = False, zoo: Any = None,
+          allow_long: bool = False) -> AuditReport:
     """Check an evaluation log against the result it claims.
 
     Args:
@@ -283,6 +352,8 @@ def audit(path: str | Path, *, replay: bool = False, zoo: Any = None) -> AuditRe
             re-run every episode and compare every step, length, flag and the score. Without
             it the audit is a consistency check of the log with itself only.
         zoo: where to reload the policy from (replay only).
+        allow_long: replay a protocol of more than the study's 100 episodes, or with a time
+            limit above the env's own (refused by default: the log picks what replay runs).
 
     Raises:
         McapFormatError: not an MCAP evaluation log, truncated, or a record of the wrong shape.
@@ -291,7 +362,7 @@ def audit(path: str | Path, *, replay: bool = False, zoo: Any = None) -> AuditRe
     log = read_log(path)
     problems = _check_log(log)
     if not problems and replay:
-        problems = _replay(log, zoo, str(path))
+        problems = _replay(log, zoo, str(path), allow_long)
     if problems:
         raise AuditError(str(path), problems)
     return AuditReport(path=str(path), policy_id=log.evaluation["policy_id"],

@@ -64,6 +64,23 @@ def _record_root(zoo: str | None) -> Path:
     return root.path
 
 
+def _check_log_path(path: Path) -> None:
+    """Refuse a ``--mcap`` path that cannot be written, before anything runs.
+
+    Raises:
+        McapFormatError: the path is a folder, or a file stands where a folder of it must be.
+    """
+    from .errors import McapFormatError
+
+    if path.is_dir():
+        raise McapFormatError(f"cannot write the log at {path}: it is a folder")
+    for parent in path.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise McapFormatError(f"cannot write the log at {path}: {parent} is not a folder")
+            return
+
+
 @app.command("run")
 def run_cmd(
     policy_id: Annotated[str, typer.Argument(help="e.g. iql/antmaze-large-play/trial-42")],
@@ -90,6 +107,8 @@ def run_cmd(
 
     proto = _protocol(protocol, episodes, seed, env, num_envs, max_steps, stochastic, allow_env_mismatch)
     record_root = _record_root(zoo) if record else None  # refused before anything runs
+    if mcap is not None:
+        _check_log_path(mcap)
     result = evaluate(policy_id, proto, zoo=zoo, mcap_path=mcap)
     if record_root is not None:
         record_result(result, record_root)
@@ -97,7 +116,8 @@ def run_cmd(
         sys.stdout.write(json.dumps(result.to_dict(), indent=1) + "\n")
         return
     score = "—" if result.normalized_score is None else f"{result.normalized_score:.4f}"
-    console.print(f"[bold]{result.policy_id}[/bold] on {result.env_id} under {result.protocol_id}")
+    console.print(f"[bold]{escape(str(result.policy_id))}[/bold] on {escape(result.env_id)} under "
+                  f"{result.protocol_id}")
     console.print(f"  episodes {len(result.returns)}  return {result.return_mean:.2f} ± "
                   f"{result.return_std:.2f}  normalized {score}  (R_random {result.r_random:.2f}, "
                   f"R_expert {result.r_expert:.2f})")
@@ -108,7 +128,7 @@ def run_cmd(
     for line in result.requirement_mismatches:
         console.print(f"  [yellow]requirement mismatch[/yellow]: {escape(line)}")
     if mcap:
-        console.print(f"  audit log: {mcap}")
+        console.print(f"  audit log: {escape(str(mcap))}")
 
 
 @app.command("audit")
@@ -119,6 +139,9 @@ def audit_cmd(
                                          "from scratch, re-run every episode and compare every "
                                          "step and the score.")] = False,
     zoo: ZooOpt = None,
+    allow_long: Annotated[bool, typer.Option("--allow-long", help="Replay a protocol of more "
+                                             "than the study's 100 episodes or with a time limit "
+                                             "above the env's own.")] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Check an evaluation log. Without --replay this is a consistency check only.
@@ -131,11 +154,11 @@ def audit_cmd(
     """
     from .audit import audit
 
-    report = audit(path, replay=replay, zoo=zoo)
+    report = audit(path, replay=replay, zoo=zoo, allow_long=allow_long)
     if as_json:
         sys.stdout.write(json.dumps(report.__dict__) + "\n")
         return
-    console.print(f"[green]audit passed[/green]: {report.policy_id}, {report.episodes} episodes, "
+    console.print(f"[green]audit passed[/green]: {escape(report.policy_id)}, {report.episodes} episodes, "
                   f"{report.steps} steps" + (", replayed step by step" if report.replayed else
                                              " (consistency check only; --replay proves it)"))
 

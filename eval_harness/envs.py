@@ -92,6 +92,39 @@ def _requirement_mismatches(requirements: list[str] | None) -> list[str]:
     return out
 
 
+def _check_dataset_meta(minari_id: str, meta: dict[str, Any]) -> None:
+    """The metadata fields the harness computes with, type-checked before anything runs.
+
+    Raises:
+        DatasetError: ``ref_min_score``/``ref_max_score`` not a finite number or null, or
+            ``requirements`` not a list of strings (names the field and its value).
+    """
+    import math
+
+    from jumpstart_zoo.datasets.minari_io import minari_root
+    from jumpstart_zoo.errors import DatasetError
+
+    def bad(name: str, expected: str) -> DatasetError:
+        where = str(minari_root() / minari_id / "data" / "metadata.json")
+        shown = repr(meta[name])
+        shown = shown if len(shown) <= 80 else shown[:77] + "..."
+        return DatasetError(minari_id, where, f"metadata field '{name}' = {shown} is not {expected}")
+
+    for name in ("ref_min_score", "ref_max_score"):
+        v = meta.get(name)
+        if v is None:
+            continue
+        try:
+            ok = not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(float(v))
+        except OverflowError:
+            ok = False
+        if not ok:
+            raise bad(name, "a finite number or null")
+    reqs = meta.get("requirements")
+    if reqs is not None and (not isinstance(reqs, list) or not all(isinstance(r, str) for r in reqs)):
+        raise bad("requirements", "a list of strings")
+
+
 def env_info(dataset_name: str, protocol: Protocol, dataset: Any | None = None) -> EnvInfo:
     """Resolve the env spec of a dataset under a protocol and check it can be rebuilt.
 
@@ -102,6 +135,7 @@ def env_info(dataset_name: str, protocol: Protocol, dataset: Any | None = None) 
 
     Raises:
         DatasetNotFound: not in the catalog; FileNotFoundError: not available locally.
+        DatasetError: a reference score or the requirements list has the wrong type.
         EnvMismatchError: the recorded env id/version is not registered here (unless the
             protocol allows a mismatch), or the dataset stores no spec for the choice.
         UnsafeEnvSpecError: the stored spec names another entry point, a kwarg or wrapper
@@ -112,6 +146,7 @@ def env_info(dataset_name: str, protocol: Protocol, dataset: Any | None = None) 
     entry = catalog.get(dataset_name)
     ds = dataset if dataset is not None else load_dataset(entry.dataset)
     meta = dict(ds.storage.metadata)
+    _check_dataset_meta(entry.minari_id, meta)
     key = "env_spec" if protocol.env == "collection" else "eval_env_spec"
     spec_json = meta.get(key) or (meta.get("env_spec") if key == "eval_env_spec" else None)
     if not spec_json:

@@ -211,28 +211,28 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
                               episode_seeds=seeds)
 
         stats = _run_with_progress(act, policy, info, recipe, protocol, logger, progress)
+        returns = [e.episode_return for e in stats.episodes]
+        mean = float(np.mean(returns))
+        result = EvalResult(
+            policy_id=policy.policy_id, dataset=dataset_name, protocol=protocol, returns=returns,
+            lengths=[e.length for e in stats.episodes], seeds=[e.seed for e in stats.episodes],
+            terminated=[e.terminated for e in stats.episodes], return_mean=mean,
+            return_std=float(np.std(returns)),
+            normalized_score=normalized_score(mean, refs.r_random, refs.r_expert),
+            r_random=refs.r_random, r_expert=refs.r_expert,
+            minari_normalized_score=normalized_score(mean, refs.minari_ref_min, refs.minari_ref_max),
+            weights_sha256=files, env_id=info.env_id, env_spec=info.spec_json,
+            recipe=recipe.to_config(), requirement_mismatches=info.requirement_mismatches,
+            wall_time_s=stats.wall_time_s, env_steps=stats.env_steps, steps_per_s=stats.steps_per_s,
+            mcap_path=str(mcap_path) if mcap_path else None, stochastic=_stochastic(policy, protocol))
+        if logger:
+            logger.finish({k: json.dumps(v) for k, v in result.evaluation_doc().items()})
     except BaseException:
         if logger:
             logger.abort()
         raise
     finally:
         torch.set_num_threads(threads)
-    returns = [e.episode_return for e in stats.episodes]
-    mean = float(np.mean(returns))
-    result = EvalResult(
-        policy_id=policy.policy_id, dataset=dataset_name, protocol=protocol, returns=returns,
-        lengths=[e.length for e in stats.episodes], seeds=[e.seed for e in stats.episodes],
-        terminated=[e.terminated for e in stats.episodes], return_mean=mean,
-        return_std=float(np.std(returns)),
-        normalized_score=normalized_score(mean, refs.r_random, refs.r_expert),
-        r_random=refs.r_random, r_expert=refs.r_expert,
-        minari_normalized_score=normalized_score(mean, refs.minari_ref_min, refs.minari_ref_max),
-        weights_sha256=files, env_id=info.env_id, env_spec=info.spec_json,
-        recipe=recipe.to_config(), requirement_mismatches=info.requirement_mismatches,
-        wall_time_s=stats.wall_time_s, env_steps=stats.env_steps, steps_per_s=stats.steps_per_s,
-        mcap_path=str(mcap_path) if mcap_path else None, stochastic=_stochastic(policy, protocol))
-    if logger:
-        logger.finish({k: json.dumps(v) for k, v in result.evaluation_doc().items()})
     return result
 
 

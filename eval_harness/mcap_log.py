@@ -42,18 +42,40 @@ import numpy as np
 from .errors import McapFormatError
 
 __all__ = ["McapLogger", "read_log", "LoggedRun", "encode_array", "decode_array", "array_sha256",
-           "MAX_LOG_BYTES", "MAX_ARRAY_BYTES", "REQUIRED_EVALUATION", "REQUIRED_RESULT"]
+           "MAX_LOG_BYTES", "MAX_ARRAY_BYTES", "MAX_CHUNK_BYTES", "MAX_MESSAGE_BYTES",
+           "MAX_DECODED_BYTES", "REQUIRED_EVALUATION", "REQUIRED_RESULT", "OPTIONAL_RESULT"]
 
 CHUNK = 256
 #: A log file larger than this is refused before it is read (bytes).
 MAX_LOG_BYTES = 2 * 1024**3
 #: The largest array one step chunk may declare (bytes, decoded).
 MAX_ARRAY_BYTES = 256 * 1024**2
+#: The largest one MCAP chunk may decompress to (bytes), checked against the chunk record's
+#: ``uncompressed_size`` before anything is decompressed and enforced while decompressing. The
+#: logger's chunks are about 1 MiB (the writer's default); a step message larger than that gets
+#: a chunk of its own, so this also bounds one step message (256 steps of 4x84x84 Atari frames
+#: are about 10 MiB of base64).
+MAX_CHUNK_BYTES = 128 * 1024**2
+#: The largest one message may be (bytes of JSON).
+MAX_MESSAGE_BYTES = MAX_CHUNK_BYTES
+#: The most all chunks of one log may decompress to together (bytes): a log of at most
+#: :data:`MAX_LOG_BYTES` that inflates past this is refused (a decompression bomb), before the
+#: chunk that would cross it is decompressed.
+MAX_DECODED_BYTES = 4 * 1024**3
 #: Keys the ``evaluation`` record must have; the JSON-valued ones must decode to objects.
 REQUIRED_EVALUATION = ("policy_id", "dataset", "protocol", "env_spec", "recipe")
 _JSON_OBJECTS = ("protocol", "env_spec", "recipe", "references")
 #: Keys the ``result`` record must have.
 REQUIRED_RESULT = ("returns", "lengths", "seeds", "return_mean", "normalized_score")
+#: Keys the ``result`` record may have besides (any other key is refused).
+OPTIONAL_RESULT = ("return_std", "r_random", "r_expert", "protocol_id", "protocol", "env_id",
+                   "stochastic")
+#: The fields of the ``references`` document and what each must be.
+_NUM, _NUMS, _STR, _OPT = ("a finite number", "a list of finite numbers", "a string",
+                          "a finite number or null")
+_REFERENCE_KINDS = {"r_random": _NUM, "r_expert": _NUM, "random_returns": _NUMS,
+                    "random_seeds": "a list of integers", "dataset_sha256": _STR,
+                    "minari_ref_min": _OPT, "minari_ref_max": _OPT, "method": _STR}
 _ARRAY = {"type": "object", "properties": {"dtype": {"type": "string"},
                                            "shape": {"type": "array", "items": {"type": "integer"}},
                                            "data": {"type": "string", "contentEncoding": "base64"}}}
@@ -143,9 +165,17 @@ class McapLogger:
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = self.path.with_name(self.path.name + ".incomplete")
-        self._f: BinaryIO = open(self._tmp, "wb")
+        try:
+            if self.path.is_dir():
+                raise IsADirectoryError(f"{self.path} is a directory")
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f: BinaryIO = open(self._tmp, "wb")
+        except OSError as exc:
+            why = exc.strerror or str(exc)
+            if isinstance(exc, FileExistsError | NotADirectoryError):
+                why = f"a file is in the way of its folder {self.path.parent}"
+            raise McapFormatError(f"cannot write the log at {self.path}: {why}") from None
         self._w = Writer(self._f, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="jumpstart-zoo eval_harness")
         step_schema = self._w.register_schema("jumpstart.StepChunk", "jsonschema",
@@ -259,7 +289,32 @@ def _is_int(v: Any) -> bool:
 
 
 def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
+    """A finite JSON number that converts to a float (no NaN, inf or 400-digit integer)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
+
+
+def _loads(text: Any) -> Any:
+    """``json.loads`` whose failures (invalid, not UTF-8, nested too deep) are ValueError."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+
+
+def _check_references(p: Path, refs: dict[str, Any]) -> None:
+    """Every field of the logged references document has its type (a number is finite)."""
+    kinds = {_NUM: _is_number, _STR: lambda v: isinstance(v, str),
+             _OPT: lambda v: v is None or _is_number(v),
+             _NUMS: lambda v: isinstance(v, list) and all(_is_number(x) for x in v),
+             "a list of integers": lambda v: isinstance(v, list) and all(_is_int(x) for x in v)}
+    for key, kind in _REFERENCE_KINDS.items():
+        if key in refs and not kinds[kind](refs[key]):
+            raise McapFormatError(f"{p}: references '{key}' = {str(refs[key])[:80]} is not {kind}")
 
 
 def _check_metadata(p: Path, metadata: dict[str, dict[str, str]]) -> dict[str, Any]:
@@ -275,18 +330,30 @@ def _check_metadata(p: Path, metadata: dict[str, dict[str, str]]) -> dict[str, A
     for key in _JSON_OBJECTS:
         if key in evaluation:
             try:
-                ok = isinstance(json.loads(evaluation[key]), dict)
-            except json.JSONDecodeError:
-                ok = False
-            if not ok:
+                doc = _loads(evaluation[key])
+            except ValueError as exc:
+                raise McapFormatError(f"{p}: evaluation field '{key}' is not JSON ({exc})") from None
+            if not isinstance(doc, dict):
                 raise McapFormatError(f"{p}: evaluation field '{key}' is not a JSON object")
+            if key == "references":
+                _check_references(p, doc)
+    unknown = sorted(set(metadata["result"]) - set(REQUIRED_RESULT) - set(OPTIONAL_RESULT))
+    if unknown:
+        raise McapFormatError(f"{p}: the result record holds unknown keys "
+                              f"{str(unknown)[:120]}")
     try:
-        result = {k: json.loads(v) for k, v in metadata["result"].items()}
-    except json.JSONDecodeError as exc:
+        result = {k: _loads(v) for k, v in metadata["result"].items()}
+    except ValueError as exc:
         raise McapFormatError(f"{p}: the result record holds invalid JSON ({exc})") from None
     missing = [k for k in REQUIRED_RESULT if k not in result]
     if missing:
         raise McapFormatError(f"{p}: the result record lacks {', '.join(missing)}")
+    for key, ok, what in (("protocol_id", lambda v: isinstance(v, str), "a string"),
+                          ("env_id", lambda v: isinstance(v, str), "a string"),
+                          ("stochastic", lambda v: v is None or isinstance(v, str), "a string"),
+                          ("protocol", lambda v: isinstance(v, dict), "a JSON object")):
+        if key in result and not ok(result[key]):
+            raise McapFormatError(f"{p}: result '{key}' = {str(result[key])[:80]} is not {what}")
     kinds = {"returns": (_is_number, "numbers"), "lengths": (_is_int, "integers"),
              "seeds": (_is_int, "integers")}
     for key, (ok, what) in kinds.items():
@@ -339,16 +406,91 @@ def _read_chunk(doc: Any, where: str, steps: dict[int, list[dict[str, Any]]]) ->
         steps.setdefault(s["episode"], []).append({**s, "observation": obs[i], "action": actions[i]})
 
 
+class _Inflater:
+    """Decompresses a log's chunks, bounded.
+
+    At most :data:`MAX_CHUNK_BYTES` each and :data:`MAX_DECODED_BYTES` in all, checked against
+    the chunk record's ``uncompressed_size`` before it is decompressed and enforced while it is.
+    """
+
+    def __init__(self, p: Path):
+        self.p = p
+        self.total = 0
+
+    def records(self, chunk: Any) -> list[Any]:
+        import dataclasses
+
+        from mcap.stream_reader import breakup_chunk
+
+        size, p = chunk.uncompressed_size, self.p
+        if size > MAX_CHUNK_BYTES:
+            raise McapFormatError(f"{p}: a chunk declares {size} uncompressed bytes, over the "
+                                  f"{MAX_CHUNK_BYTES}-byte limit per chunk")
+        self.total += size
+        if self.total > MAX_DECODED_BYTES:
+            raise McapFormatError(f"{p}: its chunks decompress to more than {MAX_DECODED_BYTES} "
+                                  "bytes in all (a decompression bomb?)")
+        if chunk.compression == "zstd":
+            import zstandard
+
+            with zstandard.ZstdDecompressor().stream_reader(chunk.data) as r:
+                parts, got = [], 0
+                while got <= size and (part := r.read(size + 1 - got)):
+                    parts.append(part)
+                    got += len(part)
+            data = b"".join(parts)
+        elif chunk.compression == "":
+            data = chunk.data
+        else:
+            raise McapFormatError(f"{p}: chunk compression {chunk.compression[:20]!r} is not "
+                                  "'zstd' (what the logger writes) or none")
+        if len(data) != size:
+            got = f"more than {size}" if len(data) > size else str(len(data))
+            raise McapFormatError(f"{p}: a chunk decompresses to {got} bytes, its record "
+                                  f"declares {size}")
+        return breakup_chunk(dataclasses.replace(chunk, compression="", data=data))
+
+
+def _message_doc(message: Any, where: str) -> Any:
+    data = message.data
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise McapFormatError(f"{where} is {len(data)} bytes, over the {MAX_MESSAGE_BYTES}-byte "
+                              "limit per message")
+    if data[:1].isspace() or data[-1:].isspace():
+        raise McapFormatError(f"{where} is padded with whitespace (the logger writes none)")
+    return _loads(data)
+
+
+def _records(f: BinaryIO, p: Path) -> Any:
+    """Every record of the file in order, chunks decompressed (bounded, see :class:`_Inflater`)."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    inflater = _Inflater(p)
+    for record in StreamReader(f, emit_chunks=True, record_size_limit=MAX_LOG_BYTES).records:
+        if isinstance(record, Chunk):
+            yield from inflater.records(record)
+        else:
+            yield record
+
+
 def read_log(path: str | Path) -> LoggedRun:
     """Read and validate an evaluation log.
 
+    The file is read once, record by record; each chunk's declared size is checked before it is
+    decompressed (:data:`MAX_CHUNK_BYTES`, :data:`MAX_DECODED_BYTES` in all) and each message
+    is at most :data:`MAX_MESSAGE_BYTES`, with no whitespace padding.
+
     Raises:
         McapFormatError: not an MCAP file, larger than :data:`MAX_LOG_BYTES`, truncated, a
-            record missing or of the wrong type, an array over its declared size, or a chunk
-            whose observations do not match its ``obs_sha256``.
+            chunk or message over its limit, a record missing, of the wrong type or nested too
+            deeply, an array over its declared size, or a chunk whose observations do not
+            match its ``obs_sha256``.
     """
+    import struct
+
     from mcap.exceptions import McapError
-    from mcap.reader import make_reader
+    from mcap.records import Channel, Message, Metadata
 
     p = Path(path)
     if not p.is_file():
@@ -362,30 +504,37 @@ def read_log(path: str | Path) -> LoggedRun:
         if head[:5] != b"\x89MCAP":
             raise McapFormatError(f"{p} is not an MCAP file (bad magic bytes)")
         f.seek(0)
+        metadata: dict[str, dict[str, str]] = {}
+        steps: dict[int, list[dict[str, Any]]] = {}
+        episodes: dict[int, dict[str, Any]] = {}
+        topics: dict[int, str] = {}
         try:
-            reader = make_reader(f)
-            metadata: dict[str, dict[str, str]] = {}
-            for m in reader.iter_metadata():
-                if m.name in metadata:
-                    raise McapFormatError(f"{p} holds two '{m.name}' metadata records")
-                metadata[m.name] = dict(m.metadata)
-            steps: dict[int, list[dict[str, Any]]] = {}
-            episodes: dict[int, dict[str, Any]] = {}
-            for _, channel, message in reader.iter_messages(log_time_order=False):
-                where = f"{p}: {channel.topic} message {message.sequence}"
-                doc = json.loads(message.data)
-                if channel.topic == "/steps":
-                    _read_chunk(doc, where, steps)
-                elif channel.topic == "/episode":
-                    _check_fields(doc, _EPISODE_FIELDS, where)
-                    if doc["episode"] in episodes:
-                        raise McapFormatError(f"{where}: a second boundary record of episode "
-                                              f"{doc['episode']}")
-                    episodes[doc["episode"]] = doc
+            for record in _records(f, p):
+                if isinstance(record, Metadata):
+                    if record.name in metadata:
+                        raise McapFormatError(f"{p} holds two '{record.name}' metadata records")
+                    metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Message):
+                    topic = topics.get(record.channel_id)
+                    if topic is None:
+                        raise McapFormatError(f"{p}: message {record.sequence} is on channel "
+                                              f"{record.channel_id}, which no record declares")
+                    where = f"{p}: {topic} message {record.sequence}"
+                    doc = _message_doc(record, where)
+                    if topic == "/steps":
+                        _read_chunk(doc, where, steps)
+                    elif topic == "/episode":
+                        _check_fields(doc, _EPISODE_FIELDS, where)
+                        if doc["episode"] in episodes:
+                            raise McapFormatError(f"{where}: a second boundary record of episode "
+                                                  f"{doc['episode']}")
+                        episodes[doc["episode"]] = doc
         except McapFormatError:
             raise
-        except (McapError, json.JSONDecodeError, KeyError, ValueError, EOFError, TypeError,
-                AttributeError, IndexError) as exc:
+        except (McapError, KeyError, ValueError, EOFError, TypeError, AttributeError, IndexError,
+                struct.error, RecursionError) as exc:
             detail = " ".join(str(exc).split())[:200]
             raise McapFormatError(f"{p} is truncated or corrupt: {detail}") from None
     result = _check_metadata(p, metadata)

@@ -61,6 +61,8 @@ class Protocol:
         for field in ("deterministic", "allow_env_mismatch"):
             if not isinstance(getattr(self, field), bool):
                 raise ProtocolError(field, getattr(self, field), "true or false")
+        if not isinstance(self.name, str):
+            raise ProtocolError("name", self.name, "a string")
 
     def fields(self) -> dict[str, Any]:
         """The fields that define the protocol (everything but ``name``)."""
@@ -141,8 +143,9 @@ def load_protocol(name_or_path: str | Path) -> Protocol:
                                     "a file or one of " + ", ".join(sorted(candidates)))
     try:
         doc = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ProtocolError("file", str(p), f"valid JSON ({exc})") from None
+    except (ValueError, RecursionError) as exc:  # invalid JSON, not UTF-8, nested too deeply
+        why = str(exc) if isinstance(exc, ValueError) else "nested too deeply"
+        raise ProtocolError("file", str(p), f"valid UTF-8 JSON ({why[:200]})") from None
     return Protocol.from_dict(doc, str(p))
 
 

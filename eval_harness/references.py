@@ -14,6 +14,7 @@ and compare every field of :meth:`References.to_doc` with what the log claims.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from dataclasses import asdict, dataclass, field, fields
@@ -122,6 +123,10 @@ def _from_cache(hit: Any, dataset_sha256: str) -> References | None:
         return None
     if hit["method"] != METHOD or not isinstance(hit["random_returns"], list):
         return None
+    if (not _number(hit["r_random"]) or not _number(hit["r_expert"])
+            or not all(_number(r) for r in hit["random_returns"])
+            or not all(v is None or _number(v) for v in (hit["minari_ref_min"], hit["minari_ref_max"]))):
+        return None
     return References(**hit)
 
 
@@ -148,7 +153,25 @@ def get_references(info: EnvInfo, dataset: Any, dataset_sha256: str,
 
 
 def _read(path: Path) -> dict[str, Any]:
-    return json.loads(path.read_text()) if path.exists() else {}
+    """The cache table, ``{}`` when the file is missing or corrupt.
+
+    Corrupt (not JSON, not UTF-8, nested too deeply, not an object) is a cache miss: the entry
+    is recomputed and the table written back, replacing the file atomically.
+    """
+    if not path.exists():
+        return {}
+    try:
+        table = json.loads(path.read_text())
+    except (ValueError, RecursionError):
+        return {}
+    return table if isinstance(table, dict) else {}
+
+
+def _number(v: Any) -> bool:
+    try:
+        return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    except OverflowError:
+        return False
 
 
 def normalized_score(mean_return: float, low: float | None, high: float | None) -> float | None:

@@ -293,6 +293,23 @@ CASES = [
     Case("release .d3 REDUCE bomb", "jumpstart-zoo", _release([_TABLE, f"INSERT INTO IQL VALUES ('{CONTINUOUS}', 1.0, 'a.d3', 0.7)"], _REDUCE_BOMB)),
     Case("release file_path escapes", "jumpstart-zoo", _release([_TABLE, f"INSERT INTO IQL VALUES ('{CONTINUOUS}', 1.0, '../../etc/passwd', 0.7)"])),
     Case("release hyperparameter 'oops'", "jumpstart-zoo", _release([_TABLE.replace("expectile REAL", "learning_rate TEXT"), f"INSERT INTO IQL VALUES ('{CONTINUOUS}', 1.0, 'a.d3', 'oops')"], b"")),
+    # red-team findings (eval harness)
+    Case("dataset ref_min_score 'abc' (with --mcap)", "jumpstart-eval", lambda c: _rt_dataset(c, "ref_min_score", "abc")),
+    Case("dataset ref_max_score [1]", "jumpstart-eval", lambda c: _rt_dataset(c, "ref_max_score", [1])),
+    Case("dataset requirements [1]", "jumpstart-eval", lambda c: _rt_dataset(c, "requirements", [1])),
+    Case("dataset requirements a string", "jumpstart-eval", lambda c: _rt_dataset(c, "requirements", "gymnasium==9")),
+    Case("run --mcap under a file", "jumpstart-eval", lambda c: _rt_mcap_under_a_file(c)),
+    Case("protocol file not UTF-8", "jumpstart-eval", lambda c: _rt_protocol_bytes(c, b"\xff\xfe\x00garbage")),
+    Case("protocol nested 100000 deep", "jumpstart-eval", lambda c: _rt_protocol_bytes(c, b"[" * 100_000 + b"]" * 100_000)),
+    Case("protocol name a list", "jumpstart-eval", lambda c: _protocol_file({"schema_version": 1, "episodes": 1, "name": [1, 2]})(c)),
+    Case("log decompression bomb", "jumpstart-eval", lambda c: _rt_log(c, data=_rt_bomb)),
+    Case("log deep JSON protocol", "jumpstart-eval", lambda c: _rt_log(c, evaluation={"protocol": "[" * 50_000 + "]" * 50_000})),
+    Case("log deep JSON message", "jumpstart-eval", lambda c: _rt_log(c, data=lambda t, d: b"[" * 50_000 + b"]" * 50_000 if t == "/episode" else d)),
+    Case("log references r_random 'abc'", "jumpstart-eval", lambda c: _rt_log(c, references={"r_random": "abc"})),
+    Case("log references r_expert [1]", "jumpstart-eval", lambda c: _rt_log(c, references={"r_expert": [1]})),
+    Case("log forged result protocol_id", "jumpstart-eval", lambda c: _rt_log(c, result={"protocol_id": "p-000000000000"})),
+    Case("log forged result env_id", "jumpstart-eval", lambda c: _rt_log(c, result={"env_id": "Hopper-v4"})),
+    Case("log unknown result key", "jumpstart-eval", lambda c: _rt_log(c, result={"bonus": 1})),
 ]
 
 
@@ -340,3 +357,78 @@ def test_hostile_input_is_one_line_exit_2_and_changes_nothing(case, template, ru
 
 def test_the_table_is_large_enough():
     assert len(CASES) >= 40 and len({c.name for c in CASES}) == len(CASES)
+
+
+# -- red-team findings (eval harness): crafting helpers for the cases at the end of CASES ------
+
+_RT_HONEST: dict[str, bytes] = {}
+
+
+def _rt_dataset(ctx: Ctx, field: str, value) -> list[str]:
+    path = ctx.minari / PENDULUM_META
+    meta = json.loads(path.read_text())
+    meta[field] = value
+    path.write_text(json.dumps(meta))
+    return ["run", f"bc/{CONTINUOUS}/seed-0", "--zoo", str(ctx.zoo), "--episodes", "1",
+            "--mcap", "out.mcap"]  # in the checked cwd: no out.mcap(.incomplete) may be left
+
+
+def _rt_mcap_under_a_file(ctx: Ctx) -> list[str]:
+    (ctx.scratch / "afile").write_text("x")
+    return ["run", f"bc/{DISCRETE}/seed-0", "--zoo", str(ctx.zoo), "--episodes", "1",
+            "--mcap", str(ctx.scratch / "afile" / "x.mcap")]
+
+
+def _rt_protocol_bytes(ctx: Ctx, data: bytes) -> list[str]:
+    path = ctx.scratch / "p.json"
+    path.write_bytes(data)
+    return ["run", f"bc/{DISCRETE}/seed-0", "--zoo", str(ctx.zoo), "--protocol", str(path)]
+
+
+def _rt_bomb(topic: str, data: bytes) -> bytes:
+    from eval_harness.mcap_log import MAX_CHUNK_BYTES
+
+    return b" " * (MAX_CHUNK_BYTES + (1 << 20)) + data if topic == "/episode" else data
+
+
+def _rt_log(ctx: Ctx, *, evaluation=None, references=None, result=None, data=None) -> list[str]:
+    """``audit`` of an honest log (made once) rewritten with fields replaced (result values
+    JSON-encoded) and ``data(topic, bytes)`` applied to every message."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    if "log" not in _RT_HONEST:
+        from eval_harness import Protocol, evaluate
+
+        honest = ctx.scratch / "honest"
+        honest.mkdir()
+        evaluate(f"bc/{DISCRETE}/seed-0", Protocol(episodes=2, num_envs=1), zoo=ctx.zoo,
+                 mcap_path=honest / "log.mcap", references_cache=honest / "refs.json", progress=False)
+        _RT_HONEST["log"] = (honest / "log.mcap").read_bytes()
+    src, dst = ctx.scratch / "honest.mcap", ctx.scratch / "crafted.mcap"
+    src.write_bytes(_RT_HONEST["log"])
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g)
+        w.start()
+        for m in reader.iter_metadata():
+            record = dict(m.metadata)
+            if m.name == "evaluation":
+                record.update(evaluation or {})
+                if references:
+                    record["references"] = json.dumps({**json.loads(record["references"]), **references})
+            if m.name == "result":
+                record.update({k: json.dumps(v) for k, v in (result or {}).items()})
+            w.add_metadata(m.name, record)
+        schemas, channels = {}, {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                          schemas[schema.id])
+            w.add_message(channels[channel.id], log_time=message.log_time, publish_time=message.publish_time,
+                          sequence=message.sequence,
+                          data=message.data if data is None else data(channel.topic, message.data))
+        w.finish()
+    return ["audit", str(dst)]

@@ -361,3 +361,197 @@ def test_a_log_over_the_size_limit_is_refused_before_reading(logged, monkeypatch
     monkeypatch.setattr(mcap_log, "MAX_LOG_BYTES", 1000)
     with pytest.raises(McapFormatError, match="over the 1000-byte limit"):
         audit(path)
+
+
+# --- red-team findings: lying result fields, bombs, deep JSON, mistyped references ------------
+
+
+def _result_meta(**fields):
+    """A ``meta`` editor setting result fields (JSON-encoded)."""
+    def meta(name, record):
+        if name == "result":
+            record = {**record, **{k: json.dumps(v) for k, v in fields.items()}}
+        return record
+    return meta
+
+
+def _raw_rewrite(src, dst, data=None, meta=None, chunk_size=1024 * 1024):
+    """Copy an MCAP file byte-for-byte per message; ``data(topic, i, bytes)`` may replace one."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g, chunk_size=chunk_size)
+        w.start()
+        schemas, channels = {}, {}
+        for m in reader.iter_metadata():
+            record = dict(m.metadata) if meta is None else meta(m.name, dict(m.metadata))
+            w.add_metadata(m.name, record)
+        for i, (schema, channel, message) in enumerate(reader.iter_messages(log_time_order=False)):
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                          schemas[schema.id])
+            body = message.data if data is None else data(channel.topic, i, message.data)
+            w.add_message(channels[channel.id], log_time=message.log_time,
+                          publish_time=message.publish_time, sequence=message.sequence, data=body)
+        w.finish()
+
+
+def test_forged_protocol_id_env_id_and_return_std_fail_naming_each(logged, tmp_path):
+    zoo, path, _ = logged
+    bad = tmp_path / "lying.mcap"
+    _rewrite(path, bad, meta=_result_meta(protocol_id="p-000000000000", env_id="Hopper-v4",
+                                          return_std=12.5))
+    for replay in (False, True):
+        with pytest.raises(AuditError) as ei:
+            audit(bad, replay=replay, zoo=zoo)
+        text = "\n".join(ei.value.problems)
+        assert "result protocol_id" in text and "p-000000000000" in text
+        assert "result env_id" in text and "Hopper-v4" in text
+        assert "return_std 12.5" in text
+
+
+def test_a_result_protocol_other_than_the_logged_one_fails(logged, tmp_path):
+    from eval_harness.protocol import STUDY_PROTOCOL
+
+    zoo, path, _ = logged
+    bad = tmp_path / "study.mcap"
+    study = STUDY_PROTOCOL.to_dict()
+    _rewrite(path, bad, meta=_result_meta(protocol=study, protocol_id=study["id"]))
+    with pytest.raises(AuditError, match=r"result protocol episodes .*log claims 100, recomputed 5"):
+        audit(bad, replay=True, zoo=zoo)
+
+
+def test_replay_compares_every_result_key(logged, tmp_path):
+    zoo, path, _ = logged
+    bad = tmp_path / "sampled.mcap"
+    _rewrite(path, bad, meta=_result_meta(stochastic="sampled: a Gaussian"))
+    audit(bad)  # consistent with itself
+    with pytest.raises(AuditError, match=r"result stochastic: log claims sampled: a Gaussian, "
+                                         r"recomputed \(absent\)"):
+        audit(bad, replay=True, zoo=zoo)
+
+
+def test_unknown_result_keys_and_mistyped_result_fields_are_refused(logged, tmp_path):
+    _, path, _ = logged
+    for name, fields, pattern in (("unknown", {"bonus": 1}, r"unknown keys \['bonus'\]"),
+                                  ("env_id", {"env_id": [1]}, r"result 'env_id' = \[1\] is not a string"),
+                                  ("nan", {"return_std": float("nan")}, r"'return_std' = nan is not a number"),
+                                  ("bigint", {"return_mean": 10**400}, r"'return_mean' = 1000")):
+        bad = tmp_path / f"{name}.mcap"
+        _rewrite(path, bad, meta=_result_meta(**fields))
+        with pytest.raises(McapFormatError, match=pattern):
+            audit(bad)
+
+
+@pytest.mark.parametrize("field,value", [("r_random", "abc"), ("r_expert", [1]),
+                                         ("random_returns", ["x"]), ("minari_ref_min", {}),
+                                         ("random_seeds", [1.5]), ("method", 3)])
+def test_mistyped_references_fields_are_format_errors(logged, tmp_path, field, value):
+    _, path, _ = logged
+    bad = tmp_path / "refs.mcap"
+    _rewrite(path, bad, meta=lambda n, r: (_edit_json(r, "references", lambda d: d.update({field: value}))
+                                          or r) if n == "evaluation" else r)
+    with pytest.raises(McapFormatError, match=rf"references '{field}' = .* is not"):
+        audit(bad)
+
+
+def test_deep_json_anywhere_in_the_log_is_a_format_error(logged, tmp_path):
+    _, path, _ = logged
+    deep = "[" * 50_000 + "]" * 50_000
+    cases = {
+        "protocol": dict(meta=lambda n, r: {**r, "protocol": deep} if n == "evaluation" else r),
+        "result": dict(meta=lambda n, r: {**r, "returns": deep} if n == "result" else r),
+        "message": dict(data=lambda t, i, d: deep.encode() if t == "/episode" else d),
+    }
+    for name, kw in cases.items():
+        bad = tmp_path / f"deep_{name}.mcap"
+        _raw_rewrite(path, bad, **kw)
+        with pytest.raises(McapFormatError, match="nested too deeply"):
+            audit(bad)
+
+
+def test_a_decompression_bomb_is_refused_before_it_is_inflated(logged, tmp_path):
+    """400 MiB of padding compresses to a few KB; reading it must stay small in memory."""
+    import sys
+
+    from eval_harness.mcap_log import MAX_CHUNK_BYTES
+
+    _, path, _ = logged
+    bomb = tmp_path / "bomb.mcap"
+    pad = b" " * (MAX_CHUNK_BYTES + (8 << 20))
+
+    def padded(topic, i, data):
+        return pad + data if topic == "/episode" and i < 3 else data
+
+    _raw_rewrite(path, bomb, data=padded)
+    assert bomb.stat().st_size < 1 << 20
+    # VmHWM: the peak of this process's own memory (ru_maxrss would carry pytest's across exec)
+    code = ("import re, sys\nfrom eval_harness.mcap_log import read_log\n"
+            "try:\n    read_log(sys.argv[1])\nexcept Exception as e:\n    print(type(e).__name__, e)\n"
+            "print(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read())[1])\n")
+    proc = subprocess.run([sys.executable, "-c", code, str(bomb)], capture_output=True, text=True,
+                          timeout=120, cwd=ROOT)
+    lines = proc.stdout.strip().splitlines()
+    assert lines[0].startswith("McapFormatError") and "limit per chunk" in lines[0], proc.stdout + proc.stderr
+    assert int(lines[-1]) < 250_000, f"peak RSS {lines[-1]} KiB"  # one padded message: 136 MiB
+
+
+def test_a_chunk_that_inflates_past_its_declared_size_is_refused(logged, tmp_path):
+    from mcap.reader import make_reader
+
+    _, path, _ = logged
+    copy = tmp_path / "copy.mcap"
+    _raw_rewrite(path, copy)
+    raw = bytearray(copy.read_bytes())
+    with open(copy, "rb") as f:
+        index = make_reader(f).get_summary().chunk_indexes[0]
+    at = index.chunk_start_offset + 1 + 8 + 8 + 8  # opcode, length, start and end times
+    assert int.from_bytes(raw[at:at + 8], "little") == index.uncompressed_size
+    raw[at:at + 8] = (100).to_bytes(8, "little")
+    copy.write_bytes(bytes(raw))
+    with pytest.raises(McapFormatError, match="decompresses to more than 100 bytes"):
+        audit(copy)
+
+
+def test_padded_oversized_and_too_many_messages_are_refused(logged, tmp_path, monkeypatch):
+    from eval_harness import mcap_log
+
+    _, path, _ = logged
+    padded = tmp_path / "padded.mcap"
+    _raw_rewrite(path, padded, data=lambda t, i, d: d + b"    " if t == "/episode" else d)
+    with pytest.raises(McapFormatError, match="padded with whitespace"):
+        audit(padded)
+    monkeypatch.setattr(mcap_log, "MAX_MESSAGE_BYTES", 64)
+    with pytest.raises(McapFormatError, match="over the 64-byte limit per message"):
+        audit(path)
+    monkeypatch.undo()
+    monkeypatch.setattr(mcap_log, "MAX_DECODED_BYTES", 1000)
+    with pytest.raises(McapFormatError, match="decompress to more than 1000 bytes in all"):
+        audit(path)
+
+
+def test_replay_refuses_a_protocol_costlier_than_the_study_unless_allowed(run_dirs, tmp_path):
+    zoo = tmp_path / "zoo"
+    jz.publish([run_dirs[("bc", DISCRETE)]], zoo=zoo)
+    path = tmp_path / "long.mcap"
+    evaluate(PID, Protocol(episodes=2, num_envs=1, max_episode_steps=5000), zoo=zoo,
+             mcap_path=path, progress=False)
+    audit(path)
+    with pytest.raises(AuditError, match=r"max_episode_steps 5000, over the env's own limit"):
+        audit(path, replay=True, zoo=zoo)
+    proc = _cli("audit", path, "--replay", "--zoo", zoo)
+    assert proc.returncode == 2 and "--allow-long" in proc.stderr
+    assert audit(path, replay=True, zoo=zoo, allow_long=True).replayed
+
+
+def test_markup_in_a_logged_policy_id_is_printed_literally(logged, tmp_path):
+    _, path, _ = logged
+    bad = tmp_path / "markup.mcap"
+    _rewrite(path, bad, meta=lambda n, r: {**r, "policy_id": "[/oops]"} if n == "evaluation" else r)
+    proc = _cli("audit", bad)
+    assert proc.returncode == 0, proc.stderr
+    assert "[/oops]" in proc.stdout
