@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pyarrow as pa
 import pytest
-from conftest import CONTINUOUS, DISCRETE, ROOT, artifact_folder, reweighted_run, tree_snapshot
+from conftest import CONTINUOUS, DISCRETE, ROOT, artifact_folder, reweighted_run, run_python, tree_snapshot
 
 import jumpstart_zoo as jz
 from jumpstart_zoo.errors import ArtifactError, IntegrityError, ManifestError, PolicyExists
@@ -134,7 +134,7 @@ def test_malformed_schema_version_is_one_typed_error(zoo):
         jz.list_policies(zoo=zoo)
 
 
-def test_hf_snapshot_link_outside_blobs_is_refused(zoo, tmp_path, monkeypatch):
+def test_hf_snapshot_link_outside_blobs_is_refused(zoo, tmp_path):
     from hf_cache import mirror_zoo
 
     cache = tmp_path / "hf_cache"
@@ -145,9 +145,12 @@ def test_hf_snapshot_link_outside_blobs_is_refused(zoo, tmp_path, monkeypatch):
     secret.write_bytes((zoo / rel).read_bytes())  # same bytes, same size: only the link is wrong
     link.unlink()
     link.symlink_to(secret)
-    monkeypatch.setenv("HF_HUB_CACHE", str(cache))
-    with pytest.raises(ArtifactError, match="outside the snapshot's blobs"):
-        jz.load(PID, zoo="hf://jumpstart/evil")
+    # huggingface_hub reads HF_HUB_CACHE once, at import: load in a fresh interpreter
+    code = (f"import jumpstart_zoo as jz\ntry:\n    jz.load({PID!r}, zoo='hf://jumpstart/evil')\n"
+            "except jz.JumpStartZooError as e:\n    print(type(e).__name__, e)\n")
+    proc = run_python(code, env={"HF_HUB_CACHE": str(cache), "HF_HUB_OFFLINE": "1"})
+    assert proc.stdout.startswith("ArtifactError") and "outside the snapshot's blobs" in proc.stdout, \
+        (proc.stdout, proc.stderr[-2000:])
 
 
 # -- publishing never destroys what it replaces -------------------------------------------------
