@@ -8,8 +8,8 @@ hyperparameter columns). Measures, as medians of repeated runs in one process:
 - load: ``load(<id>)`` of a policy whose files are on local disk (d3rlpy already imported);
 - publish: one more policy into the full zoo (manifest re-read and rewritten under the lock).
 
-Every row lists the files of one real published IQL artifact (copied into the probe's own
-content-addressed folder), so info/load do their full work.
+One row is a real published IQL policy (the probe of info/load, which read, verify and rebuild
+its files; the registry also checks the files agree with the row); the others are synthetic.
 
 Usage: python benchmarks/manifest_scale.py [--rows 162864] [--repeats 7]
 """
@@ -106,17 +106,14 @@ def main() -> None:
         template = jz.info(real_id, zoo=zoo).row
 
         t0 = time.perf_counter()
-        rows = _synthetic_rows(template, args.rows, np.random.default_rng(0))
+        rows = _synthetic_rows(template, args.rows - 1, np.random.default_rng(0))
+        rows.append(template)  # the real policy: info/load read, verify and rebuild its files
         table = rows_to_table(rows)
         build_s = time.perf_counter() - t0
         path = zoo / MANIFEST_RELPATH
         write_manifest_atomic(table, path)
         size_mb = path.stat().st_size / 1e6
-        probe = "iql/antmaze-large-play/trial-42"
-        import shutil
-
-        probe_row = next(r for r in rows if r["policy_id"] == probe)
-        shutil.copytree(zoo / template["artifact_path"], zoo / probe_row["artifact_path"])
+        probe = real_id
 
         open_ms = _median_ms(lambda: jz.Registry(zoo).manifest(), args.repeats)
         reg = jz.Registry(zoo)
