@@ -138,7 +138,18 @@ def study_key(name: str, storage_url: str) -> str:
     return f"{name}@{hashlib.sha256(storage_url.encode()).hexdigest()[:12]}"
 
 
-def _check_trial_owner(zoo: Any, algorithm: str, dataset: str, key: str) -> None:
+def _owns(owner: str | None, row_search: str | None, key: str, search: str, legacy: bool) -> bool:
+    """Whether a trial row belongs to the sweep ``key``.
+
+    Rows of zoos written before the ``study`` column have no owner; a sweep under the default
+    study name (``<algo>/<dataset>/<search>``, the only name those versions used by default)
+    adopts such rows of its own search.
+    """
+    return owner == key or (legacy and owner is None and row_search == search)
+
+
+def _check_trial_owner(zoo: Any, algorithm: str, dataset: str, key: str, search: str,
+                       legacy: bool) -> None:
     """Refuse a sweep whose trial ids another study (or a run outside any sweep) already holds.
 
     Trial ids are unique per zoo.
@@ -156,17 +167,19 @@ def _check_trial_owner(zoo: Any, algorithm: str, dataset: str, key: str) -> None
     mine = pc.and_(pc.equal(table.column("algorithm"), algorithm),
                    pc.equal(table.column("dataset"), dataset))
     trials = table.filter(pc.and_(mine, pc.equal(table.column("selector_kind"), "trial")))
-    for pid, owner in zip(trials.column("policy_id").to_pylist(),
-                          trials.column("study").to_pylist(), strict=True):
-        if owner != key:
-            holder = repr(owner) if owner else "a run outside any sweep"
+    for pid, owner, row_search in zip(trials.column("policy_id").to_pylist(),
+                                      trials.column("study").to_pylist(),
+                                      trials.column("search").to_pylist(), strict=True):
+        if not _owns(owner, row_search, key, search, legacy):
+            holder = (repr(owner) if owner else "a run with no recorded study (published "
+                      "outside a sweep, or by an older version)")
             raise PolicyExists(pid, reg.url, f"its trial ids are taken by {holder}, not study "
                                              f"{key!r}: continue that study (same --search, "
                                              "--storage and study name) or sweep into another zoo")
 
 
 def _settle_stale(study: Any, storage: Any, algorithm: str, dataset: str, zoo: Any,
-                  report: SweepReport, key: str) -> None:
+                  report: SweepReport, key: str, search: str, legacy: bool) -> None:
     """Trials left RUNNING by a killed sweep: complete them from the zoo, or mark them failed."""
     import optuna
 
@@ -177,7 +190,8 @@ def _settle_stale(study: Any, storage: Any, algorithm: str, dataset: str, zoo: A
         pid = f"{algorithm}/{dataset}/trial-{t.number}"
         try:
             row = reg.resolve(pid)
-            score = row["normalized_score"] if row.get("study") == key else None
+            mine = _owns(row.get("study"), row.get("search"), key, search, legacy)
+            score = row["normalized_score"] if mine else None
         except LookupError:
             row, score = None, None
         if row is not None and score is not None:
@@ -260,8 +274,9 @@ def sweep(
                                 direction="maximize", load_if_exists=True)
     report = SweepReport(study_name=name)
     key = study_key(name, url)
-    _check_trial_owner(zoo, algorithm, entry.dataset, key)
-    _settle_stale(study, rdb, algorithm, entry.dataset, zoo, report, key)
+    legacy = study_name is None
+    _check_trial_owner(zoo, algorithm, entry.dataset, key, search, legacy)
+    _settle_stale(study, rdb, algorithm, entry.dataset, zoo, report, key, search, legacy)
     if initial and not study.get_trials(deepcopy=False):
         for params in initial:
             validate(algorithm, entry.action_space, params)
