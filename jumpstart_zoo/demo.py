@@ -179,6 +179,9 @@ def _check_bar(console: Console) -> None:
 def _init_worker() -> None:
     import torch
 
+    from .env_packages import quiet_banners
+
+    quiet_banners()  # a spawned worker imports d3rlpy (and gym's banner) afresh
     torch.set_num_threads(1)
 
 
