@@ -259,6 +259,8 @@ while not os.path.exists(stop) or n < target:
     if n >= 5000:
         break
 print(json.dumps({"reads": n, "errors": errors[:5], "n_errors": len(errors)}))
+sys.stdout.flush()
+os._exit(0)  # skip interpreter teardown: a native thread pool can abort there (SIGABRT) under load
 """
 
 
