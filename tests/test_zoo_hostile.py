@@ -204,6 +204,8 @@ for mod, name in ((os, "replace"), (os, "rename"), (os, "rmdir"), (os, "unlink")
     setattr(mod, name, killing(getattr(mod, name)))
 jz.publish(sys.argv[3], zoo=sys.argv[2], overwrite=True, verify=False)
 print("steps", count[0])
+sys.stdout.flush()
+os._exit(0)  # as _READER: no interpreter teardown after the work is done
 """
 
 
