@@ -33,7 +33,7 @@ from typing import Any
 from .. import search_spaces
 from ..errors import JumpStartZooError
 
-__all__ = ["HyperparameterError", "D3rlpyArgs", "validate", "check_constraints", "to_d3rlpy",
+__all__ = ["HyperparameterError", "D3rlpyArgs", "validate", "check_constraints", "clamp_chunking", "CLAMPS", "to_d3rlpy",
            "RENAMES"]
 
 
@@ -138,24 +138,37 @@ def validate(algorithm: str, action_kind: str, params: Mapping[str, Any]) -> dic
     return out
 
 
-def check_constraints(algorithm: str, params: Mapping[str, Any]) -> None:
-    """Combinations the study's independent ranges allow but no model can run.
+#: (parameter, its bound): the study clamps the first to the second, never rejects.
+CLAMPS: tuple[tuple[str, str], ...] = (("action_horizon", "chunk_size"),
+                                       ("inference_steps", "diffusion_steps"))
 
-    Raises:
-        HyperparameterError: ``action_horizon > chunk_size`` (a chunk cannot be executed for
-            more steps than it has actions) or ``inference_steps > diffusion_steps`` (DDIM cannot
-            take more denoising steps than the schedule has).
+
+def clamp_chunking(params: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, dict[str, int]]]:
+    """Clamp the chunking parameters the way the study did, never resampling.
+
+    ``action_horizon`` becomes ``min(action_horizon, chunk_size)`` and ``inference_steps``
+    ``min(inference_steps, diffusion_steps)`` (``study_settings.md`` §3): a quarter of the
+    study's ACT/VQ-BeT trials and a third of its Diffusion trials sit on those edges, so
+    rejecting or resampling them would change the search distribution.
+
+    Returns:
+        ``(params with the values used, {parameter: {"requested": r, "used": u}}`` for each
+        parameter that was clamped; empty when none was).
     """
-    chunk, horizon = params.get("chunk_size"), params.get("action_horizon")
-    if chunk is not None and horizon is not None and horizon > chunk:
-        raise HyperparameterError("action_horizon", horizon,
-                                  f"must be <= chunk_size ({chunk}) for {algorithm}: a chunk of "
-                                  f"{chunk} actions cannot be executed for {horizon} steps")
-    train_steps, infer = params.get("diffusion_steps"), params.get("inference_steps")
-    if train_steps is not None and infer is not None and infer > train_steps:
-        raise HyperparameterError("inference_steps", infer,
-                                  f"must be <= diffusion_steps ({train_steps}): DDIM samples a "
-                                  "subsequence of the training schedule")
+    out = dict(params)
+    clamped: dict[str, dict[str, int]] = {}
+    for name, bound in CLAMPS:
+        value, limit = out.get(name), out.get(bound)
+        if value is not None and limit is not None and value > limit:
+            clamped[name] = {"requested": int(value), "used": int(limit)}
+            out[name] = limit
+    return out, clamped
+
+
+def check_constraints(algorithm: str, params: Mapping[str, Any]) -> None:
+    """Kept for callers of the old API: the chunking parameters are now clamped, never
+    rejected (:func:`clamp_chunking`), so no combination of in-range values is invalid."""
+    del algorithm, params
 
 
 def to_d3rlpy(algorithm: str, action_kind: str, params: Mapping[str, Any], *,

@@ -7,9 +7,9 @@ failed), and runs trials until ``trials`` have finished. Optuna assigns trial nu
 number is used twice; each finished trial is published as ``<algo>/<dataset>/trial-<number>``
 with its normalized score as the objective. A trial that crashes or diverges is recorded as
 failed in the study and in the manifest (``status="failed"``) and the sweep goes on. A sampled
-configuration that no model can run (``action_horizon > chunk_size``, ``inference_steps >
-diffusion_steps``: the study's ranges are independent) is told to the study as PRUNED, with the
-reason in its ``invalid`` user attribute, and resampled; it does not count as a trial.
+``action_horizon > chunk_size`` or ``inference_steps > diffusion_steps`` (the study's ranges
+are independent) is clamped at training, as the study did, never resampled: the artifact and
+the manifest record the value used (:func:`~.hyperparameters.clamp_chunking`).
 
 ``executor="local"`` runs trials one after another in this process; ``executor="ray"`` runs them
 as Ray Tune trials sampled by ``OptunaSearch`` over the same study (see :mod:`.ray_sweep`).
@@ -25,13 +25,11 @@ from typing import Any
 from .. import catalog, search_spaces
 from ..errors import InvalidOption
 from ..paths import zoo_home
-from .hyperparameters import HyperparameterError, check_constraints, validate
+from .hyperparameters import HyperparameterError, validate
 
 __all__ = ["SweepReport", "default_storage", "open_storage", "run_trial", "suggest", "sweep"]
 
 SEARCHES = ("tpe", "random")
-#: Consecutive sampled configurations that violate a constraint before the sweep gives up.
-MAX_INVALID = 100
 EXECUTORS = ("local", "ray")
 
 
@@ -304,20 +302,11 @@ def sweep(
                 space=DefineByRun(algorithm, entry.action_space),
                 n_trials=trials - n_finished(), job=job, address=ray_address,
                 num_cpus=ray_num_cpus, progress=on_trial)
-        invalid = 0
         while executor == "local" and n_finished() < trials:
             trial = study.ask()
+            # Chunking values past their bound are clamped at training (clamp_chunking), as the
+            # study did; the trial keeps its sampled values and the artifact records the used ones.
             params = suggest(trial, algorithm, entry.action_space)
-            try:
-                check_constraints(algorithm, params)
-            except HyperparameterError as exc:  # e.g. action_horizon > chunk_size: resample
-                trial.set_user_attr("invalid", str(exc))
-                study.tell(trial, state=optuna.trial.TrialState.PRUNED)
-                invalid += 1
-                if invalid > MAX_INVALID:
-                    raise
-                continue
-            invalid = 0
             pid = f"{algorithm}/{entry.dataset}/trial-{trial.number}"
             try:
                 score = run_trial(algorithm, entry.dataset, params, trial.number, steps=steps,
