@@ -27,7 +27,7 @@ import json
 from typing import Any
 
 from ._resources import manifests_dir
-from .errors import UnknownAlgorithm
+from .errors import ManifestError, UnknownAlgorithm
 
 __all__ = ["MODEL_PRESETS", "algorithms", "load", "schedule", "model_preset", "atari_epochs"]
 
@@ -50,14 +50,14 @@ def algorithms() -> list[str]:
     return sorted(p.stem for p in _folder().glob("*.json"))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load(algorithm: str) -> dict[str, Any]:
-    """The study configuration of ``algorithm`` (validated; a fresh dict per call is not made,
-    so do not mutate it).
+    """The study configuration of ``algorithm``, validated (cached: do not mutate it).
 
     Raises:
         UnknownAlgorithm: no file for ``algorithm``.
-        ValueError: the file is malformed (unknown key, wrong algorithm, bad schedule).
+        ManifestError: the file is malformed (over 1 MiB, not JSON, unknown key, wrong
+            algorithm, bad schedule or batch size).
     """
     valid = algorithms()
     if algorithm not in valid:
@@ -65,20 +65,23 @@ def load(algorithm: str) -> dict[str, Any]:
     path = _folder() / f"{algorithm}.json"
     raw = path.read_bytes()
     if len(raw) > _MAX_BYTES:
-        raise ValueError(f"{path}: {len(raw)} bytes, over the {_MAX_BYTES}-byte cap")
-    doc = json.loads(raw)
+        raise ManifestError(f"{path}: {len(raw)} bytes, over the {_MAX_BYTES}-byte cap")
+    try:
+        doc = json.loads(raw)
+    except ValueError as exc:
+        raise ManifestError(f"{path}: not JSON ({exc})") from None
     if not isinstance(doc, dict) or doc.get("schema_version") != 1 or doc.get("algorithm") != algorithm:
-        raise ValueError(f"{path}: not a schema_version 1 study configuration of {algorithm!r}")
+        raise ManifestError(f"{path}: not a schema_version 1 study configuration of {algorithm!r}")
     unknown = sorted(set(doc) - _KEYS)
     if unknown:
-        raise ValueError(f"{path}: unknown key(s) {unknown}; valid: {sorted(_KEYS)}")
+        raise ManifestError(f"{path}: unknown key(s) {unknown}; valid: {sorted(_KEYS)}")
     from .train.schedules import SCHEDULE_KINDS
 
     kind = doc.get("schedule", {}).get("kind", "constant")
     if kind not in SCHEDULE_KINDS:
-        raise ValueError(f"{path}: schedule kind {kind!r}; valid: {list(SCHEDULE_KINDS)}")
+        raise ManifestError(f"{path}: schedule kind {kind!r}; valid: {list(SCHEDULE_KINDS)}")
     if not isinstance(doc.get("batch_size"), int) or doc["batch_size"] < 1:
-        raise ValueError(f"{path}: batch_size must be a positive integer")
+        raise ManifestError(f"{path}: batch_size must be a positive integer")
     return doc
 
 
@@ -121,5 +124,5 @@ def atari_epochs(algorithm: str, transitions: int) -> int | None:
     if rule is None:
         return None
     if rule != "int(15000*256/transitions)":
-        raise ValueError(f"unknown atari_epochs rule {rule!r} for {algorithm}")
+        raise ManifestError(f"unknown atari_epochs rule {rule!r} for {algorithm}")
     return max(1, int(15000 * 256 / max(int(transitions), 1)))

@@ -44,8 +44,8 @@ def test_every_parameter_reaches_the_model(algorithm, kind):
             if name == "weight_decay":  # decoupled (AdamW), not Adam's coupled L2
                 assert isinstance(optim, torch.optim.AdamW)
                 decays = {g["weight_decay"] for g in optim.param_groups}
-                # DT (GPTAdamW) exempts biases, norms and embeddings: a second group at 0.
-                assert decays == ({value, 0.0} if algorithm == "dt" else {value})
+                # the study's AdamW decays every parameter (DT too: not GPTAdamW's groups)
+                assert decays == {value}
         elif where == "encoder_factory":
             linear = [m for mod in mods.values() for m in mod.modules() if isinstance(m, torch.nn.Linear)]
             drops = [m.p for mod in mods.values() for m in mod.modules() if isinstance(m, torch.nn.Dropout)]

@@ -219,13 +219,22 @@ def import_cmd(
         console.print("ignored tables: " + ", ".join(report.ignored_tables), markup=False)
 
 
-def _fixed(batch_size: int | None, model: str | None) -> dict[str, Any] | None:
-    """The run's fixed settings from ``--batch-size`` and ``--model``."""
-    from ..errors import InvalidOption
+def _fixed(batch_size: int | None, model: str | None,
+           schedule: str | None = None) -> dict[str, Any] | None:
+    """The run's fixed settings from ``--batch-size``, ``--model`` and ``--schedule``.
 
-    if model is not None and model not in ("default", "small"):
-        raise InvalidOption("--model", model, ["default", "small"])
-    out = {k: v for k, v in (("batch_size", batch_size), ("model", model)) if v}
+    Unset options keep the study's settings (``manifests/study/<algorithm>.json``).
+    """
+    from ..errors import InvalidOption
+    from ..study_config import MODEL_PRESETS
+    from ..train.schedules import SCHEDULE_KINDS
+
+    if model is not None and model not in MODEL_PRESETS:
+        raise InvalidOption("--model", model, list(MODEL_PRESETS))
+    if schedule is not None and schedule not in SCHEDULE_KINDS:
+        raise InvalidOption("--schedule", schedule, list(SCHEDULE_KINDS))
+    out = {k: v for k, v in (("batch_size", batch_size), ("model", model), ("schedule", schedule))
+           if v}
     return out or None
 
 
@@ -269,7 +278,12 @@ def train_cmd(
     epochs: Annotated[int | None, typer.Option("--epochs")] = None,
     batch_size: Annotated[int | None, typer.Option("--batch-size")] = None,
     model: Annotated[str | None, typer.Option("--model", help="ACT/VQ-BeT/Diffusion model size: "
-                                              "default (LeRobot's) | small (CPU)")] = None,
+                                              "study (default, the study's) | lerobot | small "
+                                              "(CPU demo)")] = None,
+    schedule: Annotated[str | None, typer.Option("--schedule", help="LR schedule: the study "
+                                                 "file's (default) | warmup-cosine | "
+                                                 "study-chained (the study's chained "
+                                                 "scheduler) | constant")] = None,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     trial: Annotated[int | None, typer.Option("--trial", help="Publish as trial-<n> (default: "
                                               "seed-<seed>).")] = None,
@@ -287,7 +301,7 @@ def train_cmd(
     from ..train.pipeline import train_and_publish
 
     params = _load_params(config, trial_params, algorithm)
-    kwargs = _fixed(batch_size, model)
+    kwargs = _fixed(batch_size, model, schedule)
     pid, evaluation = train_and_publish(
         algorithm, dataset, hyperparameters=params, d3rlpy_kwargs=kwargs, steps=steps,
         epochs=epochs, seed=seed, trial=trial, protocol=protocol, evaluate=not no_eval, zoo=zoo,
@@ -317,7 +331,12 @@ def sweep_cmd(
     epochs: Annotated[int | None, typer.Option("--epochs")] = None,
     batch_size: Annotated[int | None, typer.Option("--batch-size")] = None,
     model: Annotated[str | None, typer.Option("--model", help="ACT/VQ-BeT/Diffusion model size: "
-                                              "default (LeRobot's) | small (CPU)")] = None,
+                                              "study (default, the study's) | lerobot | small "
+                                              "(CPU demo)")] = None,
+    schedule: Annotated[str | None, typer.Option("--schedule", help="LR schedule: the study "
+                                                 "file's (default) | warmup-cosine | "
+                                                 "study-chained (the study's chained "
+                                                 "scheduler) | constant")] = None,
     protocol: Annotated[str | None, typer.Option("--protocol")] = None,
     zoo: Annotated[str | None, typer.Option("--zoo", "-z")] = None,
     as_json: JsonOpt = False,
@@ -331,7 +350,7 @@ def sweep_cmd(
     report = sweep(algorithm, dataset, trials=trials, search=search, seed=seed, storage=storage,
                    executor=executor, ray_address=ray_address, ray_num_cpus=ray_cpus,
                    steps=steps, epochs=epochs,
-                   d3rlpy_kwargs=_fixed(batch_size, model),
+                   d3rlpy_kwargs=_fixed(batch_size, model, schedule),
                    protocol=protocol, zoo=zoo, progress=not as_json)
     doc = {"study": report.study_name, "completed": report.completed, "failed": report.failed,
            "recovered": report.recovered, "best": report.best}

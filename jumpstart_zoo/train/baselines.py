@@ -95,7 +95,8 @@ def baseline(target: str, zoo: Any = None) -> dict[str, Any]:
     scores = [r["normalized_score"] for r in seeds if r["normalized_score"] is not None]
     study, fixed = _split(pid.algorithm, catalog.get(pid.dataset).action_space,
                           json.loads(p95["hyperparameters"]))
-    extra = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in fixed.items() if k == "batch_size")
+    extra = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in fixed.items()
+                     if k in ("batch_size", "model", "schedule") and isinstance(v, (int, str)))
     return {
         "baseline": f"{pid.algorithm}/{pid.dataset}/p95",
         "policy_id": p95["policy_id"],

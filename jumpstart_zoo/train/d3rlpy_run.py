@@ -25,7 +25,8 @@ from ..datasets.minari_io import content_sha256, episode_returns, load_dataset
 from ..preprocessing import default_recipe
 from .hyperparameters import to_d3rlpy, validate
 
-__all__ = ["TrainedRun", "quiet_d3rlpy", "make_d3rlpy_config", "train", "export_run"]
+__all__ = ["TrainedRun", "quiet_d3rlpy", "d3rlpy_config_class", "make_d3rlpy_config", "RUN_SETTINGS", "train",
+           "export_run"]
 
 
 @dataclass
@@ -72,16 +73,10 @@ def quiet_d3rlpy() -> None:
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
 
 
-def make_d3rlpy_config(algorithm: str, action_kind: str, kwargs: dict[str, Any] | None = None) -> Any:
-    """The d3rlpy config object implementing a study algorithm, from config keyword arguments.
-
-    Raises:
-        UnknownAlgorithm: no d3rlpy variant for (algorithm, action kind).
-        TypeError: a keyword is not a field of that d3rlpy config.
-    """
+def d3rlpy_config_class(config_type: str) -> Any:
+    """The d3rlpy config class of a d3rlpy config type name (``"iql"``, ``"discrete_bc"``, ...)."""
     import d3rlpy
 
-    ctype = d3rlpy_config_type(algorithm, action_kind)
     classes = {
         "bc": d3rlpy.algos.BCConfig, "bcq": d3rlpy.algos.BCQConfig, "cql": d3rlpy.algos.CQLConfig,
         "decision_transformer": d3rlpy.algos.DecisionTransformerConfig,
@@ -90,7 +85,21 @@ def make_d3rlpy_config(algorithm: str, action_kind: str, kwargs: dict[str, Any] 
         "discrete_cql": d3rlpy.algos.DiscreteCQLConfig,
         "discrete_decision_transformer": d3rlpy.algos.DiscreteDecisionTransformerConfig,
     }
-    return classes[ctype](**(kwargs or {}))
+    return classes[config_type]
+
+
+def make_d3rlpy_config(algorithm: str, action_kind: str, kwargs: dict[str, Any] | None = None) -> Any:
+    """The d3rlpy config object implementing a study algorithm, from config keyword arguments.
+
+    Raises:
+        UnknownAlgorithm: no d3rlpy variant for (algorithm, action kind).
+        TypeError: a keyword is not a field of that d3rlpy config.
+    """
+    return d3rlpy_config_class(d3rlpy_config_type(algorithm, action_kind))(**(kwargs or {}))
+
+
+#: Fixed settings of a run that are not d3rlpy config fields.
+RUN_SETTINGS = ("schedule",)
 
 
 def train(
@@ -136,22 +145,29 @@ def train(
     if train_percentile is not None and algorithm != "bcp":
         raise ValueError(f"train_percentile is a BCP hyperparameter, not {algorithm}'s")
     study = validate(algorithm, entry.action_space, hyperparameters or {})
+    fixed = dict(d3rlpy_kwargs or {})
+    schedule = fixed.pop("schedule", None)
     quiet_d3rlpy()
     minari_ds = load_dataset(entry.dataset)
     recipe = default_recipe(entry.domain, minari_ds.observation_space)
     image = len(recipe.observation_shape(minari_ds.observation_space.sample())) == 3
     returns = episode_returns(minari_ds)
     mapped = to_d3rlpy(algorithm, entry.action_space, study, image_observations=image,
-                       max_abs_return=float(np.abs(returns).max()) if returns.size else None)
-    clash = sorted(set(mapped.kwargs) & set(d3rlpy_kwargs or {}))
+                       max_abs_return=float(np.abs(returns).max()) if returns.size else None,
+                       n_steps=n_steps, atari=entry.domain == "Atari", episode_returns=returns,
+                       schedule=schedule)
+    searched_fields = {mapped.mapped[k] for k in study if k in mapped.mapped}
+    clash = sorted(searched_fields & set(fixed))
     if clash:
         raise ValueError(f"{clash} set both by hyperparameters and by d3rlpy_kwargs")
-    config = make_d3rlpy_config(algorithm, entry.action_space, {**mapped.kwargs, **(d3rlpy_kwargs or {})})
+    fixed.setdefault("batch_size", mapped.batch_size)
+    config = make_d3rlpy_config(algorithm, entry.action_space, {**mapped.kwargs, **fixed})
     if mapped.train_percentile is not None:
         train_percentile = mapped.train_percentile
-    hyperparameters = {**study, **{k: v for k, v in (d3rlpy_kwargs or {}).items()
-                                   if isinstance(v, (int, float, str, bool))}}
-    extra: dict[str, Any] = {}
+    hyperparameters = {**study, **{k: v for k, v in fixed.items()
+                                   if isinstance(v, (int, float, str, bool))},
+                       "schedule": mapped.study["schedule"]["kind"]}
+    extra: dict[str, Any] = {"study_settings": mapped.study}
     indices = None
     if algorithm == "bcp":
         pct = 0.0 if train_percentile is None else float(train_percentile)

@@ -4,16 +4,18 @@ Every parameter of the study's search spaces (``manifests/search_spaces.json``) 
 
 - plain fields are renamed onto the d3rlpy config (``expectile`` → ``IQLConfig.expectile``,
   discrete BC's ``regularization`` → ``DiscreteBCConfig.beta``, ...);
-- ``weight_decay`` and ``grad_clip`` build the optimizer factory: decoupled weight decay,
-  ``AdamWFactory(weight_decay=..., clip_grad_norm=...)`` (DT: ``GPTAdamWFactory``, d3rlpy's DT
-  default, which exempts biases, norms and embeddings). Not Adam's coupled L2: with Adam the
+- ``weight_decay`` and ``grad_clip`` set every optimizer the study configured (AdamW, decoupled
+  weight decay on all parameters, as the study's ``get_optimizer_factory``; DT too, where
+  d3rlpy's own default would exempt biases and norms). Not Adam's coupled L2: with Adam the
   L2 term is divided by the gradient's running RMS, so even the range's bottom, 1e-4, shrinks
   weights whose loss gradient is small at about the learning rate per step; BC on the demo's
   InvertedPendulum data fell from 1.0 to 0.15 with coupled ``weight_decay=1e-4``;
-- ``hidden_units`` and ``dropout`` build the encoder factory (``VectorEncoderFactory`` with
-  ``[h, h]`` for BC/BCP and ``[h, h, h]`` for DT — DT's transformer width is the encoder's
-  output size —, or ``PixelEncoderFactory(feature_size=h)`` on image observations); DT's
-  ``dropout`` sets its attention, residual and embedding dropout;
+- ``hidden_units`` and ``dropout`` set the encoders' width and dropout (``[h, h]`` for BC/BCP,
+  ``[h, h, h]`` for DT — DT's transformer width is the encoder's output size —, or the Nature
+  CNN with ``feature_size=h`` on image observations); DT's ``dropout`` sets its attention,
+  residual and embedding dropout;
+- everything the study fixed (value networks 256×3, schedules, scalers, ...) comes from
+  ``manifests/study/<algorithm>.json`` through :mod:`.study_settings`;
 - DT's ``reward_scale`` ∈ {0, 1} is a switch, not a factor (a factor 0 would erase the
   returns-to-go DT conditions on): 0 = raw rewards, 1 = rewards and returns-to-go scaled by
   ``MultiplyRewardScaler(1 / max |episode return|)`` of the training data (stored, fitted, in
@@ -33,8 +35,8 @@ from typing import Any
 from .. import search_spaces
 from ..errors import JumpStartZooError
 
-__all__ = ["HyperparameterError", "D3rlpyArgs", "validate", "check_constraints", "clamp_chunking", "CLAMPS", "to_d3rlpy",
-           "RENAMES"]
+__all__ = ["HyperparameterError", "D3rlpyArgs", "validate", "check_constraints", "clamp_chunking",
+           "CLAMPS", "to_d3rlpy", "RENAMES"]
 
 
 class HyperparameterError(JumpStartZooError, ValueError):
@@ -91,11 +93,15 @@ class D3rlpyArgs:
         kwargs: keyword arguments of the d3rlpy config.
         train_percentile: BCP's trajectory filter (None for other algorithms).
         mapped: ``{study parameter: where it went}`` (for provenance and tests).
+        study: the study's fixed settings applied (provenance ``study_settings``).
+        batch_size: the study's batch size for the algorithm (a run's ``batch_size`` wins).
     """
 
     kwargs: dict[str, Any] = field(default_factory=dict)
     train_percentile: float | None = None
     mapped: dict[str, str] = field(default_factory=dict)
+    study: dict[str, Any] = field(default_factory=dict)
+    batch_size: int = 256
 
 
 def _check_value(p: dict[str, Any], value: Any) -> Any:
@@ -166,14 +172,23 @@ def clamp_chunking(params: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str,
 
 
 def check_constraints(algorithm: str, params: Mapping[str, Any]) -> None:
-    """Kept for callers of the old API: the chunking parameters are now clamped, never
-    rejected (:func:`clamp_chunking`), so no combination of in-range values is invalid."""
+    """Kept for callers of the old API; checks nothing.
+
+    The chunking parameters are now clamped, never rejected (:func:`clamp_chunking`), so no
+    combination of in-range values is invalid.
+    """
     del algorithm, params
 
 
 def to_d3rlpy(algorithm: str, action_kind: str, params: Mapping[str, Any], *,
-              image_observations: bool = False, max_abs_return: float | None = None) -> D3rlpyArgs:
+              image_observations: bool = False, max_abs_return: float | None = None,
+              n_steps: int = 1, atari: bool = False, episode_returns: Any = None,
+              schedule: str | None = None) -> D3rlpyArgs:
     """Map a validated configuration onto d3rlpy config arguments (see module docstring).
+
+    The study's fixed settings (``manifests/study/<algorithm>.json``: optimizers, LR schedule,
+    encoders, fixed fields, reward and observation scaling) come first
+    (:func:`~.study_settings.study_settings`); the searched values are mapped over them.
 
     Args:
         algorithm: study algorithm.
@@ -182,39 +197,40 @@ def to_d3rlpy(algorithm: str, action_kind: str, params: Mapping[str, Any], *,
         image_observations: build a pixel encoder instead of an MLP.
         max_abs_return: the training data's largest |episode return|, for DT's
             ``reward_scale=1`` (None or 0: no scaling).
+        n_steps: the run's gradient steps (the LR schedule's length).
+        atari: an Atari dataset (DT's warmup is 100 steps there).
+        episode_returns: ``(n_episodes,)`` training returns, for the study's reward scaling.
+        schedule: override the file's LR schedule kind.
 
     Raises:
         HyperparameterError, UnknownAlgorithm: as :func:`validate`.
+        InvalidOption: an unknown schedule.
     """
-    from d3rlpy.models.encoders import PixelEncoderFactory, VectorEncoderFactory
-    from d3rlpy.optimizers import AdamWFactory, GPTAdamWFactory
     from d3rlpy.preprocessing import MultiplyRewardScaler
+
+    from ..backends.d3rlpy_backend import d3rlpy_config_type
+    from .d3rlpy_run import d3rlpy_config_class
+    from .study_settings import study_settings
 
     clean = validate(algorithm, action_kind, params)
     renames = RENAMES.get((algorithm, action_kind), {})
     args = D3rlpyArgs()
+    cls = d3rlpy_config_class(d3rlpy_config_type(algorithm, action_kind))
+    fixed = study_settings(algorithm, action_kind, clean, config_cls=cls, n_steps=n_steps,
+                           image_observations=image_observations, atari=atari,
+                           episode_returns=episode_returns, schedule=schedule)
+    args.kwargs.update(fixed.kwargs)
+    args.study = fixed.record
+    args.batch_size = fixed.batch_size
     for name, value in clean.items():
         if name in renames:
             args.kwargs[renames[name]] = value
             args.mapped[name] = renames[name]
         elif name not in _COMPOSITE:  # pragma: no cover - guarded by test_every_parameter_is_mapped
             raise HyperparameterError(name, value, f"no mapping for {algorithm} yet")
-    if "weight_decay" in clean or "grad_clip" in clean:
-        factory = GPTAdamWFactory if algorithm == "dt" else AdamWFactory
-        args.kwargs["optim_factory"] = factory(weight_decay=clean.get("weight_decay", 0.0),
-                                               clip_grad_norm=clean.get("grad_clip"))
-        args.mapped.update({k: "optim_factory" for k in ("weight_decay", "grad_clip") if k in clean})
-    if "hidden_units" in clean or ("dropout" in clean and algorithm != "dt"):
-        width = clean.get("hidden_units", 256)
-        dropout = None if algorithm == "dt" else clean.get("dropout")
-        if image_observations:
-            enc = PixelEncoderFactory(feature_size=width, dropout_rate=dropout)
-        else:
-            layers = 3 if algorithm == "dt" else 2
-            enc = VectorEncoderFactory(hidden_units=[width] * layers, dropout_rate=dropout)
-        args.kwargs["encoder_factory"] = enc
-        args.mapped.update({k: "encoder_factory" for k in ("hidden_units", "dropout")
-                            if k in clean and not (k == "dropout" and algorithm == "dt")})
+    args.mapped.update({k: "optim_factory" for k in ("weight_decay", "grad_clip") if k in clean})
+    args.mapped.update({k: "encoder_factory" for k in ("hidden_units", "dropout")
+                        if k in clean and not (k == "dropout" and algorithm == "dt")})
     if algorithm == "dt" and "dropout" in clean:
         for f in ("attn_dropout", "resid_dropout", "embed_dropout"):
             args.kwargs[f] = clean["dropout"]

@@ -2,8 +2,8 @@
 
 Budgets default to the study's (``manifests/search_spaces.json``): value-based algorithms run
 500k gradient steps on continuous data and 250k on discrete data; BC, BCP and DT run 50 epochs
-(epochs × transitions / batch size gradient steps). ``steps``/``epochs`` shrink them and the
-manifest records what actually ran.
+(epochs × transitions / batch size gradient steps), on Atari ``int(15000·256/N)`` epochs.
+``steps``/``epochs`` shrink them and the manifest records what actually ran.
 
 Evaluation goes through an *evaluator plugin* found by entry point (group
 ``jumpstart_zoo.evaluators``): the evaluation harness registers one, so this package never
@@ -47,8 +47,13 @@ class Budget:
 
 
 def budget_for(algorithm: str, action_kind: str, transitions: int, batch_size: int, *,
-               steps: int | None = None, epochs: int | None = None) -> Budget:
+               steps: int | None = None, epochs: int | None = None,
+               atari: bool = False) -> Budget:
     """The study's budget for an algorithm, or the override.
+
+    On Atari (``atari``), BC, BCP and DT run the study's ``int(15000·256/N)`` epochs of
+    ``ceil(N/batch)`` steps, about 15,000 gradient steps whatever the dataset's size ``N``
+    (``manifests/study/<algorithm>.json`` ``atari_epochs``); elsewhere their 50 epochs.
 
     Raises:
         ValueError: both ``steps`` and ``epochs``, or a non-positive override.
@@ -62,6 +67,13 @@ def budget_for(algorithm: str, action_kind: str, transitions: int, batch_size: i
     study = search_spaces.load()["budgets"][action_kind].get(algorithm, {})
     if steps is not None:
         return Budget(steps, None, per_epoch)
+    if epochs is None and atari and "epochs" in study:
+        from .. import study_config
+
+        rule = study_config.atari_epochs(algorithm, transitions) \
+            if algorithm in study_config.algorithms() else None
+        if rule is not None:
+            return Budget(rule * per_epoch, rule, per_epoch)
     if epochs is not None or "epochs" in study:
         n = epochs if epochs is not None else int(study["epochs"])
         return Budget(n * per_epoch, n, per_epoch)
@@ -156,12 +168,15 @@ def train_and_publish(
     from .d3rlpy_run import export_run
 
     entry = catalog.get(dataset)
-    batch_size = int((d3rlpy_kwargs or {}).get("batch_size", 256))
+    from .. import study_config
     from ..datasets.minari_io import load_dataset
 
+    default_batch = (study_config.load(algorithm)["batch_size"]
+                     if algorithm in study_config.algorithms() else 256)
+    batch_size = int((d3rlpy_kwargs or {}).get("batch_size", default_batch))
     transitions = int(load_dataset(entry.dataset).total_steps)
     budget = budget_for(algorithm, entry.action_space, transitions, batch_size, steps=steps,
-                        epochs=epochs)
+                        epochs=epochs, atari=entry.domain == "Atari")
     run = train_run(algorithm, entry.dataset, n_steps=budget.gradient_steps, seed=seed,
                     d3rlpy_kwargs=d3rlpy_kwargs, hyperparameters=hyperparameters,
                     show_progress=show_progress)
