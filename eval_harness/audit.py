@@ -32,6 +32,7 @@ import numpy as np
 from .errors import AuditError
 from .mcap_log import LoggedRun, read_log
 from .protocol import STUDY_PROTOCOL, Protocol
+from .references import References
 
 __all__ = ["AuditReport", "audit", "ARTIFACT_NAMES"]
 
@@ -145,23 +146,62 @@ def _check_claimed_ids(log: LoggedRun, claimed: dict[str, Any], protocol_doc: di
     return problems
 
 
+def _check_selection(log: LoggedRun, claimed: dict[str, Any], protocol: Protocol) -> list[str]:
+    """The result's episodes against the protocol's selection rule and seeds.
+
+    ``seeded-fixed``: episodes ``0..n-1`` and nothing else logged. ``first-to-finish``: the
+    result's episodes are the first ``n`` boundary records in log order; every other logged
+    episode is listed as discarded and none of them ended.
+    """
+    problems: list[str] = []
+    returns, seeds = claimed["returns"], claimed["seeds"]
+    ids = claimed.get("episode_ids", list(range(len(returns))))
+    if len(set(ids)) != len(ids):
+        problems.append("result episode_ids repeat an episode")
+    discarded = claimed.get("discarded_episodes", [])
+    if protocol.episode_selection == "seeded-fixed":
+        if ids != list(range(len(returns))) or discarded:
+            problems.append("a seeded-fixed result must hold episodes 0..n-1 and discard none")
+    else:
+        finished = list(log.episodes)
+        if ids != finished[:len(ids)] or len(finished) != len(ids):
+            problems.append(f"first-to-finish: the result's episodes {ids[:10]} are not the "
+                            f"episodes in the order the log records them finishing "
+                            f"{finished[:10]}")
+        if set(discarded) & set(ids):
+            problems.append("first-to-finish: an episode is both in the result and discarded")
+        for i in discarded:
+            steps = log.steps.get(i, [])
+            if steps and (steps[-1]["terminated"] or steps[-1]["truncated"]):
+                problems.append(f"episode {i}: discarded as still running, but its last logged "
+                                "step ends it")
+    extra = sorted(set(log.steps) - set(ids) - set(discarded))
+    if extra:
+        problems.append(f"episodes {extra} are logged but not in the result")
+    base = protocol.seed if protocol.seed is not None else claimed.get("base_seed")
+    if base is None:
+        problems.append("the protocol is unseeded (seed null) but the result records no base_seed")
+    elif protocol.seed is not None and claimed.get("base_seed", base) != base:
+        problems.append(f"result base_seed {claimed['base_seed']} is not the protocol's seed {base}")
+    elif seeds != [base + i for i in ids]:
+        problems.append("episode seeds are not the base seed + the episode index")
+    return problems
+
+
 def _check_log(log: LoggedRun) -> list[str]:
     """Consistency of the log with itself (see the module docstring: not a proof)."""
     problems: list[str] = []
     claimed = log.result
     returns, lengths, seeds = claimed["returns"], claimed["lengths"], claimed["seeds"]
-    for i, claimed_return in enumerate(returns):
-        problems += _check_episode(log, i, claimed_return, lengths[i], seeds[i])
-    extra = sorted(set(log.steps) - set(range(len(returns))))
-    if extra:
-        problems.append(f"episodes {extra} are logged but not in the result")
+    ids = claimed.get("episode_ids", list(range(len(returns))))
+    for k, claimed_return in enumerate(returns):
+        problems += _check_episode(log, ids[k], claimed_return, lengths[k], seeds[k])
     protocol_doc = log.evaluation_json("protocol")
     protocol = Protocol.from_dict(protocol_doc, "log")
     problems += _check_claimed_ids(log, claimed, protocol_doc, protocol)
     if len(returns) != protocol.episodes:
         problems.append(f"the result has {len(returns)} episodes, the protocol {protocol.episodes}")
-    if seeds != [protocol.seed + i for i in range(len(seeds))]:
-        problems.append("episode seeds are not protocol.seed + i")
+    problems += _check_selection(log, claimed, protocol)
     problems += _check_references(log, claimed)
     if returns:
         mean = sum(returns) / len(returns)
@@ -234,8 +274,9 @@ def _compare_records(log: LoggedRun, again: LoggedRun, provenance: dict[str, Any
     if refs is None:
         problems.append("references: the log has no references record to compare")
         refs = {}
-    for key in ("r_random", "r_expert", "random_seeds", "random_returns", "method"):
-        if refs.get(key) != fresh[key]:
+    for key in ("r_random", "r_expert", "random_seeds", "random_returns", "method",
+                "expert_reference", "r_expert_dataset_mean"):
+        if refs.get(key, References.__dataclass_fields__[key].default) != fresh.get(key):
             problems.append(_differs(key if key.startswith("r_") else f"references {key}",
                                      refs.get(key), fresh[key]))
     return problems
@@ -295,8 +336,9 @@ def _compare_result(claimed: dict[str, Any], redone: dict[str, Any]) -> list[str
 def _replay_cost(log: LoggedRun, protocol: Protocol) -> list[str]:
     """Refuse a replay costlier than the study's (the log's protocol picks what replay runs).
 
-    More than the study's episode count, or a time limit above the env's own (``allow_long``
-    lifts this).
+    More than the study's episode count, or a time limit (``max_episode_steps`` or the env
+    family's ``time_limits`` entry) above both the env's own and the study protocol's for that
+    family (``allow_long`` lifts this).
     """
     from .envs import env_info
 
@@ -305,14 +347,19 @@ def _replay_cost(log: LoggedRun, protocol: Protocol) -> list[str]:
         problems.append(f"the log's protocol asks replay to run {protocol.episodes} episodes, over "
                         f"the study's {STUDY_PROTOCOL.episodes}; pass allow_long (--allow-long) "
                         "to replay it anyway")
-    if protocol.max_episode_steps is not None:
-        own = env_info(log.evaluation["dataset"],
-                       dataclasses.replace(protocol, max_episode_steps=None)).max_episode_steps
-        limit = own or MAX_REPLAY_EPISODE_STEPS
-        if protocol.max_episode_steps > limit:
-            problems.append(f"the log's protocol sets max_episode_steps {protocol.max_episode_steps},"
-                            f" over the env's own limit {limit}; pass allow_long (--allow-long) to "
-                            "replay it anyway")
+    if protocol.max_episode_steps is not None or protocol.time_limits:
+        dataset = log.evaluation["dataset"]
+        asked = env_info(dataset, protocol).max_episode_steps
+        own = env_info(dataset, dataclasses.replace(protocol, max_episode_steps=None,
+                                                    time_limits={})).max_episode_steps
+        domain = env_info(dataset, protocol).domain
+        limit = max(own or MAX_REPLAY_EPISODE_STEPS, STUDY_PROTOCOL.time_limits.get(domain, 0))
+        if asked is not None and asked > limit:
+            field = ("max_episode_steps" if protocol.max_episode_steps is not None
+                     else f"time_limits.{domain}")
+            problems.append(f"the log's protocol sets {field} {asked}, over the env's own limit "
+                            f"{limit} (or the study's for {domain}); pass allow_long "
+                            "(--allow-long) to replay it anyway")
     return problems
 
 
@@ -332,7 +379,8 @@ def _replay(log: LoggedRun, zoo: Any, path: str, allow_long: bool = False) -> li
         try:
             # an empty references cache: the references are recomputed, never read back
             result = evaluate(pid, protocol, zoo=zoo, mcap_path=Path(tmp) / "replay.mcap",
-                              references_cache=Path(tmp) / "references.json", progress=False)
+                              references_cache=Path(tmp) / "references.json", progress=False,
+                              base_seed=log.result.get("base_seed"))
         except IntegrityError as exc:
             return problems + [f"file {Path(exc.path).name} was modified since publication: {exc}"]
         again = read_log(str(result.mcap_path))

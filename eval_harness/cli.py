@@ -4,6 +4,10 @@ Examples:
     jumpstart-eval run iql/antmaze-large-play/trial-42 --episodes 100 --mcap out.mcap
     jumpstart-eval audit out.mcap --replay
     jumpstart-eval batch --filter algorithm=iql --protocol jumpstart-study --zoo ./zoo
+    jumpstart-eval batch --protocol jumpstart-study-legacy --zoo ./zoo
+
+Library-version mismatches and spec fills are logged as one warning line each, once per
+process, and recorded in the result (``--json``: ``requirement_mismatches``, ``spec_fills``).
 """
 
 from __future__ import annotations
@@ -118,15 +122,19 @@ def run_cmd(
     score = "—" if result.normalized_score is None else f"{result.normalized_score:.4f}"
     console.print(f"[bold]{escape(str(result.policy_id))}[/bold] on {escape(result.env_id)} under "
                   f"{result.protocol_id}")
-    console.print(f"  episodes {len(result.returns)}  return {result.return_mean:.2f} ± "
-                  f"{result.return_std:.2f}  normalized {score}  (R_random {result.r_random:.2f}, "
-                  f"R_expert {result.r_expert:.2f})")
-    if result.minari_normalized_score is not None:
-        console.print(f"  Minari ref-score normalization: {result.minari_normalized_score:.4f}")
+    console.print(f"  episodes {len(result.returns)} ({result.protocol.episode_selection}"
+                  + (f", {len(result.discarded_episodes)} discarded" if result.discarded_episodes
+                     else "") + f", base seed {result.base_seed})  return "
+                  f"{result.return_mean:.2f} ± {result.return_std:.2f}  normalized {score}  "
+                  f"(R_random {result.r_random:.2f}, R_expert {result.r_expert:.2f}: "
+                  f"{result.expert_reference})")
+    if result.minari_normalized_score is not None and result.minari_score_env:
+        where = result.minari_score_env
+        console.print(f"  Minari ref-score normalization: {result.minari_normalized_score:.4f} "
+                      f"(in {escape(str(where['env_id']))}, the dataset's {where['spec']}, limit "
+                      f"{where['max_episode_steps']}: {where['returns']} returns)")
     console.print(f"  {result.env_steps} steps in {result.wall_time_s:.1f} s "
                   f"({result.steps_per_s:.0f} steps/s)")
-    for line in result.requirement_mismatches:
-        console.print(f"  [yellow]requirement mismatch[/yellow]: {escape(line)}")
     if mcap:
         console.print(f"  audit log: {escape(str(mcap))}")
 

@@ -6,7 +6,11 @@ fields :mod:`eval_harness.spec_allowlist` allows (maze maps, time limit, ...): t
 data and never chooses code — a differing entry point or a kwarg or wrapper outside the
 allow-list raises ``UnsafeEnvSpecError``. What Minari does not store is added from
 a per-collection table (:data:`COLLECTION_ENV_RECIPES`): Atari data was recorded on raw
-``ALE/<Game>-v5`` with ``repeat_action_probability=0`` and ``max_episode_steps=27000``.
+``ALE/<Game>-v5`` with ``repeat_action_probability=0`` and ``max_episode_steps=27000``. A recipe
+value only fills a field the stored spec does not carry — what the dataset recorded is never
+overwritten — and each fill that differs from the registered default is logged once and listed
+in :attr:`EnvInfo.spec_fills`. The protocol's ``time_limits`` (per env family) and
+``max_episode_steps`` then replace the time limit.
 Observation preprocessing (grayscale/resize/stack, dict flattening) is the policy's recipe from
 its config.json, applied by the runner — the same code training used.
 """
@@ -20,10 +24,10 @@ from typing import Any
 
 from jumpstart_zoo import catalog
 from jumpstart_zoo.env_packages import register_env_packages
-from jumpstart_zoo.versions import package_version
 
 from .errors import EnvMismatchError, UnsafeEnvSpecError
 from .protocol import Protocol
+from .requirements import requirement_mismatches, warn_mismatches, warn_once
 from .spec_allowlist import build_env, sanitize_spec
 
 __all__ = ["COLLECTION_ENV_RECIPES", "EnvInfo", "register_env_packages", "env_info", "make_env_fn"]
@@ -62,8 +66,13 @@ class EnvInfo:
         spec_json: the Gymnasium spec JSON actually used (after the collection recipe).
         env_id: its id.
         max_episode_steps: the time limit in force.
-        requirement_mismatches: ``"<package>: dataset <req>, installed <version>"`` lines.
+        requirement_mismatches: recorded vs installed versions
+            (:func:`~eval_harness.requirements.requirement_mismatches`: ``package``,
+            ``recorded``, ``installed``, ``source``, ``finding``).
         dataset_meta: the dataset's Minari metadata (env specs, reference scores, ...).
+        domain: the env family (catalog ``domain``).
+        spec_fills: fields the collection recipe filled because the stored spec lacked them:
+            ``{"field", "value", "registered_default"}``.
     """
 
     dataset: str
@@ -71,25 +80,10 @@ class EnvInfo:
     spec_json: str
     env_id: str
     max_episode_steps: int | None
-    requirement_mismatches: list[str] = field(default_factory=list)
+    requirement_mismatches: list[dict[str, Any]] = field(default_factory=list)
     dataset_meta: dict[str, Any] = field(default_factory=dict)
-
-
-def _requirement_mismatches(requirements: list[str] | None) -> list[str]:
-    out = []
-    for req in requirements or []:
-        for op in ("==", ">=", "<=", "~=", ">", "<"):
-            if op in req:
-                name, version = (s.strip() for s in req.split(op, 1))
-                break
-        else:
-            name, op, version = req.strip(), "", ""
-        installed = package_version(name)
-        if installed is None:
-            out.append(f"{name}: dataset requires {req}, not installed")
-        elif op == "==" and installed != version:
-            out.append(f"{name}: dataset recorded with {version}, installed {installed}")
-    return out
+    domain: str = ""
+    spec_fills: list[dict[str, Any]] = field(default_factory=list)
 
 
 def _check_dataset_meta(minari_id: str, meta: dict[str, Any]) -> None:
@@ -160,21 +154,59 @@ def env_info(dataset_name: str, protocol: Protocol, dataset: Any | None = None) 
     env_id, entry_points = _registered_id(stored, entry, protocol)
     spec_doc = sanitize_spec(stored, env_id, entry.domain, source=f"{entry.minari_id}'s {key}",
                              entry_points=entry_points)
-    recipe = COLLECTION_ENV_RECIPES.get(entry.domain, {})
-    spec_doc["kwargs"] = {**spec_doc["kwargs"], **recipe.get("kwargs", {})}
-    if recipe.get("max_episode_steps"):
-        spec_doc["max_episode_steps"] = recipe["max_episode_steps"]
+    fills = _fill_from_recipe(spec_doc, stored, entry.domain, env_id)
     if entry.domain == "PointMaze":
         stored_limit = spec_doc.get("max_episode_steps")
         if stored_limit is None or stored_limit > POINTMAZE_CONTINUING_LIMIT:
             spec_doc["max_episode_steps"] = _pointmaze_limit(env_id) or stored_limit
-    if protocol.max_episode_steps is not None:
-        spec_doc["max_episode_steps"] = protocol.max_episode_steps
+    limit = protocol.time_limit(entry.domain)
+    if limit is not None:
+        spec_doc["max_episode_steps"] = limit
     used = json.dumps(spec_doc)
+    mismatches = requirement_mismatches(meta.get("requirements"), protocol.library_versions,
+                                        entry.domain)
+    warn_mismatches(mismatches, entry.domain, f"{entry.minari_id} ({entry.domain})")
     return EnvInfo(dataset=entry.dataset, choice=protocol.env, spec_json=used, env_id=env_id,
                    max_episode_steps=spec_doc.get("max_episode_steps"),
-                   requirement_mismatches=_requirement_mismatches(meta.get("requirements")),
-                   dataset_meta=meta)
+                   requirement_mismatches=mismatches, dataset_meta=meta, domain=entry.domain,
+                   spec_fills=fills)
+
+
+def _fill_from_recipe(spec_doc: dict[str, Any], stored: dict[str, Any], domain: str,
+                      env_id: str) -> list[dict[str, Any]]:
+    """Fill ``spec_doc`` from :data:`COLLECTION_ENV_RECIPES` where the stored spec is silent.
+
+    A kwarg is filled only when the stored ``kwargs`` lack it, the time limit only when the
+    stored ``max_episode_steps`` is absent or null. Each fill that differs from the registered
+    default is logged (one line, once per process).
+
+    Returns:
+        ``[{"field", "value", "registered_default"}]`` for every fill made.
+    """
+    import gymnasium as gym
+
+    recipe = COLLECTION_ENV_RECIPES.get(domain, {})
+    stored_kwargs = stored.get("kwargs") if isinstance(stored.get("kwargs"), dict) else {}
+    registered = gym.spec(env_id)
+    fills: list[dict[str, Any]] = []
+    for key, value in recipe.get("kwargs", {}).items():
+        if key in stored_kwargs:
+            continue
+        spec_doc["kwargs"][key] = value
+        fills.append({"field": f"kwargs.{key}", "value": value,
+                      "registered_default": registered.kwargs.get(key)})
+    steps = recipe.get("max_episode_steps")
+    if steps and stored.get("max_episode_steps") is None:
+        spec_doc["max_episode_steps"] = steps
+        fills.append({"field": "max_episode_steps", "value": steps,
+                      "registered_default": registered.max_episode_steps})
+    for f in fills:
+        if f["value"] != f["registered_default"]:
+            warn_once(f"fill|{env_id}|{f['field']}|{f['value']}",
+                      f"eval_harness: {env_id}: the dataset's spec does not record {f['field']}; "
+                      f"filled with {f['value']!r} (the {domain} collection recipe), not the "
+                      f"registered default {f['registered_default']!r}")
+    return fills
 
 
 def _version(env_id: str) -> int:

@@ -21,8 +21,9 @@ from jumpstart_zoo.versions import library_versions
 from .envs import EnvInfo, env_info, make_env_fn
 from .mcap_log import McapLogger
 from .protocol import Protocol
-from .references import get_references, normalized_score
+from .references import get_references, normalized_score, with_expert_override
 from .runner import run_episodes
+from .scoring import minari_score, rerun
 
 __all__ = ["EvalResult", "evaluate", "check_spaces"]
 
@@ -35,26 +36,41 @@ class EvalResult:
         policy_id: the evaluated policy (None for an unpublished in-memory policy).
         dataset: catalog short name of its training data.
         protocol: the protocol.
-        returns: ``(episodes,)`` per-episode undiscounted returns, in episode order.
+        returns: ``(episodes,)`` per-episode undiscounted returns: in episode order
+            (``seeded-fixed``) or in the order they finished (``first-to-finish``).
         lengths: per-episode lengths (steps).
-        seeds: per-episode reset seeds (``protocol.seed + i``).
+        seeds: per-episode reset seeds (``base seed + episode index``).
         terminated: per-episode: ended by termination (else truncation).
         return_mean: mean of ``returns``.
         return_std: population std of ``returns``.
         normalized_score: the study's ``(R − R_random) / (R_expert − R_random)``.
         r_random: mean return of 100 seeded random-policy episodes in this env.
-        r_expert: mean episode return of the dataset.
-        minari_normalized_score: with Minari's ``ref_min_score``/``ref_max_score`` (None if absent).
+        r_expert: the expert return: the dataset's mean episode return, or the protocol's
+            override for this dataset (see ``expert_reference``).
+        minari_normalized_score: with Minari's ``ref_min_score``/``ref_max_score``, computed
+            from returns in the env those scores were made for (None if the dataset has none).
         weights_sha256: ``{file: sha256}`` of the policy's verified artifact files.
         env_id: env id evaluated on; env_spec: its Gymnasium spec JSON.
         recipe: the preprocessing recipe document.
-        requirement_mismatches: dataset-recorded package versions that differ from installed.
+        requirement_mismatches: recorded versions (dataset requirements, protocol
+            ``library_versions``) the installed ones do not meet: ``{"package", "recorded",
+            "installed", "source", "finding"}`` (not part of the audited claim: it describes
+            the machine).
         wall_time_s: wall time of the episodes (s); env_steps: steps; steps_per_s: throughput.
         mcap_path: the audit log, if written.
         stochastic: None under a deterministic protocol; else ``"sampled: <what>"`` or
             ``"not available: <reason>"`` (the policy has no stochastic mode: the returns are
             its deterministic ones). Each episode samples from its own generator, seeded with
             its reset seed, so the returns do not depend on ``num_envs``.
+        expert_reference: ``"override"`` (the protocol's ``expert_overrides``) or
+            ``"dataset_mean"``.
+        minari_score_env: which env and returns ``minari_normalized_score`` comes from
+            (:func:`~eval_harness.scoring.minari_score`), None without reference scores.
+        episode_ids: the result's episodes' indices (start order), in ``returns`` order.
+        discarded_episodes: ``first-to-finish``: episodes still running when the result was
+            complete (not counted).
+        base_seed: the base seed used (the protocol's, or the one drawn for ``seed: null``).
+        spec_fills: spec fields the collection recipe filled (:attr:`EnvInfo.spec_fills`).
     """
 
     policy_id: str | None
@@ -80,6 +96,12 @@ class EvalResult:
     steps_per_s: float = 0.0
     mcap_path: str | None = None
     stochastic: str | None = None
+    expert_reference: str = "dataset_mean"
+    minari_score_env: dict[str, Any] | None = None
+    episode_ids: list[int] = field(default_factory=list)
+    discarded_episodes: list[int] = field(default_factory=list)
+    base_seed: int = 0
+    spec_fills: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def protocol_id(self) -> str:
@@ -94,12 +116,22 @@ class EvalResult:
         return d
 
     def evaluation_doc(self) -> dict[str, Any]:
-        """The ``evaluation`` block for provenance.json / the manifest."""
+        """The ``evaluation`` block for provenance.json / the manifest (and the MCAP ``result``).
+
+        ``episode_ids``, ``discarded_episodes`` and ``base_seed`` appear only under
+        ``first-to-finish`` (under ``seeded-fixed`` they are ``0..n-1``, none and the protocol's
+        seed).
+        """
+        selection = ({"episode_ids": self.episode_ids, "discarded_episodes": self.discarded_episodes,
+                      "base_seed": self.base_seed}
+                     if self.protocol.episode_selection == "first-to-finish" else {})
         return {"protocol_id": self.protocol_id, "protocol": self.protocol.to_dict(),
                 "returns": self.returns, "lengths": self.lengths, "seeds": self.seeds,
                 "return_mean": self.return_mean, "return_std": self.return_std,
                 "normalized_score": self.normalized_score, "r_random": self.r_random,
-                "r_expert": self.r_expert, "env_id": self.env_id,
+                "r_expert": self.r_expert, "expert_reference": self.expert_reference,
+                "minari_normalized_score": self.minari_normalized_score,
+                "minari_score_env": self.minari_score_env, "env_id": self.env_id, **selection,
                 **({"stochastic": self.stochastic} if self.stochastic else {})}
 
 
@@ -163,7 +195,8 @@ def _resolve(policy_or_id: Policy | str, zoo: Any, dataset: str | None) -> tuple
 
 def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zoo: Any = None,
              mcap_path: str | Path | None = None, dataset: str | None = None,
-             references_cache: str | Path | None = None, progress: bool = True) -> EvalResult:
+             references_cache: str | Path | None = None, progress: bool = True,
+             base_seed: int | None = None) -> EvalResult:
     """Evaluate a policy under a protocol.
 
     Args:
@@ -174,6 +207,8 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
         dataset: the training dataset (only for an in-memory Policy without provenance).
         references_cache: references file (default ``$JUMPSTART_ZOO_HOME/references.json``).
         progress: show a progress bar over episodes.
+        base_seed: the base seed when the protocol's is null (default: drawn from OS entropy;
+            replay passes the logged one). Ignored when the protocol has a seed.
 
     Raises:
         InvalidPolicyId, PolicyNotFound, IntegrityError: bad id / artifact.
@@ -190,7 +225,11 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
     info = env_info(dataset_name, protocol, minari_ds)
     recipe = recipe_from_config(policy.config["preprocessing"])
     check_spaces(policy, info, recipe)
-    refs = get_references(info, minari_ds, content_sha256(minari_ds), references_cache)
+    minari_id = catalog.get(dataset_name).minari_id
+    refs = with_expert_override(get_references(info, minari_ds, content_sha256(minari_ds),
+                                               references_cache),
+                                protocol.expert_overrides, minari_id)
+    seed = _base_seed(protocol, base_seed)
 
     meta = {"policy_id": str(policy.policy_id), "dataset": dataset_name,
             "dataset_sha256": refs.dataset_sha256,
@@ -198,33 +237,38 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
             "protocol": json.dumps(protocol.to_dict(), sort_keys=True), "env_spec": info.spec_json,
             "recipe": json.dumps(recipe.to_config(), sort_keys=True),
             "libraries": json.dumps(library_versions(), sort_keys=True),
+            "requirement_mismatches": json.dumps(info.requirement_mismatches, sort_keys=True),
             "host": f"{socket.gethostname()} ({platform.platform()})",
             "created_at": dt.datetime.now(dt.UTC).isoformat()}
     logger = McapLogger(mcap_path, meta, files) if mcap_path else None
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    torch.manual_seed(protocol.seed)
-    policy.seed(protocol.seed)  # episodes sample from their own generators (episode_seeds)
+    torch.manual_seed(seed)
+    policy.seed(seed)  # episodes sample from their own generators (episode_seeds)
     try:
         def act(batch: np.ndarray, rewards: np.ndarray, seeds: np.ndarray) -> np.ndarray:
             return policy.act(batch, rewards=rewards, deterministic=protocol.deterministic,
                               episode_seeds=seeds)
 
-        stats = _run_with_progress(act, policy, info, recipe, protocol, logger, progress)
+        stats = _run_with_progress(act, policy, info, recipe, protocol, seed, logger, progress)
         returns = [e.episode_return for e in stats.episodes]
         mean = float(np.mean(returns))
+        minari, minari_env = minari_score(info, protocol, minari_ds, mean,
+                                          run=rerun(act, policy.reset, recipe, protocol, seed))
         result = EvalResult(
             policy_id=policy.policy_id, dataset=dataset_name, protocol=protocol, returns=returns,
             lengths=[e.length for e in stats.episodes], seeds=[e.seed for e in stats.episodes],
             terminated=[e.terminated for e in stats.episodes], return_mean=mean,
             return_std=float(np.std(returns)),
             normalized_score=normalized_score(mean, refs.r_random, refs.r_expert),
-            r_random=refs.r_random, r_expert=refs.r_expert,
-            minari_normalized_score=normalized_score(mean, refs.minari_ref_min, refs.minari_ref_max),
+            r_random=refs.r_random, r_expert=refs.r_expert, minari_normalized_score=minari,
             weights_sha256=files, env_id=info.env_id, env_spec=info.spec_json,
             recipe=recipe.to_config(), requirement_mismatches=info.requirement_mismatches,
             wall_time_s=stats.wall_time_s, env_steps=stats.env_steps, steps_per_s=stats.steps_per_s,
-            mcap_path=str(mcap_path) if mcap_path else None, stochastic=_stochastic(policy, protocol))
+            mcap_path=str(mcap_path) if mcap_path else None, stochastic=_stochastic(policy, protocol),
+            expert_reference=refs.expert_reference, minari_score_env=minari_env,
+            episode_ids=[e.index for e in stats.episodes], discarded_episodes=stats.discarded,
+            base_seed=seed, spec_fills=info.spec_fills)
         if logger:
             logger.finish({k: json.dumps(v) for k, v in result.evaluation_doc().items()})
     except BaseException:
@@ -236,20 +280,40 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
     return result
 
 
-def _run_with_progress(act, policy, info, recipe, protocol, logger, progress):
+def _base_seed(protocol: Protocol, given: int | None) -> int:
+    """The protocol's seed; for ``seed: null`` the given one or one drawn from OS entropy.
+
+    Raises:
+        ProtocolError: ``given`` is not an integer in ``[0, 2**31 - 1]``.
+    """
+    import secrets
+
+    from .errors import ProtocolError
+
+    if protocol.seed is not None:
+        return protocol.seed
+    if given is None:
+        return secrets.randbelow(2**30)  # room for seed + i below 2**31
+    if isinstance(given, bool) or not isinstance(given, int) or not 0 <= given < 2**31:
+        raise ProtocolError("base_seed", given, "an integer in [0, 2**31 - 1]")
+    return given
+
+
+def _run_with_progress(act: Any, policy: Policy, info: EnvInfo, recipe: Any, protocol: Protocol,
+                       seed: int, logger: McapLogger | None, progress: bool) -> Any:
+    """The protocol's episodes (:func:`~eval_harness.runner.run_episodes`), with a bar."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     make = make_env_fn(info)
+    common = {"episodes": protocol.episodes, "seed": seed, "num_envs": protocol.num_envs,
+              "sink": logger, "row_seeds": True, "selection": protocol.episode_selection}
     if not progress:
-        return run_episodes(act, policy.reset, make, recipe, episodes=protocol.episodes,
-                            seed=protocol.seed, num_envs=protocol.num_envs, sink=logger,
-                            row_seeds=True)
+        return run_episodes(act, policy.reset, make, recipe, **common)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), transient=True) as bar:
         task = bar.add_task(f"evaluating {policy.policy_id or policy.algorithm}", total=protocol.episodes)
-        return run_episodes(act, policy.reset, make, recipe, episodes=protocol.episodes,
-                            seed=protocol.seed, num_envs=protocol.num_envs, sink=logger,
-                            on_episode=lambda ep: bar.advance(task), row_seeds=True)
+        return run_episodes(act, policy.reset, make, recipe,
+                            on_episode=lambda ep: bar.advance(task), **common)
 
 
 def _stochastic(policy: Policy, protocol: Protocol) -> str | None:

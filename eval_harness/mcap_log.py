@@ -20,7 +20,10 @@ Metadata records (string → string maps; JSON documents as strings):
   ``references`` (:meth:`~eval_harness.references.References.to_doc`: r_random, its 100
   returns and seeds, r_expert, how computed), ``libraries``, ``host``, ``created_at``;
 - ``artifacts``: ``{file name: sha256}`` of the four artifact files as loaded and verified;
-- ``result``, written last: the claimed per-episode returns, lengths, seeds and the score.
+- ``result``, written last: the claimed per-episode returns, lengths, seeds and the score
+  (:meth:`~eval_harness.evaluate.EvalResult.evaluation_doc`; under ``first-to-finish`` also
+  ``episode_ids``, ``discarded_episodes`` and ``base_seed``: the steps of discarded episodes
+  are logged too, and end without a terminal step).
 
 :func:`read_log` validates all of it (types, sizes, chunk hashes) and raises
 :class:`~eval_harness.errors.McapFormatError` with one line naming what is wrong.
@@ -69,13 +72,15 @@ _JSON_OBJECTS = ("protocol", "env_spec", "recipe", "references")
 REQUIRED_RESULT = ("returns", "lengths", "seeds", "return_mean", "normalized_score")
 #: Keys the ``result`` record may have besides (any other key is refused).
 OPTIONAL_RESULT = ("return_std", "r_random", "r_expert", "protocol_id", "protocol", "env_id",
-                   "stochastic")
+                   "stochastic", "expert_reference", "minari_normalized_score", "minari_score_env",
+                   "episode_ids", "discarded_episodes", "base_seed")
 #: The fields of the ``references`` document and what each must be.
 _NUM, _NUMS, _STR, _OPT = ("a finite number", "a list of finite numbers", "a string",
                           "a finite number or null")
 _REFERENCE_KINDS = {"r_random": _NUM, "r_expert": _NUM, "random_returns": _NUMS,
                     "random_seeds": "a list of integers", "dataset_sha256": _STR,
-                    "minari_ref_min": _OPT, "minari_ref_max": _OPT, "method": _STR}
+                    "minari_ref_min": _OPT, "minari_ref_max": _OPT, "method": _STR,
+                    "expert_reference": _STR, "r_expert_dataset_mean": _OPT}
 _ARRAY = {"type": "object", "properties": {"dtype": {"type": "string"},
                                            "shape": {"type": "array", "items": {"type": "integer"}},
                                            "data": {"type": "string", "contentEncoding": "base64"}}}
@@ -351,7 +356,16 @@ def _check_metadata(p: Path, metadata: dict[str, dict[str, str]]) -> dict[str, A
     for key, ok, what in (("protocol_id", lambda v: isinstance(v, str), "a string"),
                           ("env_id", lambda v: isinstance(v, str), "a string"),
                           ("stochastic", lambda v: v is None or isinstance(v, str), "a string"),
-                          ("protocol", lambda v: isinstance(v, dict), "a JSON object")):
+                          ("protocol", lambda v: isinstance(v, dict), "a JSON object"),
+                          ("expert_reference", lambda v: v in ("override", "dataset_mean"),
+                           "'override' or 'dataset_mean'"),
+                          ("minari_score_env", lambda v: v is None or isinstance(v, dict),
+                           "a JSON object or null"),
+                          ("episode_ids", lambda v: isinstance(v, list) and all(map(_is_int, v)),
+                           "a list of integers"),
+                          ("discarded_episodes",
+                           lambda v: isinstance(v, list) and all(map(_is_int, v)), "a list of integers"),
+                          ("base_seed", _is_int, "an integer")):
         if key in result and not ok(result[key]):
             raise McapFormatError(f"{p}: result '{key}' = {str(result[key])[:80]} is not {what}")
     kinds = {"returns": (_is_number, "numbers"), "lengths": (_is_int, "integers"),
@@ -364,7 +378,11 @@ def _check_metadata(p: Path, metadata: dict[str, dict[str, str]]) -> dict[str, A
         raise McapFormatError(f"{p}: result returns, lengths and seeds have different lengths "
                               f"({len(result['returns'])}, {len(result['lengths'])}, "
                               f"{len(result['seeds'])})")
-    for key in ("return_mean", "return_std", "normalized_score", "r_random", "r_expert"):
+    if "episode_ids" in result and len(result["episode_ids"]) != len(result["returns"]):
+        raise McapFormatError(f"{p}: result episode_ids and returns have different lengths "
+                              f"({len(result['episode_ids'])}, {len(result['returns'])})")
+    for key in ("return_mean", "return_std", "normalized_score", "r_random", "r_expert",
+                "minari_normalized_score"):
         value = result.get(key)
         if value is not None and not _is_number(value):
             raise McapFormatError(f"{p}: result '{key}' = {str(value)[:80]} is not a number")

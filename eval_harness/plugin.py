@@ -36,28 +36,32 @@ def references_for_import(dataset: str) -> dict[str, Any]:
 
     The same (cached) references :func:`~eval_harness.evaluate.evaluate` scores with: 100 seeded
     random-policy episodes in the collection env (seconds for the demo envs; computed once and
-    kept in ``$JUMPSTART_ZOO_HOME/references.json``) and the dataset's mean episode return.
+    kept in ``$JUMPSTART_ZOO_HOME/references.json``) and the dataset's mean episode return, or
+    the protocol's expert override (the 8 PointMaze datasets).
 
     Args:
         dataset: catalog short name or Minari id.
 
     Returns:
         ``{"r_random", "r_expert"}`` (undiscounted returns), the ``protocol_id`` they were
-        computed under, ``dataset_sha256``, ``env_id``, ``max_episode_steps`` and ``method``.
+        computed under, ``dataset_sha256``, ``env_id``, ``max_episode_steps``, ``method`` and
+        ``expert_reference`` (``"override"`` or ``"dataset_mean"``).
 
     Raises:
         DatasetNotFound: not in the catalog. FileNotFoundError: not available locally.
         EnvMismatchError, UnsafeEnvSpecError: its env cannot be rebuilt here.
     """
+    from jumpstart_zoo import catalog
     from jumpstart_zoo.datasets.minari_io import content_sha256, load_dataset
 
     from .envs import env_info
-    from .references import get_references
+    from .references import get_references, with_expert_override
 
     ds = load_dataset(dataset)
     info = env_info(dataset, STUDY_PROTOCOL, ds)
-    refs = get_references(info, ds, content_sha256(ds))
+    refs = with_expert_override(get_references(info, ds, content_sha256(ds)),
+                                STUDY_PROTOCOL.expert_overrides, catalog.get(dataset).minari_id)
     return {"r_random": refs.r_random, "r_expert": refs.r_expert,
             "protocol_id": STUDY_PROTOCOL.id, "dataset_sha256": refs.dataset_sha256,
             "env_id": info.env_id, "max_episode_steps": info.max_episode_steps,
-            "method": refs.method}
+            "method": refs.method, "expert_reference": refs.expert_reference}

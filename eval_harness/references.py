@@ -2,10 +2,12 @@
 
 ``normalized = (R_eval − R_random) / (R_expert − R_random)`` where ``R_expert`` is the mean
 episode return of the dataset and ``R_random`` the mean return of 100 seeded random-policy
-episodes in the protocol's env. The cache is a JSON file (default
-``$JUMPSTART_ZOO_HOME/references.json``) keyed by ``<minari id>|<env choice>|<max steps>``
-and holding the dataset's content hash, so a regenerated dataset is never scored against stale
-references.
+episodes in the protocol's env, or the protocol's ``expert_overrides`` entry for the dataset
+(:func:`with_expert_override`; ``expert_reference`` says which). The cache is a JSON file
+(default ``$JUMPSTART_ZOO_HOME/references.json``) keyed by ``<minari id>|<env choice>|<max
+steps>|spec:<sha256 of the env spec>|<gymnasium, gymnasium-robotics, ale-py, minari versions>``
+(:func:`cache_key`) and holding the dataset's content hash, so neither a regenerated dataset,
+another env spec nor other library versions are ever scored against stale references.
 
 Replay audits recompute them from scratch (:func:`compute_references`, through an empty cache)
 and compare every field of :meth:`References.to_doc` with what the log claims.
@@ -13,6 +15,8 @@ and compare every field of :meth:`References.to_doc` with what the log claims.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -29,8 +33,9 @@ from jumpstart_zoo.preprocessing import Identity
 from .envs import EnvInfo, make_env_fn
 from .runner import run_episodes
 
-__all__ = ["RANDOM_EPISODES", "RANDOM_SEED", "RANDOM_NUM_ENVS", "METHOD", "References",
-           "references_path", "get_references", "compute_references", "normalized_score"]
+__all__ = ["RANDOM_EPISODES", "RANDOM_SEED", "RANDOM_NUM_ENVS", "METHOD", "KEY_PACKAGES",
+           "References", "references_path", "cache_key", "get_references", "compute_references",
+           "with_expert_override", "normalized_score"]
 
 RANDOM_EPISODES = 100
 RANDOM_SEED = 1_000_000  # random-policy episode i resets with RANDOM_SEED + i
@@ -40,6 +45,8 @@ METHOD = (f"r_random: mean undiscounted return of {RANDOM_EPISODES} episodes of 
           f"action_space.sample() (action space seeded {RANDOM_SEED}; episode i reset with seed "
           f"{RANDOM_SEED} + i; {RANDOM_NUM_ENVS} envs stepped together); r_expert: mean "
           "undiscounted episode return of the dataset")
+#: Library versions part of the cache key (a change in any recomputes the references).
+KEY_PACKAGES = ("gymnasium", "gymnasium-robotics", "ale-py", "minari")
 
 
 @dataclass
@@ -55,6 +62,10 @@ class References:
         minari_ref_max: Minari's ``ref_max_score`` (None if the dataset has none).
         random_seeds: ``(100,)`` reset seed of each random-policy episode.
         method: how they were computed (:data:`METHOD`).
+        expert_reference: ``"dataset_mean"`` (``r_expert`` is the dataset's mean episode
+            return) or ``"override"`` (the protocol's ``expert_overrides`` entry).
+        r_expert_dataset_mean: the dataset's mean episode return (None in cache entries,
+            where it is ``r_expert``).
     """
 
     r_random: float
@@ -65,6 +76,8 @@ class References:
     minari_ref_max: float | None
     random_seeds: list[int] = field(default_factory=list)
     method: str = METHOD
+    expert_reference: str = "dataset_mean"
+    r_expert_dataset_mean: float | None = None
 
     def to_doc(self) -> dict[str, Any]:
         """JSON-able dict of every field (what the MCAP log's ``references`` holds)."""
@@ -76,8 +89,17 @@ def references_path() -> Path:
     return zoo_home() / "references.json"
 
 
-def _key(info: EnvInfo) -> str:
-    return f"{info.dataset_meta.get('dataset_id')}|{info.choice}|{info.max_episode_steps}"
+def cache_key(info: EnvInfo) -> str:
+    """``<minari id>|<choice>|<max steps>|spec:<sha256[:16] of the spec>|<pkg>=<version>,...``."""
+    from jumpstart_zoo.versions import package_version
+
+    spec = hashlib.sha256(info.spec_json.encode()).hexdigest()[:16]
+    versions = ",".join(f"{p}={package_version(p)}" for p in KEY_PACKAGES)
+    return (f"{info.dataset_meta.get('dataset_id')}|{info.choice}|{info.max_episode_steps}"
+            f"|spec:{spec}|{versions}")
+
+
+_key = cache_key
 
 
 class _Blind(Identity):
@@ -121,7 +143,8 @@ def _from_cache(hit: Any, dataset_sha256: str) -> References | None:
     names = {f.name for f in fields(References)}
     if not isinstance(hit, dict) or set(hit) != names or hit["dataset_sha256"] != dataset_sha256:
         return None
-    if hit["method"] != METHOD or not isinstance(hit["random_returns"], list):
+    if (hit["method"] != METHOD or not isinstance(hit["random_returns"], list)
+            or hit["expert_reference"] != "dataset_mean" or hit["r_expert_dataset_mean"] is not None):
         return None
     if (not _number(hit["r_random"]) or not _number(hit["r_expert"])
             or not all(_number(r) for r in hit["random_returns"])
@@ -172,6 +195,25 @@ def _number(v: Any) -> bool:
         return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
     except OverflowError:
         return False
+
+
+def with_expert_override(refs: References, overrides: dict[str, float],
+                         minari_id: str) -> References:
+    """The references with ``r_expert`` from ``overrides[minari_id]`` when there is one.
+
+    Args:
+        refs: computed references (``expert_reference == "dataset_mean"``).
+        overrides: a protocol's ``expert_overrides`` (``{Minari id: R_expert}``).
+        minari_id: the dataset's Minari id.
+
+    Returns:
+        ``refs`` itself when no override applies; else a copy with ``r_expert`` = the override,
+        ``expert_reference = "override"`` and ``r_expert_dataset_mean`` = the dataset's mean.
+    """
+    if minari_id not in overrides:
+        return refs
+    return dataclasses.replace(refs, r_expert=float(overrides[minari_id]),
+                               expert_reference="override", r_expert_dataset_mean=refs.r_expert)
 
 
 def normalized_score(mean_return: float, low: float | None, high: float | None) -> float | None:

@@ -1,8 +1,16 @@
 """The vectorized episode runner: ``num_envs`` envs stepped together with one batched ``act``.
 
-Exactly the protocol's episodes run, each with its assigned seed (``seed + i``): a slot that
-finishes an episode takes the next unassigned one, so short episodes are never over-counted
-("the first N to finish"). Stateful policies are reset per slot when its episode ends. The
+Episode ``i`` (numbered in the order episodes start) is reset with seed ``seed + i``. Two
+selection rules decide which episodes make the result:
+
+- ``seeded-fixed`` (default): exactly episodes ``0..episodes-1`` run, each to its end: a slot
+  that finishes takes the next unassigned one, so short episodes are never over-counted;
+- ``first-to-finish`` (the study's ``evaluate_qlearning_vectorized``): every slot restarts as
+  soon as its episode ends, the result is the first ``episodes`` episodes to finish (episodes
+  finishing in the same batched step in slot order), and the episodes still running then are
+  discarded (:attr:`RunStats.discarded`). Short episodes are over-represented.
+
+Stateful policies are reset per slot when its episode ends. The
 policy always sees a full batch of ``num_envs`` rows (finished slots repeat their last input and
 their actions are discarded), so a row keeps its identity for stateful policies. With
 ``row_seeds=True`` it is also told each row's episode seed (-1 for a finished slot), so a
@@ -65,11 +73,19 @@ class Episode:
 
 @dataclass
 class RunStats:
-    """Totals of a run: wall time (s), env steps, steps per second."""
+    """Totals of a run: wall time (s), env steps, steps per second.
+
+    Attributes:
+        episodes: the result's episodes: by index (``seeded-fixed``) or in the order they
+            finished (``first-to-finish``).
+        discarded: ``first-to-finish`` only: indices of the episodes still running when the
+            result was complete (their steps ran, but they are not part of the result).
+    """
 
     wall_time_s: float = 0.0
     env_steps: int = 0
     episodes: list[Episode] = field(default_factory=list)
+    discarded: list[int] = field(default_factory=list)
 
     @property
     def steps_per_s(self) -> float:
@@ -89,8 +105,9 @@ def run_episodes(
     sink: StepSink | None = None,
     on_episode: Callable[[Episode], None] | None = None,
     row_seeds: bool = False,
+    selection: str = "seeded-fixed",
 ) -> RunStats:
-    """Run exactly ``episodes`` episodes, episode ``i`` reset with ``seed + i``.
+    """Run ``episodes`` episodes, episode ``i`` reset with ``seed + i``.
 
     Args:
         act: ``act(obs_batch, rewards) -> actions`` on a ``(num_envs, *shape)`` batch, or
@@ -100,16 +117,22 @@ def run_episodes(
         recipe: the policy's preprocessing recipe (applied to every raw observation).
         episodes: how many episodes.
         seed: base seed.
-        num_envs: envs stepped together (at most ``episodes``).
+        num_envs: envs stepped together (at most ``episodes`` under ``seeded-fixed``; all of
+            them under ``first-to-finish``).
         sink: receives every step and episode boundary.
         on_episode: called when an episode finishes (progress bars).
         row_seeds: pass ``act`` a third argument, ``seeds``: ``(num_envs,)`` int64, the reset
             seed of each row's episode (``seed + i``), -1 for a finished slot.
+        selection: ``"seeded-fixed"`` or ``"first-to-finish"`` (see the module docstring).
 
     Returns:
-        Stats with the episodes sorted by index.
+        Stats with the result's episodes (sorted by index under ``seeded-fixed``, in finishing
+        order under ``first-to-finish``) and, for ``first-to-finish``, the discarded ones.
     """
-    n = max(1, min(num_envs, episodes))
+    if selection not in ("seeded-fixed", "first-to-finish"):
+        raise ValueError(f"selection {selection!r} is not 'seeded-fixed' or 'first-to-finish'")
+    fixed = selection == "seeded-fixed"
+    n = max(1, min(num_envs, episodes)) if fixed else max(1, num_envs)
     envs = [make_env() for _ in range(n)]
     online = recipe.online(n)
     stats = RunStats()
@@ -130,14 +153,15 @@ def run_episodes(
             inputs[i] = online.reset(i, raw)
             next_episode += 1
         active = [True] * n
-        while any(active):
+        complete = False
+        while any(active) and not complete:
             batch = np.stack(inputs)  # type: ignore[arg-type]
             actions = act(batch, rewards, seeds.copy()) if row_seeds else act(batch, rewards)
             done_mask = np.zeros(n, dtype=bool)
             log: tuple[list, ...] = ([], [], [], [], [], [])  # env, episode, t, r, term, trunc
             finished: list[Episode] = []
             for i in range(n):
-                if not active[i]:
+                if not active[i] or complete:
                     continue
                 a = actions[i]
                 raw, r, terminated, truncated, _ = envs[i].step(a)
@@ -160,7 +184,11 @@ def run_episodes(
                         on_episode(ep)
                     done_mask[i] = True
                     returns[i], lengths[i], rewards[i] = 0.0, 0, 0.0
-                    if next_episode < episodes:
+                    if not fixed and len(stats.episodes) == episodes:
+                        complete = True  # the rest of this step's slots do not step
+                        active[i] = False
+                        seeds[i] = -1
+                    elif not fixed or next_episode < episodes:
                         raw, _ = envs[i].reset(seed=seed + next_episode)
                         slot_episode[i] = next_episode
                         seeds[i] = seed + next_episode
@@ -186,5 +214,8 @@ def run_episodes(
         for env in envs:
             env.close()
     stats.wall_time_s = time.perf_counter() - t0
-    stats.episodes.sort(key=lambda e: e.index)
+    if fixed:
+        stats.episodes.sort(key=lambda e: e.index)
+    else:
+        stats.discarded = sorted(slot_episode[i] for i in range(n) if active[i])
     return stats

@@ -205,7 +205,8 @@ def test_env_version_mismatch_raises_unless_allowed(zoo, minari_dir):
         r = evaluate(f"bc/{CONTINUOUS}/seed-0", Protocol(episodes=1, allow_env_mismatch=True),
                      zoo=zoo, progress=False)
         assert r.env_id == "InvertedPendulum-v5"
-        assert any("mujoco: dataset recorded with 9.9.9" in m for m in r.requirement_mismatches)
+        assert {"package": "mujoco", "recorded": "==9.9.9", "installed": "3.1.6",
+                "source": "dataset requirements", "finding": "not checked"} in r.requirement_mismatches
     finally:
         path.write_text(original)
 
