@@ -254,7 +254,8 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
         returns = [e.episode_return for e in stats.episodes]
         mean = float(np.mean(returns))
         minari, minari_env = minari_score(info, protocol, minari_ds, mean,
-                                          run=rerun(act, policy.reset, recipe, protocol, seed))
+                                          run=rerun(act, policy.reset, recipe, protocol, seed,
+                                                    protocol.envs_for(policy.algorithm)))
         result = EvalResult(
             policy_id=policy.policy_id, dataset=dataset_name, protocol=protocol, returns=returns,
             lengths=[e.length for e in stats.episodes], seeds=[e.seed for e in stats.episodes],
@@ -305,7 +306,7 @@ def _run_with_progress(act: Any, policy: Policy, info: EnvInfo, recipe: Any, pro
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     make = make_env_fn(info)
-    common = {"episodes": protocol.episodes, "seed": seed, "num_envs": protocol.num_envs,
+    common = {"episodes": protocol.episodes, "seed": seed, "num_envs": protocol.envs_for(policy.algorithm),
               "sink": logger, "row_seeds": True, "selection": protocol.episode_selection}
     if not progress:
         return run_episodes(act, policy.reset, make, recipe, **common)

@@ -28,7 +28,7 @@ VERSIONED_PACKAGES = ("gymnasium", "gymnasium-robotics", "ale-py", "minari", "mu
 #: Fields added after schema 1 was first written: left out of the id and the file while they
 #: hold their defaults, so the ids of older protocols (``demo``, ``demo-atari``) do not change.
 _OPTIONAL_FIELDS = {"episode_selection": "seeded-fixed", "time_limits": {}, "expert_overrides": {},
-                    "library_versions": {}}
+                    "library_versions": {}, "num_envs_by_algorithm": {}}
 _MAX_TABLE = 1000
 _MAX_SEED = 2**31 - 1
 
@@ -84,6 +84,8 @@ class Protocol:
         library_versions: ``{package: version}`` the protocol's scores were made with (the
             study's ``uv.lock``); each that differs from the installed version is recorded in
             the result's ``requirement_mismatches``.
+        num_envs_by_algorithm: ``{algorithm: envs}`` replacing ``num_envs`` for an algorithm
+            (the study evaluated DT on one env, sequentially).
         name: a label (not part of the id).
     """
 
@@ -98,6 +100,7 @@ class Protocol:
     time_limits: dict[str, int] = dataclasses.field(default_factory=dict)
     expert_overrides: dict[str, float] = dataclasses.field(default_factory=dict)
     library_versions: dict[str, str] = dataclasses.field(default_factory=dict)
+    num_envs_by_algorithm: dict[str, int] = dataclasses.field(default_factory=dict)
     name: str = ""
 
     def __post_init__(self) -> None:
@@ -139,6 +142,11 @@ class Protocol:
         _check_table("library_versions", self.library_versions,
                      lambda k: k in VERSIONED_PACKAGES, "one of " + ", ".join(VERSIONED_PACKAGES),
                      lambda v: isinstance(v, str) and 0 < len(v) <= 40, "a version string")
+        from jumpstart_zoo.ids import ALGORITHMS
+
+        _check_table("num_envs_by_algorithm", self.num_envs_by_algorithm,
+                     lambda k: k in ALGORITHMS, "an algorithm, one of " + ", ".join(ALGORITHMS),
+                     _positive_int, "a positive integer")
 
     def __hash__(self) -> int:
         return hash(self.id)
@@ -165,6 +173,10 @@ class Protocol:
         """The file document: schema version, id, name, fields."""
         return {"schema_version": PROTOCOL_SCHEMA_VERSION, "id": self.id, "name": self.name,
                 **self.fields()}
+
+    def envs_for(self, algorithm: str) -> int:
+        """Envs stepped together for a policy of ``algorithm``."""
+        return self.num_envs_by_algorithm.get(algorithm, self.num_envs)
 
     def time_limit(self, domain: str) -> int | None:
         """The time limit this protocol sets for an env family (None: the env's own)."""

@@ -69,12 +69,12 @@ def minari_score(info: EnvInfo, protocol: Protocol, dataset: Any, evaluated_mean
 
 
 def rerun(act: Callable[..., np.ndarray], reset: Callable[[Any], None], recipe: Any,
-          protocol: Protocol, base_seed: int) -> Callable[[EnvInfo], list[float]]:
+          protocol: Protocol, base_seed: int, num_envs: int) -> Callable[[EnvInfo], list[float]]:
     """The ``run`` argument of :func:`minari_score`: the protocol's episodes on another env."""
 
     def run(ref_info: EnvInfo) -> list[float]:
         stats = run_episodes(act, reset, make_env_fn(ref_info), recipe, episodes=protocol.episodes,
-                             seed=base_seed, num_envs=protocol.num_envs, row_seeds=True,
+                             seed=base_seed, num_envs=num_envs, row_seeds=True,
                              selection=protocol.episode_selection)
         return [e.episode_return for e in stats.episodes]
 

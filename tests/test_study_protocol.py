@@ -185,6 +185,8 @@ def test_expert_override_is_used_and_labelled(zoo, minari_dir, tmp_path):
     ({"library_versions": {"gym": "1.0"}}, "library_versions.gym", "gymnasium, gymnasium-robotics"),
     ({"library_versions": {"gymnasium": 1.2}}, "library_versions.gymnasium", "a version string"),
     ({"max_episode_steps": 10**9}, "max_episode_steps", "up to 10000000"),
+    ({"num_envs_by_algorithm": {"DT": 1}}, "num_envs_by_algorithm.DT", "bc, bcp, bcq"),
+    ({"num_envs_by_algorithm": {"dt": 0}}, "num_envs_by_algorithm.dt", "a positive integer"),
 ])
 def test_bad_protocol_fields_are_one_typed_error_naming_field_and_choices(tmp_path, fields, field,
                                                                          choices):
@@ -260,6 +262,19 @@ def test_shipped_legacy_protocol_is_the_studys_selection():
     assert (p.episodes, p.num_envs, p.env) == (100, 10, "collection")
     assert p.time_limits == STUDY_PROTOCOL.time_limits
     assert p.expert_overrides == STUDY_PROTOCOL.expert_overrides and p.id != STUDY_PROTOCOL.id
+    # the study ran DT on one env (sequential episodes: first-to-finish is then unbiased)
+    assert p.num_envs_by_algorithm == {"dt": 1} and p.envs_for("dt") == 1 and p.envs_for("iql") == 10
+
+
+def test_num_envs_by_algorithm_applies_to_that_algorithm_only(zoo, run_dirs, tmp_path):
+    z = tmp_path / "dtzoo"
+    jz.publish([run_dirs[("dt", DISCRETE)]], zoo=z)
+    proto = Protocol(episodes=3, num_envs=3, seed=2, episode_selection="first-to-finish",
+                     num_envs_by_algorithm={"dt": 1})
+    dt = evaluate(f"dt/{DISCRETE}/seed-0", proto, zoo=z, progress=False)
+    assert dt.episode_ids == [0, 1, 2] and dt.discarded_episodes == []  # one env: in order
+    bc = evaluate(PID, proto, zoo=zoo, progress=False)
+    assert bc.env_steps >= sum(bc.lengths)  # three envs: discarded episodes stepped too
 
 
 def test_first_to_finish_keeps_the_first_episodes_to_end_hand_checked():
