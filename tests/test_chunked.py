@@ -12,7 +12,8 @@ import torch
 from conftest import CONTINUOUS, DISCRETE, run_python, tree_snapshot
 
 import jumpstart_zoo as jz
-from jumpstart_zoo.chunked.act import ACT_DEMO, ACTModel
+from jumpstart_zoo.chunked.act import ACTModel
+from jumpstart_zoo.chunked.base_models import model_sizes
 from jumpstart_zoo.chunked.data import ChunkData, Normalizer
 from jumpstart_zoo.chunked.train import train_chunked
 from jumpstart_zoo.errors import UnknownAlgorithm
@@ -79,7 +80,7 @@ def test_observation_histories_stay_in_their_episode_in_training_and_inference(m
         if k == 2:
             policy.reset(np.array([True, False]))  # row 0's episode ends
         policy.act(o)
-    norm = [policy.normalizer.obs(o)[0] for o in steps]
+    norm = [policy.normalizer.obs(o, policy.obs_mode)[0] for o in steps]  # VQ-BeT: min-max
     assert np.allclose(seen[0][0], [norm[0]] * 3)  # an episode starts with its first observation repeated
     assert np.allclose(seen[1][1], [norm[0], norm[0], norm[1]])
     assert np.allclose(seen[2][0], [norm[2]] * 3)  # row 0 after its reset
@@ -89,7 +90,7 @@ def test_observation_histories_stay_in_their_episode_in_training_and_inference(m
 
 def test_masked_steps_do_not_reach_the_loss():
     torch.manual_seed(0)
-    model = ACTModel(3, 2, 4, **ACT_DEMO).eval()  # eval: no dropout, so two calls are comparable
+    model = ACTModel(3, 2, 4, **model_sizes("act", "small")).eval()  # eval: no dropout, so two calls are comparable
     obs, chunk = torch.randn(5, 3), torch.randn(5, 4, 2)
     mask = torch.tensor([[1, 1, 0, 0]] * 5, dtype=torch.float32)
     garbage = chunk.clone()
@@ -104,17 +105,21 @@ def test_masked_steps_do_not_reach_the_loss():
     assert c > a * 10  # unmasked, the padding would dominate
 
 
-def test_bad_chunking_and_datasets_are_refused_before_training(minari_dir, tmp_path):
-    with pytest.raises(HyperparameterError, match=r"action_horizon' = 4: must be <= chunk_size \(2\)"):
-        train_chunked("act", CONTINUOUS, n_steps=1, hyperparameters={"chunk_size": 2, "action_horizon": 4})
+def test_chunking_is_clamped_as_the_study_and_bad_datasets_are_refused(minari_dir, tmp_path):
+    run = train_chunked("act", CONTINUOUS, n_steps=1, hyperparameters={"chunk_size": 2, "action_horizon": 4},
+                        fixed=TINY)
+    assert run.algo.backend_config["action_horizon"] == 2 and run.hyperparameters["action_horizon"] == 2
+    assert run.extra["clamped"] == {"action_horizon": {"requested": 4, "used": 2}}
+    assert "clamped" not in train_chunked("act", CONTINUOUS, n_steps=1, fixed=TINY).extra
     with pytest.raises(UnknownAlgorithm, match="no discrete-action search space for .act."):
         train_chunked("act", DISCRETE, n_steps=1)
     with pytest.raises(HyperparameterError, match="kl_weight"):
         train_chunked("act", CONTINUOUS, n_steps=1, hyperparameters={"kl_weight": 50.0})
     zoo = tmp_path / "zoo"
     r = subprocess.run([EXE, "train", "-a", "act", "-d", CONTINUOUS, "--steps", "2", "--zoo", str(zoo),
-                        "--trial-params", '{"chunk_size": 2, "action_horizon": 4}'], capture_output=True, text=True)
-    assert r.returncode == 2 and "must be <= chunk_size" in r.stderr
+                        "--trial-params", '{"chunk_size": 2, "action_horizon": 4, "kl_weight": 50}'],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "kl_weight" in r.stderr
     assert not zoo.exists() or tree_snapshot(zoo) == {}
 
 
@@ -184,12 +189,14 @@ def test_act_contract_identical_actions_after_reload_in_a_fresh_process(minari_d
     assert all(np.array_equal(np.asarray(g, dtype=np.float32), e) for g, e in zip(got, expected, strict=True))
 
 
-def test_diffusion_acts_with_its_saved_ema_and_refuses_too_many_inference_steps(minari_dir, tmp_path):
+def test_diffusion_acts_with_its_saved_ema_and_clamps_inference_steps(minari_dir, tmp_path):
     from jumpstart_zoo.chunked.diffusion import EMA
 
-    with pytest.raises(HyperparameterError, match=r"inference_steps' = 80: must be <= diffusion_steps \(50\)"):
-        train_chunked("diffusion", CONTINUOUS, n_steps=1,
-                      hyperparameters={"diffusion_steps": 50, "inference_steps": 80})
+    small = {"batch_size": 16, "model": {"down_dims": [16, 32], "step_embed_dim": 16}}
+    clamped = train_chunked("diffusion", CONTINUOUS, n_steps=1, fixed=small,
+                            hyperparameters={"diffusion_steps": 50, "inference_steps": 80})
+    assert clamped.extra["clamped"] == {"inference_steps": {"requested": 80, "used": 50}}
+    assert clamped.algo.backend_config["inference_steps"] == 50 == clamped.algo.module.inference_steps
     lin = torch.nn.Linear(2, 2)
     ema = EMA(lin)
     before = ema.model.weight.clone()
@@ -198,7 +205,6 @@ def test_diffusion_acts_with_its_saved_ema_and_refuses_too_many_inference_steps(
     ema.update(lin)
     decay = 1 - 2 ** -0.75
     assert torch.allclose(ema.model.weight, decay * before + (1 - decay) * lin.weight)
-    small = {"batch_size": 16, "model": {"down_dims": [16, 32], "step_embed_dim": 16}}
     hp = {"chunk_size": 8, "action_horizon": 4, "diffusion_steps": 50, "inference_steps": 20}
     run = train_chunked("diffusion", CONTINUOUS, n_steps=20, hyperparameters=hp, fixed=small)
     assert run.extra["ema"]["updates"] == 20
@@ -227,11 +233,11 @@ def test_diffusion_acts_with_its_saved_ema_and_refuses_too_many_inference_steps(
 
 def test_vqbet_codebooks_learn_in_stage_one(minari_dir):
     from jumpstart_zoo.chunked.data import load_chunk_data
-    from jumpstart_zoo.chunked.vqbet import VQBET_DEMO, VQBeTModel, focal_loss
+    from jumpstart_zoo.chunked.vqbet import VQBeTModel, focal_loss
 
     data, _ = load_chunk_data(CONTINUOUS)
     torch.manual_seed(0)
-    model = VQBeTModel(4, 1, 8, **VQBET_DEMO).train()
+    model = VQBeTModel(4, 1, 8, **model_sizes("vqbet", "small")).train()
     book0 = model.codebooks.clone()
     opt = torch.optim.AdamW([*model.encoder.parameters(), *model.decoder.parameters()], lr=1e-3)
     rng = np.random.default_rng(0)
@@ -240,7 +246,7 @@ def test_vqbet_codebooks_learn_in_stage_one(minari_dir):
     def recon():
         model.eval()
         with torch.no_grad():
-            r = model.vae_loss(fixed[1], fixed[2], {})[1]["recon"]
+            r = model.vae_loss(fixed[1], fixed[2], {})[1]["recon_l1"]
         model.train()
         return r
 

@@ -20,14 +20,7 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["ACTModel", "ACT_DEFAULTS", "ACT_DEMO"]
-
-#: LeRobot's ACT defaults (the study's model size).
-ACT_DEFAULTS = {"dim_model": 512, "n_heads": 8, "dim_feedforward": 3200, "n_encoder_layers": 4,
-                "n_decoder_layers": 1, "n_vae_encoder_layers": 4, "latent_dim": 32, "dropout": 0.1}
-#: A small model for the demo and tests on CPU.
-ACT_DEMO = {"dim_model": 64, "n_heads": 4, "dim_feedforward": 256, "n_encoder_layers": 2,
-            "n_decoder_layers": 1, "n_vae_encoder_layers": 2, "latent_dim": 16, "dropout": 0.1}
+__all__ = ["ACTModel"]
 
 
 def sinusoidal(n: int, dim: int) -> torch.Tensor:
@@ -53,7 +46,9 @@ class ACTModel(nn.Module):
         act_dim: action size.
         chunk_size: ``H``.
         dim_model, n_heads, dim_feedforward, n_encoder_layers, n_decoder_layers,
-        n_vae_encoder_layers, latent_dim, dropout: transformer sizes (:data:`ACT_DEFAULTS`).
+        n_vae_encoder_layers, latent_dim, dropout: transformer sizes (presets in
+            ``manifests/study/act.json``; the study's: 256 wide, 8 heads, FFN 2048, 4 + 1
+            layers, a 4-layer VAE encoder, latent 32, dropout 0.1).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, chunk_size: int, *, dim_model: int,

@@ -2,13 +2,14 @@
 
 ``backend_config`` (in config.json) holds everything that rebuilds the module and its
 inputs/outputs: the algorithm, the model sizes, ``obs_dim``/``act_dim``, ``chunk_size``,
-``action_horizon``, the observation and action normalization modes and the fitted normalizer. Tensors are the
-module's ``state_dict`` (for Diffusion Policy: the EMA weights it acts with).
+``action_horizon`` (both as clamped and used), the observation and action normalization modes
+and the fitted normalizer. Tensors are the module's ``state_dict`` (for Diffusion Policy: the
+EMA weights it acts with, never the online ones).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from ..backends.base import Backend, Exported
@@ -28,11 +29,14 @@ class ChunkedTrained:
         algorithm: ``act`` (or another chunked algorithm).
         module: the model to export (the EMA copy where there is one).
         backend_config: see the module docstring.
+        online: the online (optimizer-stepped) model where ``module`` is its EMA; never
+            exported (kept for diagnostics and tests).
     """
 
     algorithm: str
     module: Any
     backend_config: dict[str, Any]
+    online: Any = field(default=None, repr=False)
 
 
 class ChunkedBackend(Backend):

@@ -133,34 +133,49 @@ class ChunkData:
         return episode_starts(self.episode_end)
 
     def sample(self, rng: np.random.Generator, batch: int, chunk: int, mode: str,
-               obs_mode: str = "zscore", obs_steps: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               obs_mode: str = "zscore", obs_steps: int = 1,
+               all_positions: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A random batch: normalized ``obs``, ``chunks (B, chunk, act_dim)`` and ``mask (B, chunk)``.
 
         ``mode``/``obs_mode`` are the action/observation normalizations. ``obs`` is
         ``(B, obs_dim)`` for ``obs_steps`` 1, else the history ``(B, obs_steps, obs_dim)``
         ending at the chunk's first step. ``mask`` is 1 inside the episode and 0 past its end.
+        ``all_positions`` (with a history): see :meth:`at`.
         """
         start = rng.integers(0, len(self), size=batch)
-        return self.at(start, chunk, mode, obs_mode, obs_steps)
+        return self.at(start, chunk, mode, obs_mode, obs_steps, all_positions)
 
     def at(self, start: np.ndarray, chunk: int, mode: str, obs_mode: str = "zscore",
-           obs_steps: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+           obs_steps: int = 1, all_positions: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """As :meth:`sample`, for given start indices ``(B,)``.
 
         A history reaching back before its episode's first step repeats that first observation
         (as the policy does at the start of an episode), never the previous episode's.
+
+        ``all_positions`` (``obs_steps`` > 1): a chunk for every history position, the one that
+        starts at that position's step: ``chunks (B, obs_steps, chunk, act_dim)`` and ``mask
+        (B, obs_steps, chunk)``, the last position being :meth:`sample`'s chunk; a position
+        before the episode's first step (a repeated first observation) is masked out entirely.
         """
-        offs = np.arange(chunk)[None, :]
-        idx = start[:, None] + offs
-        end = self.episode_end[start][:, None]
-        mask = (idx < end).astype(np.float32)
-        idx = np.minimum(idx, end - 1)  # pad with the episode's last action (masked anyway)
-        acts = self.normalizer.actions(self.actions[idx], mode)
-        if obs_steps == 1:
-            return self.normalizer.obs(self.obs[start], obs_mode), acts, mask
+        offs = np.arange(chunk)
+        end = self.episode_end[start]
+        if obs_steps == 1 or not all_positions:
+            idx = start[:, None] + offs[None, :]
+            mask = (idx < end[:, None]).astype(np.float32)
+            idx = np.minimum(idx, end[:, None] - 1)  # pad with the episode's last action (masked)
+            acts = self.normalizer.actions(self.actions[idx], mode)
+            if obs_steps == 1:
+                return self.normalizer.obs(self.obs[start], obs_mode), acts, mask
         first = self.episode_start[start][:, None]
-        hist = np.maximum(start[:, None] + np.arange(1 - obs_steps, 1)[None, :], first)
-        return self.normalizer.obs(self.obs[hist], obs_mode), acts, mask
+        pos = start[:, None] + np.arange(1 - obs_steps, 1)[None, :]  # (B, T)
+        hist = np.maximum(pos, first)
+        obs = self.normalizer.obs(self.obs[hist], obs_mode)
+        if not all_positions:
+            return obs, acts, mask
+        idx = hist[:, :, None] + offs[None, None, :]  # (B, T, chunk)
+        mask = ((idx < end[:, None, None]) & (pos >= first)[:, :, None]).astype(np.float32)
+        idx = np.minimum(idx, end[:, None, None] - 1)
+        return obs, self.normalizer.actions(self.actions[idx], mode), mask
 
 
 def load_chunk_data(dataset: str) -> tuple[ChunkData, Any]:

@@ -12,15 +12,19 @@
   against 0.018 with [-1, 1] states, 1500 steps; the expert's state-driven action std is 0.08).
 - Training: epsilon prediction, MSE over unmasked chunk steps; the ``squaredcos_cap_v2``
   (cosine) schedule with ``diffusion_steps`` steps; actions scaled to [-1, 1].
-- Sampling: DDIM (η = 0) on ``inference_steps`` evenly spaced steps of the schedule, the
-  predicted clean chunk clipped to [-1, 1], each row's initial noise drawn fresh for every plan
-  from that row's generator. Sampling is the model's only inference mode
-  (:attr:`DiffusionModel.always_samples`): one fixed initial noise for every plan, a
+- Sampling: DDIM (η = 0) on ``inference_steps`` = n timesteps spaced from ``T − 1`` down to 0
+  as the study's ``int(linspace(T − 1, 0, n + 1))`` with the last entry −1 (x₀):
+  :func:`ddim_timesteps`. The predicted clean chunk is clipped to [-1, 1] at each step
+  (LeRobot's ``clip_sample``; the study clamps only the output). Each row's initial noise is
+  drawn fresh for every plan from that row's generator. Sampling is the model's only inference
+  mode (:attr:`DiffusionModel.always_samples`): one fixed initial noise for every plan, a
   deterministic map from observation to chunk, scored 0.10 against 0.65 with fresh noise on
   the pendulum demo (1500 steps, 10 episodes).
 
-The training loop keeps an EMA of the weights (:class:`EMA`); the EMA weights are what is
-exported, evaluated and loaded.
+The training loop keeps an EMA of the weights (:class:`EMA`; the study's preset: constant decay
+0.995 every step; LeRobot's warm-up otherwise); the EMA weights are what is exported, evaluated
+and loaded. (The study's code loses its EMA on reload: ``load_model`` copies in the online
+weights.)
 """
 
 from __future__ import annotations
@@ -33,13 +37,25 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["DiffusionModel", "DIFFUSION_DEFAULTS", "DIFFUSION_DEMO", "EMA", "cosine_alphas_cumprod"]
+__all__ = ["DiffusionModel", "EMA", "cosine_alphas_cumprod", "ddim_timesteps"]
 
-#: LeRobot's Diffusion Policy defaults (the study's model size).
-DIFFUSION_DEFAULTS = {"down_dims": [512, 1024, 2048], "kernel_size": 5, "n_groups": 8,
-                      "step_embed_dim": 128}
-#: A small model for the demo and tests on CPU.
-DIFFUSION_DEMO = {"down_dims": [64, 128], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 32}
+
+def ddim_timesteps(diffusion_steps: int, inference_steps: int) -> list[int]:
+    """The ``n`` = ``inference_steps`` DDIM timesteps for a schedule of ``T`` = ``diffusion_steps``.
+
+    ``int(linspace(T − 1, 0, n + 1))`` without its last entry (which the study sets to −1: the
+    last step goes to x₀): the first timestep is ``T − 1``, and the list is strictly decreasing
+    for every ``1 <= n <= T`` (spacing ``(T − 1)/n``; at ``n = T`` every step ``T − 1 … 0``).
+
+    Raises:
+        ValueError: ``n`` outside ``[1, T]``.
+    """
+    import numpy as np
+
+    t, n = int(diffusion_steps), int(inference_steps)
+    if not 1 <= n <= t:
+        raise ValueError(f"inference_steps must be in [1, diffusion_steps={t}], got {n}")
+    return [int(v) for v in np.linspace(t - 1, 0, n + 1).astype(np.int64)[:-1]]
 
 
 def cosine_alphas_cumprod(steps: int, max_beta: float = 0.999) -> torch.Tensor:
@@ -92,7 +108,7 @@ class DiffusionModel(nn.Module):
         down_dims: channels per U-Net level.
         kernel_size, n_groups, step_embed_dim: conv kernel, GroupNorm groups, step embedding.
         diffusion_steps: training schedule length T.
-        inference_steps: DDIM steps at inference (<= T).
+        inference_steps: DDIM steps at inference (<= T; the trainer clamps it).
 
     Attributes:
         stochastic_mode: what ``predict`` with generators samples (the policy reports it).
@@ -177,18 +193,17 @@ class DiffusionModel(nn.Module):
                 global generator for all rows.
         """
         b = obs.shape[0]
-        ratio = self.diffusion_steps // self.inference_steps
-        steps = (torch.arange(self.inference_steps) * ratio).flip(0)
+        steps = ddim_timesteps(self.diffusion_steps, self.inference_steps)
         shape = (self.chunk_size, self.act_dim)
         if generators is None:
             x = torch.randn(b, *shape)
         else:
             x = torch.stack([torch.zeros(shape) if g is None else torch.randn(shape, generator=g)
                              for g in generators])
-        for t in steps.tolist():
+        for i, t in enumerate(steps):
             eps = self(x, torch.full((b,), t, dtype=torch.long), obs)
             ab = self.alphas_cumprod[t]
-            prev = t - ratio
+            prev = steps[i + 1] if i + 1 < len(steps) else -1
             ab_prev = self.alphas_cumprod[prev] if prev >= 0 else torch.tensor(1.0)
             x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
             x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
@@ -196,22 +211,56 @@ class DiffusionModel(nn.Module):
 
 
 class EMA:
-    """Exponential moving average of a model's weights.
+    """Exponential moving average of a model's weights, updated after every optimizer step.
 
-    LeRobot's warm-up schedule: ``decay = min(1 − (1 + step)^−0.75, 0.9999)``.
+    Two rules: a constant ``decay`` (the study's: 0.995, no warm-up), or LeRobot's warm-up
+    ``decay_t = min(1 − (1 + t)^−power, max_decay)`` (``power`` 0.75, ``max_decay`` 0.9999).
+    Buffers are copied, not averaged.
+
+    Args:
+        model: the online model (deep-copied; the copy is what is exported).
+        power, max_decay: the warm-up rule (used when ``decay`` is None).
+        decay: a constant decay in [0, 1).
     """
 
-    def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999):
+    def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999,
+                 decay: float | None = None):
+        if decay is not None and not 0.0 <= float(decay) < 1.0:
+            raise ValueError(f"EMA decay must be in [0, 1), got {decay}")
         self.model = copy.deepcopy(model).eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
         self.power, self.max_decay, self.step = power, max_decay, 0
+        self.decay = None if decay is None else float(decay)
+
+    @classmethod
+    def from_config(cls, model: nn.Module, cfg: dict[str, Any] | None) -> EMA:
+        """From a preset's ``ema`` entry: ``{"decay": d}`` or ``{"power": p, "max_decay": m}``.
+
+        Raises:
+            InvalidOption: an unknown key.
+        """
+        from ..errors import InvalidOption
+
+        cfg = dict(cfg or {})
+        for key in cfg:
+            if key not in ("decay", "power", "max_decay"):
+                raise InvalidOption("ema setting", key, ["decay", "power", "max_decay"])
+        return cls(model, power=float(cfg.get("power", 0.75)), max_decay=float(cfg.get("max_decay", 0.9999)),
+                   decay=cfg.get("decay"))
+
+    def describe(self) -> dict[str, Any]:
+        """Provenance: the rule and the number of updates."""
+        rule = ({"decay": self.decay} if self.decay is not None
+                else {"power": self.power, "max_decay": self.max_decay})
+        return {**rule, "updates": self.step}
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         """Blend the current weights in; buffers are copied."""
         self.step += 1
-        decay = min(1 - (1 + self.step) ** -self.power, self.max_decay)
+        decay = (self.decay if self.decay is not None
+                 else min(1 - (1 + self.step) ** -self.power, self.max_decay))
         for e, p in zip(self.model.parameters(), model.parameters(), strict=True):
             e.mul_(decay).add_(p.detach(), alpha=1 - decay)
         for e, b in zip(self.model.buffers(), model.buffers(), strict=True):

@@ -1,22 +1,35 @@
-"""VQ-BeT (Lee et al. 2024), for state observations, in two stages.
+"""VQ-BeT (Lee et al. 2024), for state observations, in three stages (the study's order).
 
-**Stage 1** (the first ``vqvae_step_ratio`` of the budget): a residual VQ-VAE over action chunks.
-An MLP encodes the flattened chunk; ``n_levels`` codebooks of ``n_codes`` vectors quantize it
-residually (level 1 the *primary* code, level 2 the *secondary*); an MLP decodes the sum. The
-codebooks learn by EMA k-means updates (decay 0.99, Laplace-smoothed counts), the encoder by the
-straight-through estimator and the commitment loss (``commitment_weight``); reconstruction is
-MSE over unmasked chunk steps.
+With ``N`` gradient steps, ``V = int(vqvae_step_ratio · N)`` and ``G = N − V``:
 
-**Stage 2**: the VQ-VAE is frozen. The observation model — a small GPT (pre-norm causal
-transformer) over the last ``n_obs_steps`` observations, as LeRobot's, whose last step's output is
-used; or, with ``obs_model="mlp"``, an MLP over the current observation — predicts a code per level
-(focal loss with ``focal_gamma``, weighted ``primary_code_weight`` / ``secondary_code_weight``)
-and a continuous offset added to the decoded chunk (L1 to the residual the codes leave,
-``offset_loss_weight``); the offset head trains with its own ``offset_learning_rate``.
+**Stage ``vqvae``** (``V`` steps): a residual VQ-VAE over action chunks. An MLP encodes the
+flattened chunk ``(B, H·A)`` to a latent ``(B, embed_dim)``; ``n_levels`` codebooks of
+``n_codes`` vectors quantize it residually (level 1 the *primary* code, level 2 the
+*secondary*); an MLP decodes the sum. Loss: masked L1 reconstruction + ``commitment_weight`` ×
+commitment. The encoder learns by the straight-through estimator; the **codebooks learn by EMA
+k-means** (decay ``decay``, Laplace-smoothed counts), and a code whose EMA count falls below
+``dead_code_threshold`` is re-initialised from a random latent of the batch, so codes stay in
+use. (The study's codebooks get no gradient and no update: they stay at their random init.)
+The batch's code usage per level (fraction of codes used, perplexity) is reported.
 
-Inference: the most likely code per level, decoded, plus the offset. Stochastic inference
-samples each level's code from its head's softmax (the levels' heads are independent given the
-observation features), with the row's generator, as LeRobot samples codes.
+**Stage ``prior``** (``G // 2`` steps): the VQ-VAE is frozen. The observation model — an MLP
+over the current observation (the study's), or a small GPT (pre-norm causal transformer) over
+the last ``n_obs_steps`` observations (LeRobot's layout) — feeds a bin head that predicts a code
+per level (focal loss with ``focal_gamma``, weighted ``primary_code_weight`` /
+``secondary_code_weight``) and an offset head that predicts a continuous correction added to the
+decoded chunk (L1 to the residual the codes leave, ``offset_loss_weight``), given the codes.
+With a history every position is supervised with the chunk that starts there (positions
+before the episode's start are masked out).
+
+**Stage ``offset``** (``G − G // 2`` steps): only the offset head trains.
+
+Optimizers (the trainer's): ``vqvae`` (encoder + decoder), ``bin`` (observation model + bin
+head, ``learning_rate``), ``offset`` (offset head, ``offset_learning_rate``); each has its own
+LR schedule, advanced only when it steps.
+
+Inference: the most likely code per level (deterministic), or each level's code sampled from
+``softmax(logits / temperature)`` with the row's generator (levels independent given the
+observation features), decoded, plus the offset.
 """
 
 from __future__ import annotations
@@ -28,38 +41,41 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["VQBeTModel", "VQBET_DEFAULTS", "VQBET_DEMO", "focal_loss"]
+__all__ = ["VQBeTModel", "ObsGPT", "focal_loss"]
 
-#: LeRobot-like sizes: 16 codes per level, 2 levels; a GPT of 8 layers, 8 heads, 512 wide over
-#: 5 observations.
-VQBET_DEFAULTS = {"n_codes": 16, "n_levels": 2, "embed_dim": 256, "vae_hidden": 128,
-                  "obs_hidden": 512, "decay": 0.99, "obs_model": "gpt", "n_obs_steps": 5,
-                  "gpt_layers": 8, "gpt_heads": 8}
-VQBET_DEMO = {"n_codes": 16, "n_levels": 2, "embed_dim": 32, "vae_hidden": 128,
-              "obs_hidden": 128, "decay": 0.99, "obs_model": "gpt", "n_obs_steps": 3,
-              "gpt_layers": 2, "gpt_heads": 4}
+_ACTIVATIONS = {"gelu": nn.GELU, "relu": nn.ReLU}
 
 
-def _mlp(sizes: list[int]) -> nn.Sequential:
+def _mlp(sizes: Sequence[int], activation: str = "gelu") -> nn.Sequential:
+    """Linear layers ``sizes[0] → … → sizes[-1]`` with ``activation`` between them."""
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
         layers.append(nn.Linear(a, b))
         if i < len(sizes) - 2:
-            layers.append(nn.GELU())
+            layers.append(_ACTIVATIONS[activation]())
     return nn.Sequential(*layers)
 
 
-def focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float) -> torch.Tensor:
-    """Mean focal loss ``−(1 − p_t)^γ log p_t`` over a batch of class logits ``(B, K)``."""
+def focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float,
+               weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Focal loss ``−(1 − p_t)^γ log p_t`` over class logits ``(B, K)``, targets ``(B,)``.
+
+    The mean over rows, or with ``weight (B,)`` (0/1 row validity) the weighted mean.
+    """
     logp = F.log_softmax(logits, dim=-1).gather(1, target[:, None])[:, 0]
-    return (-((1 - logp.exp()) ** gamma) * logp).mean()
+    per_row = -((1 - logp.exp()) ** gamma) * logp
+    if weight is None:
+        return per_row.mean()
+    return (per_row * weight).sum() / weight.sum().clamp_min(1.0)
 
 
 class ObsGPT(nn.Module):
-    """Causal transformer over an observation history ``(B, T, D)`` → last step's features ``(B, dim)``.
+    """Causal transformer over an observation history ``(B, T, D)`` → features ``(B, dim)``.
 
     Linear token embedding plus a learned position embedding, ``layers`` pre-norm blocks
     (``heads`` heads, 4× MLP, GELU, dropout 0.1) under a causal mask, a final LayerNorm.
+    ``all_positions=True`` returns every position's features ``(B, T, dim)`` (position ``t``
+    sees observations ``0 … t`` only).
     """
 
     def __init__(self, obs_dim: int, steps: int, dim: int, layers: int, heads: int):
@@ -73,55 +89,87 @@ class ObsGPT(nn.Module):
         self.register_buffer("causal", torch.triu(torch.full((steps, steps), float("-inf")), 1),
                              persistent=False)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, all_positions: bool = False) -> torch.Tensor:
+        """Features of the last position ``(B, dim)``, or of every one ``(B, T, dim)``."""
         t = obs.shape[1]
-        h = self.embed(obs) + self.pos[:, :t]
-        return self.norm(self.blocks(h, mask=self.causal[:t, :t])[:, -1])
+        h = self.norm(self.blocks(self.embed(obs) + self.pos[:, :t], mask=self.causal[:t, :t]))
+        return h if all_positions else h[:, -1]
 
 
 class VQBeTModel(nn.Module):
-    """Residual VQ-VAE + observation model; chunks ``(B, H, A)``, observations ``(B, T, D)`` or ``(B, D)``.
+    """Residual VQ-VAE + observation model + heads.
+
+    Shapes: chunks ``(B, H, A)``; observations ``(B, D)``, or ``(B, n_obs_steps, D)`` for the GPT.
+    In training with a history, chunks ``(B, T, H, A)`` and masks ``(B, T, H)`` (one per
+    history position; :meth:`ChunkData.at` with ``all_positions``).
 
     Args:
         obs_dim, act_dim, chunk_size: sizes.
-        n_codes, n_levels, embed_dim, vae_hidden, obs_hidden, decay: model sizes
-            (:data:`VQBET_DEFAULTS`); ``decay`` of the codebooks' EMA.
-        obs_model: ``"gpt"`` (observations ``(B, n_obs_steps, D)``) or ``"mlp"`` (``(B, D)``,
-            ``n_obs_steps`` 1; the model of artifacts written before the GPT existed).
+        n_codes, n_levels, embed_dim, vae_hidden, obs_hidden, decay: model sizes (presets in
+            ``manifests/study/vqbet.json``); ``decay`` of the codebooks' EMA.
+        obs_model: ``"mlp"`` (``Linear(D, obs_hidden)``–act–``Linear(obs_hidden, obs_hidden)``
+            on the current observation, the study's) or ``"gpt"``.
         n_obs_steps, gpt_layers, gpt_heads: the GPT's history length, depth and heads (width
             ``obs_hidden``).
+        head_hidden: hidden widths of the bin and offset head MLPs (the study's ``[1024,
+            1024]``); None: the layout of earlier artifacts (a linear bin head per level, an
+            offset MLP with one ``obs_hidden`` hidden layer).
+        activation: ``"gelu"`` (earlier artifacts) or ``"relu"`` (the study's) in every MLP.
+        temperature: softmax temperature of sampled codes (study 1.0, LeRobot 0.1).
+        dead_code_threshold: EMA count below which a code is re-initialised (0: never).
 
     Attributes:
         stochastic_mode: what ``predict`` with generators samples (the policy reports it).
     """
 
-    stochastic_mode = "codes sampled from each level's softmax, per episode generator"
+    stochastic_mode = "codes sampled from each level's softmax(logits / temperature), per episode generator"
 
     def __init__(self, obs_dim: int, act_dim: int, chunk_size: int, *, n_codes: int, n_levels: int,
                  embed_dim: int, vae_hidden: int, obs_hidden: int, decay: float,
-                 obs_model: str = "mlp", n_obs_steps: int = 1, gpt_layers: int = 2, gpt_heads: int = 4):
+                 obs_model: str = "mlp", n_obs_steps: int = 1, gpt_layers: int = 2, gpt_heads: int = 4,
+                 head_hidden: Sequence[int] | None = None, activation: str = "gelu",
+                 temperature: float = 1.0, dead_code_threshold: float = 0.0):
         super().__init__()
         if obs_model not in ("gpt", "mlp") or n_obs_steps < 1 or (obs_model == "mlp" and n_obs_steps != 1):
             raise ValueError(f"obs_model {obs_model!r} with n_obs_steps {n_obs_steps}: valid are "
                              "'gpt' with n_obs_steps >= 1 or 'mlp' with n_obs_steps 1")
+        if activation not in _ACTIVATIONS:
+            raise ValueError(f"activation {activation!r}; valid: {sorted(_ACTIVATIONS)}")
+        if not float(temperature) > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}")
         #: observation history length the policy and the sampler feed (1: ``(B, D)`` input).
         self.obs_steps = n_obs_steps
         self.obs_model = obs_model
+        self.temperature, self.dead_code_threshold = float(temperature), float(dead_code_threshold)
         flat = chunk_size * act_dim
-        self.chunk_size, self.act_dim, self.n_levels, self.decay = chunk_size, act_dim, n_levels, decay
-        self.encoder = _mlp([flat, vae_hidden, vae_hidden, embed_dim])
-        self.decoder = _mlp([embed_dim, vae_hidden, vae_hidden, flat])
+        self.chunk_size, self.act_dim, self.n_levels, self.n_codes = chunk_size, act_dim, n_levels, n_codes
+        self.decay = decay
+        self.encoder = _mlp([flat, vae_hidden, vae_hidden, embed_dim], activation)
+        self.decoder = _mlp([embed_dim, vae_hidden, vae_hidden, flat], activation)
         self.register_buffer("codebooks", torch.randn(n_levels, n_codes, embed_dim) * 0.1)
         self.register_buffer("cluster_size", torch.ones(n_levels, n_codes))
         self.register_buffer("embed_sum", self.codebooks.clone())
         self.obs_net = (ObsGPT(obs_dim, n_obs_steps, obs_hidden, gpt_layers, gpt_heads)
-                        if obs_model == "gpt" else _mlp([obs_dim, obs_hidden, obs_hidden]))
-        self.code_heads = nn.ModuleList([nn.Linear(obs_hidden, n_codes) for _ in range(n_levels)])
-        self.offset_head = _mlp([obs_hidden + n_levels * n_codes, obs_hidden, flat])
+                        if obs_model == "gpt" else _mlp([obs_dim, obs_hidden, obs_hidden], activation))
+        codes_in = n_levels * n_codes
+        if head_hidden is None:
+            self.code_heads = nn.ModuleList([nn.Linear(obs_hidden, n_codes) for _ in range(n_levels)])
+            self.offset_head = _mlp([obs_hidden + codes_in, obs_hidden, flat], activation)
+        else:
+            self.bin_head = _mlp([obs_hidden, *head_hidden, codes_in], activation)
+            self.offset_head = _mlp([obs_hidden + codes_in, *head_hidden, flat], activation)
+
+    @property
+    def supervise_history(self) -> bool:
+        """True: training batches carry a chunk per history position (a GPT over > 1 steps)."""
+        return self.obs_model == "gpt" and self.obs_steps > 1
 
     # -- stage 1 -------------------------------------------------------------------------
     def quantize(self, z: torch.Tensor, update: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Residual quantization of ``z (B, E)``: ``(quantized sum, codes (B, L), commit loss)``."""
+        """Residual quantization of ``z (B, E)``: ``(quantized sum, codes (B, L), commit loss)``.
+
+        ``update``: EMA-update the codebooks (and re-initialise dead codes) from this batch.
+        """
         residual, total, codes, commit = z, torch.zeros_like(z), [], z.new_zeros(())
         for lvl in range(self.n_levels):
             book = self.codebooks[lvl]
@@ -137,12 +185,35 @@ class VQBeTModel(nn.Module):
 
     @torch.no_grad()
     def _ema_update(self, lvl: int, x: torch.Tensor, idx: torch.Tensor) -> None:
-        onehot = F.one_hot(idx, self.codebooks.shape[1]).type_as(x)
+        onehot = F.one_hot(idx, self.n_codes).type_as(x)
         self.cluster_size[lvl].mul_(self.decay).add_(onehot.sum(0), alpha=1 - self.decay)
         self.embed_sum[lvl].mul_(self.decay).add_(onehot.t() @ x, alpha=1 - self.decay)
+        if self.dead_code_threshold > 0:
+            dead = self.cluster_size[lvl] < self.dead_code_threshold
+            n_dead = int(dead.sum())
+            if n_dead:  # torch's global generator: seeded by the trainer
+                pick = torch.randint(0, x.shape[0], (n_dead,), device=x.device)
+                self.embed_sum[lvl][dead] = x[pick]
+                self.cluster_size[lvl][dead] = 1.0
         n = self.cluster_size[lvl].sum()
-        size = (self.cluster_size[lvl] + 1e-5) / (n + self.codebooks.shape[1] * 1e-5) * n
+        size = (self.cluster_size[lvl] + 1e-5) / (n + self.n_codes * 1e-5) * n
         self.codebooks[lvl].copy_(self.embed_sum[lvl] / size[:, None])
+
+    def code_usage(self, codes: torch.Tensor) -> dict[str, float]:
+        """Per level, the batch's code usage: fraction of codes used, perplexity.
+
+        From ``codes (B, L)``: ``codes_used_l<level>`` (the fraction of ``n_codes`` chosen at
+        least once) and ``perplexity_l<level>`` (``exp(entropy)`` of their histogram: 1 = one
+        code, ``n_codes`` = uniform).
+        """
+        out = {}
+        for lvl in range(self.n_levels):
+            counts = torch.bincount(codes[:, lvl], minlength=self.n_codes).float()
+            p = counts / counts.sum().clamp_min(1.0)
+            entropy = -(p[p > 0] * p[p > 0].log()).sum()
+            out[f"codes_used_l{lvl}"] = float((counts > 0).float().mean())
+            out[f"perplexity_l{lvl}"] = float(entropy.exp())
+        return out
 
     def decode_codes(self, codes: torch.Tensor) -> torch.Tensor:
         """Chunks ``(B, H, A)`` decoded from codes ``(B, L)``."""
@@ -151,62 +222,125 @@ class VQBeTModel(nn.Module):
 
     def vae_loss(self, chunk: torch.Tensor, mask: torch.Tensor,
                  hp: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Masked reconstruction MSE + ``commitment_weight`` × commitment; EMA-updates codebooks."""
+        """Masked L1 reconstruction + ``commitment_weight`` × commitment, and code usage.
+
+        In training mode the codebooks are EMA-updated. A ``(B, T, H, A)`` batch uses its last
+        position only.
+        """
+        if chunk.dim() == 4:
+            chunk, mask = chunk[:, -1], mask[:, -1]
         z = self.encoder(chunk.flatten(1))
-        q, _, commit = self.quantize(z, update=self.training)
+        q, codes, commit = self.quantize(z, update=self.training)
         z_q = z + (q - z).detach()  # straight-through
         recon = self.decoder(z_q).view_as(chunk)
         m = mask[..., None]
-        mse = (((recon - chunk) ** 2) * m).sum() / (m.sum() * chunk.shape[-1]).clamp_min(1.0)
-        loss = mse + float(hp.get("commitment_weight", 0.25)) * commit
-        return loss, {"recon": float(mse.detach()), "commit": float(commit.detach())}
+        l1 = ((recon - chunk).abs() * m).sum() / (m.sum() * chunk.shape[-1]).clamp_min(1.0)
+        loss = l1 + float(hp.get("commitment_weight", 0.25)) * commit
+        return loss, {"recon_l1": float(l1.detach()), "commit": float(commit.detach()),
+                      **self.code_usage(codes)}
 
-    # -- stage 2 -------------------------------------------------------------------------
-    def _heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        if self.obs_model == "gpt" and obs.dim() == 2:
-            # one observation: the history an episode starts with (that observation repeated)
-            obs = obs[:, None].expand(-1, self.obs_steps, -1)
-        h = self.obs_net(obs)
-        return h, [head(h) for head in self.code_heads]
+    # -- stages 2 and 3 ------------------------------------------------------------------
+    def features(self, obs: torch.Tensor, all_positions: bool = False) -> torch.Tensor:
+        """Observation features ``(B, obs_hidden)`` (``(B, T, obs_hidden)`` with ``all_positions``)."""
+        if self.obs_model == "gpt":
+            if obs.dim() == 2:  # one observation: an episode's start (that observation repeated)
+                obs = obs[:, None].expand(-1, self.obs_steps, -1)
+            return self.obs_net(obs, all_positions=all_positions)
+        return self.obs_net(obs)
+
+    def logits(self, h: torch.Tensor) -> list[torch.Tensor]:
+        """Per level, code logits ``(B, n_codes)`` from features ``h (B, obs_hidden)``."""
+        if hasattr(self, "bin_head"):
+            return list(self.bin_head(h).view(h.shape[0], self.n_levels, self.n_codes).unbind(1))
+        return [head(h) for head in self.code_heads]
+
+    def bin_parameters(self) -> list[nn.Parameter]:
+        """The ``bin`` optimizer's parameters: the observation model and the bin head."""
+        head = self.bin_head if hasattr(self, "bin_head") else self.code_heads
+        return [*self.obs_net.parameters(), *head.parameters()]
 
     def _offset(self, h: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
-        onehots = [F.one_hot(codes[:, lvl], self.codebooks.shape[1]).float() for lvl in range(self.n_levels)]
+        onehots = [F.one_hot(codes[:, lvl], self.n_codes).float() for lvl in range(self.n_levels)]
         return self.offset_head(torch.cat([h, *onehots], dim=-1)).view(-1, self.chunk_size, self.act_dim)
 
     def prior_loss(self, obs: torch.Tensor, chunk: torch.Tensor, mask: torch.Tensor,
-                   hp: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Focal losses on the codes + ``offset_loss_weight`` × masked L1 on the offset."""
+                   hp: dict[str, Any], codes_too: bool = True) -> tuple[torch.Tensor, dict[str, float]]:
+        """Focal code losses + ``offset_loss_weight`` × masked offset L1.
+
+        ``codes_too=False`` (stage ``offset``): the offset term only, features without gradient.
+
+        Shapes: ``obs (B, D)``/``(B, T, D)`` with ``chunk (B, H, A)``, or with a history
+        ``chunk (B, T, H, A)`` and ``mask (B, T, H)``: every position supervised, a position
+        whose mask is all 0 (before its episode) left out.
+        """
+        every = chunk.dim() == 4
+        with torch.set_grad_enabled(codes_too and torch.is_grad_enabled()):
+            h = self.features(obs, all_positions=every)
+        if every:
+            h, chunk, mask = h.flatten(0, 1), chunk.flatten(0, 1), mask.flatten(0, 1)
+        valid = mask[:, 0]  # a chunk's first step is in its episode iff its position is
         with torch.no_grad():
             _, codes, _ = self.quantize(self.encoder(chunk.flatten(1)), update=False)
             residual = chunk - self.decode_codes(codes)
-        h, logits = self._heads(obs)
-        gamma = float(hp.get("focal_gamma", 2.0))
-        weights = [float(hp.get("primary_code_weight", 5.0)), float(hp.get("secondary_code_weight", 0.5))]
-        code_loss = sum(weights[min(lvl, 1)] * focal_loss(logits[lvl], codes[:, lvl], gamma)
-                        for lvl in range(self.n_levels))
         m = mask[..., None]
         err = (self._offset(h, codes) - residual).abs() * m
         l1 = err.sum() / (m.sum() * chunk.shape[-1]).clamp_min(1.0)
-        loss = code_loss + float(hp.get("offset_loss_weight", 1.0)) * l1
-        return loss, {"code": float(code_loss.detach()), "offset_l1": float(l1.detach())}
+        loss = float(hp.get("offset_loss_weight", 1.0)) * l1
+        parts = {"offset_l1": float(l1.detach())}
+        if codes_too:
+            gamma = float(hp.get("focal_gamma", 2.0))
+            weights = [float(hp.get("primary_code_weight", 5.0)), float(hp.get("secondary_code_weight", 0.5))]
+            logits = self.logits(h)
+            code_loss = sum(weights[min(lvl, 1)] * focal_loss(logits[lvl], codes[:, lvl], gamma, valid)
+                            for lvl in range(self.n_levels))
+            loss = loss + code_loss
+            parts["code"] = float(code_loss.detach())
+        return loss, parts
 
     # -- the trainer's interface ---------------------------------------------------------
-    def stages(self, hp: dict[str, Any], n_steps: int) -> list[tuple[str, int, list[dict[str, Any]]]]:
-        """``[(name, steps, optimizer param groups)]``: the VQ-VAE, then the observation model."""
-        first = max(1, int(round(float(hp.get("vqvae_step_ratio", 0.25)) * n_steps)))
-        first = min(first, n_steps - 1) if n_steps > 1 else 1
-        vae = [*self.encoder.parameters(), *self.decoder.parameters()]
-        prior = [*self.obs_net.parameters(), *self.code_heads.parameters()]
-        return [("vqvae", first, [{"params": vae, "lr": float(hp["learning_rate"])}]),
-                ("prior", n_steps - first, [
-                    {"params": prior, "lr": float(hp["learning_rate"])},
-                    {"params": list(self.offset_head.parameters()),
-                     "lr": float(hp.get("offset_learning_rate", hp["learning_rate"]))}])]
+    def training_plan(self, hp: dict[str, Any], n_steps: int) -> dict[str, Any]:
+        """The three stages and their optimizers (see the module docstring).
+
+        Returns:
+            ``{"optimizers": {name: {"params", "lr", "steps"}}, "stages": [(name, steps,
+            [optimizer names])]}``; ``steps`` of an optimizer = the steps it takes in all.
+        """
+        n = int(n_steps)
+        v = int(float(hp.get("vqvae_step_ratio", 0.25)) * n)
+        v = max(1, min(v, n - 1)) if n > 1 else 1
+        g = n - v
+        lr, off_lr = float(hp["learning_rate"]), float(hp.get("offset_learning_rate", hp["learning_rate"]))
+        return {"optimizers": {
+                    "vqvae": {"params": [*self.encoder.parameters(), *self.decoder.parameters()],
+                              "lr": lr, "steps": v},
+                    "bin": {"params": self.bin_parameters(), "lr": lr, "steps": g // 2},
+                    "offset": {"params": list(self.offset_head.parameters()), "lr": off_lr, "steps": g}},
+                "stages": [("vqvae", v, ["vqvae"]), ("prior", g // 2, ["bin", "offset"]),
+                           ("offset", g - g // 2, ["offset"])]}
 
     def loss(self, obs: torch.Tensor, chunk: torch.Tensor, mask: torch.Tensor, hp: dict[str, Any],
              stage: str = "prior") -> tuple[torch.Tensor, dict[str, float]]:
-        """The loss of a training stage."""
-        return self.vae_loss(chunk, mask, hp) if stage == "vqvae" else self.prior_loss(obs, chunk, mask, hp)
+        """The loss of a training stage (``vqvae``, ``prior`` or ``offset``)."""
+        if stage == "vqvae":
+            return self.vae_loss(chunk, mask, hp)
+        return self.prior_loss(obs, chunk, mask, hp, codes_too=stage != "offset")
+
+    @torch.no_grad()
+    def sample_codes(self, logits: Sequence[torch.Tensor],
+                     generators: Sequence[torch.Generator | None] | None = None) -> torch.Tensor:
+        """Codes ``(B, L)`` from per-level logits ``(B, n_codes)``.
+
+        Argmax per level, or for each row with a generator each level's code drawn from
+        ``softmax(logits / temperature)`` with it.
+        """
+        codes = torch.stack([lg.argmax(dim=-1) for lg in logits], dim=1)
+        for j, gen in enumerate(generators or ()):
+            if gen is None:
+                continue
+            for lvl, lg in enumerate(logits):
+                probs = torch.softmax(lg[j] / self.temperature, dim=-1)
+                codes[j, lvl] = torch.multinomial(probs, 1, generator=gen)[0]
+        return codes
 
     @torch.no_grad()
     def predict(self, obs: torch.Tensor,
@@ -215,15 +349,9 @@ class VQBeTModel(nn.Module):
 
         Args:
             obs: ``(B, n_obs_steps, D)`` histories, or ``(B, D)``.
-            generators: per row, the generator its codes are sampled with (each level's
-                softmax); a None row, or ``generators=None``, takes the most likely codes.
+            generators: per row, the generator its codes are sampled with; a None row, or
+                ``generators=None``, takes the most likely codes.
         """
-        h, logits = self._heads(obs)
-        codes = torch.stack([lg.argmax(dim=-1) for lg in logits], dim=1)
-        if generators is not None:
-            for j, gen in enumerate(generators):
-                if gen is None:
-                    continue
-                for lvl, lg in enumerate(logits):
-                    codes[j, lvl] = torch.multinomial(torch.softmax(lg[j], dim=-1), 1, generator=gen)[0]
+        h = self.features(obs)
+        codes = self.sample_codes(self.logits(h), generators)
         return self.decode_codes(codes) + self._offset(h, codes)
