@@ -170,3 +170,22 @@ def test_cli_refuses_an_unknown_model_preset_or_schedule_in_one_line(option, val
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and value in lines[0] and valid in lines[0], r.stderr
         assert not (tmp_path / "zoo").exists()
+
+
+def test_a_policy_trained_under_a_schedule_loads_in_a_fresh_process(minari_dir, tmp_path):
+    import subprocess
+    import sys
+
+    from jumpstart_zoo.train.pipeline import train_and_publish
+
+    zoo = tmp_path / "zoo"
+    pid, _ = train_and_publish("bc", "demo-invertedpendulum-expert", steps=3, evaluate=False,
+                               d3rlpy_kwargs={"batch_size": 8}, zoo=zoo, show_progress=False)
+    code = ("import json, numpy as np, jumpstart_zoo as jz; "
+            f"p = jz.load({pid!r}, zoo={str(zoo)!r}); "
+            "print(json.dumps(p.config['backend_config']['config']['params']['optim_factory']))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    optim = json.loads(r.stdout.strip().splitlines()[-1])
+    assert optim["type"] == "adam_w"
+    assert optim["params"]["lr_scheduler_factory"]["type"] == "jz_warmup_cosine"

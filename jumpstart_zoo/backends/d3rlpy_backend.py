@@ -139,6 +139,9 @@ class D3rlpyBackend(Backend):
         if list(bc.get("observation_shape", [])) != list(config["observation_shape"]):
             raise ArtifactError(where, "backend_config observation_shape "
                                        f"{bc.get('observation_shape')} != {config['observation_shape']}")
+        from ..train.schedules import register_d3rlpy_factories
+
+        register_d3rlpy_factories()  # configs trained under our LR schedules name their factories
         try:
             shaped = LearnableConfigWithShape.deserialize(json.dumps(bc))
             with torch.device("meta"):  # d3rlpy builds modules, then moves them: build on meta

@@ -219,6 +219,14 @@ def import_cmd(
         console.print("ignored tables: " + ", ".join(report.ignored_tables), markup=False)
 
 
+ModelOpt = Annotated[str | None, typer.Option("--model", help="ACT/VQ-BeT/Diffusion model size: "
+                                              "study (default, the study's) | lerobot | small "
+                                              "(CPU demo)")]
+ScheduleOpt = Annotated[str | None, typer.Option("--schedule", help="LR schedule: the study "
+                                                 "file's (default) | warmup-cosine | "
+                                                 "study-chained (the study's chained "
+                                                 "scheduler) | constant")]
+
 def _fixed(batch_size: int | None, model: str | None,
            schedule: str | None = None) -> dict[str, Any] | None:
     """The run's fixed settings from ``--batch-size``, ``--model`` and ``--schedule``.
@@ -277,13 +285,8 @@ def train_cmd(
                                               "study's budget).")] = None,
     epochs: Annotated[int | None, typer.Option("--epochs")] = None,
     batch_size: Annotated[int | None, typer.Option("--batch-size")] = None,
-    model: Annotated[str | None, typer.Option("--model", help="ACT/VQ-BeT/Diffusion model size: "
-                                              "study (default, the study's) | lerobot | small "
-                                              "(CPU demo)")] = None,
-    schedule: Annotated[str | None, typer.Option("--schedule", help="LR schedule: the study "
-                                                 "file's (default) | warmup-cosine | "
-                                                 "study-chained (the study's chained "
-                                                 "scheduler) | constant")] = None,
+    model: ModelOpt = None,
+    schedule: ScheduleOpt = None,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     trial: Annotated[int | None, typer.Option("--trial", help="Publish as trial-<n> (default: "
                                               "seed-<seed>).")] = None,
@@ -330,13 +333,8 @@ def sweep_cmd(
     steps: Annotated[int | None, typer.Option("--steps")] = None,
     epochs: Annotated[int | None, typer.Option("--epochs")] = None,
     batch_size: Annotated[int | None, typer.Option("--batch-size")] = None,
-    model: Annotated[str | None, typer.Option("--model", help="ACT/VQ-BeT/Diffusion model size: "
-                                              "study (default, the study's) | lerobot | small "
-                                              "(CPU demo)")] = None,
-    schedule: Annotated[str | None, typer.Option("--schedule", help="LR schedule: the study "
-                                                 "file's (default) | warmup-cosine | "
-                                                 "study-chained (the study's chained "
-                                                 "scheduler) | constant")] = None,
+    model: ModelOpt = None,
+    schedule: ScheduleOpt = None,
     protocol: Annotated[str | None, typer.Option("--protocol")] = None,
     zoo: Annotated[str | None, typer.Option("--zoo", "-z")] = None,
     as_json: JsonOpt = False,

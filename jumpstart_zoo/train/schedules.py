@@ -22,7 +22,7 @@ import math
 from typing import Any, Literal
 
 __all__ = ["ScheduleKind", "SCHEDULE_KINDS", "warmup_cosine_multiplier", "make_scheduler",
-           "multipliers", "check_schedule", "d3rlpy_scheduler_factory"]
+           "multipliers", "check_schedule", "d3rlpy_scheduler_factory", "register_d3rlpy_factories"]
 
 ScheduleKind = Literal["constant", "warmup-cosine", "study-chained"]
 SCHEDULE_KINDS: tuple[str, ...] = ("constant", "warmup-cosine", "study-chained")
@@ -116,42 +116,42 @@ def d3rlpy_scheduler_factory(kind: str, total_steps: int, warmup_steps: int = 0)
     n, w = check_schedule(kind, total_steps, warmup_steps)
     if kind == "constant":
         return None
+    register_d3rlpy_factories()
+    return _FACTORIES[kind](total_steps=n, warmup_steps=w)
+
+
+def register_d3rlpy_factories() -> None:
+    """Register our schedule factories with d3rlpy (idempotent).
+
+    Must run before d3rlpy deserializes a config that names one (loading an artifact in a fresh
+    process): the d3rlpy backend calls it before every rebuild.
+    """
     if not _FACTORIES:
         _register()
-    return _FACTORIES[kind](total_steps=n, warmup_steps=w)
 
 
 def _register() -> None:
     from d3rlpy.optimizers.lr_schedulers import LRSchedulerFactory, register_lr_scheduler_factory
 
-    @dataclasses.dataclass()
-    class WarmupCosineFactory(LRSchedulerFactory):
-        """Textbook warmup + cosine (see :func:`warmup_cosine_multiplier`)."""
+    def factory_class(kind: str, type_name: str) -> type:
+        @dataclasses.dataclass()
+        class Factory(LRSchedulerFactory):
+            total_steps: int = 1
+            warmup_steps: int = 0
 
-        total_steps: int = 1
-        warmup_steps: int = 0
+            def create(self, optim: Any) -> Any:
+                return make_scheduler(optim, kind, self.total_steps, self.warmup_steps)
 
-        def create(self, optim: Any) -> Any:
-            return make_scheduler(optim, "warmup-cosine", self.total_steps, self.warmup_steps)
+            @staticmethod
+            def get_type() -> str:
+                return type_name
 
-        @staticmethod
-        def get_type() -> str:
-            return "jz_warmup_cosine"
+        Factory.__name__ = Factory.__qualname__ = type_name
+        Factory.__doc__ = f"d3rlpy factory of the ``{kind}`` schedule (see module docstring)."
+        return Factory
 
-    @dataclasses.dataclass()
-    class StudyChainedFactory(LRSchedulerFactory):
-        """The study's chained warmup + cosine (see module docstring)."""
-
-        total_steps: int = 1
-        warmup_steps: int = 0
-
-        def create(self, optim: Any) -> Any:
-            return make_scheduler(optim, "study-chained", self.total_steps, self.warmup_steps)
-
-        @staticmethod
-        def get_type() -> str:
-            return "jz_study_chained"
-
-    for cls in (WarmupCosineFactory, StudyChainedFactory):
+    for kind, type_name in (("warmup-cosine", "jz_warmup_cosine"),
+                            ("study-chained", "jz_study_chained")):
+        cls = factory_class(kind, type_name)
         register_lr_scheduler_factory(cls)
-    _FACTORIES.update({"warmup-cosine": WarmupCosineFactory, "study-chained": StudyChainedFactory})
+        _FACTORIES[kind] = cls
