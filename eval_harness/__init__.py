@@ -15,7 +15,8 @@ from __future__ import annotations
 
 from .errors import AuditError, EnvMismatchError, McapFormatError, ProtocolError
 from .evaluate import EvalResult, evaluate
-from .protocol import STUDY_PROTOCOL, Protocol, load_protocol, save_protocol
+from .protocol import LEGACY_STUDY_PROTOCOL, STUDY_PROTOCOL, Protocol, load_protocol, save_protocol
 
-__all__ = ["evaluate", "EvalResult", "Protocol", "STUDY_PROTOCOL", "load_protocol", "save_protocol",
+__all__ = ["evaluate", "EvalResult", "Protocol", "STUDY_PROTOCOL", "LEGACY_STUDY_PROTOCOL", "load_protocol",
+           "save_protocol",
            "ProtocolError", "EnvMismatchError", "AuditError", "McapFormatError"]

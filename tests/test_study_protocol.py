@@ -347,6 +347,16 @@ def test_a_forged_first_to_finish_selection_fails_the_audit(zoo, tmp_path):
         audit(bad2)
 
 
+def test_replay_refuses_a_family_time_limit_above_the_envs_and_the_studys(minari_dir):
+    from eval_harness.audit import _replay_cost
+
+    log = SimpleNamespace(evaluation={"dataset": CONTINUOUS})
+    assert _replay_cost(log, STUDY_PROTOCOL) == [] and _replay_cost(log, LEGACY_STUDY_PROTOCOL) == []
+    [problem] = _replay_cost(log, Protocol(time_limits={"MuJoCo": 5_000_000}))
+    assert "time_limits.MuJoCo 5000000, over the env's own limit 60" in problem
+    assert _replay_cost(log, Protocol(time_limits={"MuJoCo": 50})) == []
+
+
 # ---------------------------------------------- 4. Minari's score in its env; references cache
 
 def test_minari_score_is_computed_in_the_env_its_references_were_made_for(zoo, minari_dir):
