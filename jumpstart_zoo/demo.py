@@ -4,14 +4,16 @@
 2. Run short sweeps (random search over the study's search spaces, Optuna study in
    ``$JUMPSTART_ZOO_HOME/sweeps.db``): BC, BCP, BCQ, CQL, DT, IQL, ReBRAC on the four continuous
    demo datasets, ACT, VQ-BeT and Diffusion Policy (native chunked policies) on the scripted
-   pendulum and PointMaze data, the discrete BC, BCP, BCQ, CQL, DT on the Atari one. Every
-   trial is evaluated by the harness (protocol ``demo``: 10 episodes; ``demo-atari``: 3
-   episodes of at most 600 steps) and published as ``<algo>/<dataset>/trial-<n>``.
+   pendulum and PointMaze data, the discrete BC, BCP, BCQ, CQL, DT on the Atari one (Freeway,
+   study frames: 84×84 grayscale, 4 stacked). Every trial is evaluated by the harness
+   (protocol ``demo``: 10 episodes; ``demo-atari``: 3 episodes of at most 600 steps, the
+   length of the Freeway data's episodes) and published as ``<algo>/<dataset>/trial-<n>``.
 3. Retrain the 95th-percentile BC configuration on the InvertedPendulum expert data over 5 seeds
    (``seed-0``…``seed-4``, alias ``p95``; alias ``best`` on the top trial).
 4. Print the leaderboard (IQM and optimality gap of the top-25% dataset scores, 95% CIs), check
    the pipeline's correctness bar (best BC trial clearly above 0.5 on the scripted
-   InvertedPendulum and PointMaze data; the demo fails otherwise), and load one policy by id.
+   InvertedPendulum, PointMaze and Freeway data; the demo fails otherwise), and load one
+   policy by id.
 
 ``make demo`` then evaluates ``bc/demo-invertedpendulum-expert/p95`` with the harness, writing
 an MCAP log, and audits it (``jumpstart-eval audit --replay``); this package never imports the
@@ -42,7 +44,8 @@ from rich.table import Table
 from .errors import JumpStartZooError
 from .paths import default_zoo, zoo_home
 
-__all__ = ["DemoSweep", "DEMO_SWEEPS", "CorrectnessBarFailed", "demo_sweeps", "run_demo"]
+__all__ = ["DemoSweep", "DEMO_SWEEPS", "CorrectnessBarFailed", "demo_sweeps", "run_demo",
+           "BAR_DATASETS", "DISCRETE_BAR"]
 
 
 class CorrectnessBarFailed(JumpStartZooError, RuntimeError):
@@ -70,9 +73,14 @@ class DemoSweep:
 
 CONTINUOUS = ("demo-invertedpendulum-expert", "demo-pointmaze-umaze",
               "demo-invertedpendulum-medium", "demo-pointmaze-umaze-dense")
-ATARI = "demo-atari-breakout"
-#: The datasets of the correctness bar (near-deterministic scripted experts).
+#: The discrete demo data: Freeway, where holding UP scores 7 in 600 steps and random play 0
+#: (on Breakout a policy that never learned to serve scored exactly as every other one).
+ATARI = "demo-atari-freeway"
+#: The continuous datasets of the correctness bar (near-deterministic scripted experts); the
+#: chunked policies train on them.
 BAR_DATASETS = ("demo-invertedpendulum-expert", "demo-pointmaze-umaze")
+#: The discrete one: BC must learn the Freeway player from its frames.
+DISCRETE_BAR = (ATARI,)
 #: algorithm → (gradient steps, batch size) on the continuous / Atari demo data.
 #: BC/BCP on the pendulum need ~3000 steps at the sampled learning rates (1000 left the first
 #: trial at 0.31); on PointMaze 1500 suffice. DT is the slowest per step and per evaluation
@@ -94,15 +102,19 @@ CHUNKED_INITIAL = {
     "diffusion": {"learning_rate": 1e-3, "diffusion_steps": 50, "inference_steps": 20, "chunk_size": 8,
                   "action_horizon": 1},
 }
-ATARI_BUDGET = {"bc": (100, 32), "bcp": (100, 32), "bcq": (100, 32), "cql": (100, 32), "dt": (20, 8)}
+#: On Freeway (the study: batch 256, ~15k steps for BC/BCP, 250k for BCQ/CQL): BC/BCP 500 steps
+#: of batch 64 (~30 s of training on one core; the first two BC trials score 0.83 and 1.17);
+#: the Q-learners and DT are 5-20× dearer per step and get a token budget.
+ATARI_BUDGET = {"bc": (500, 64), "bcp": (500, 64), "bcq": (100, 32), "cql": (100, 32), "dt": (20, 8)}
 P95 = ("bc", "demo-invertedpendulum-expert")
 
 
 def demo_sweeps(quick: bool = False) -> list[DemoSweep]:
     """The demo's sweeps: 2 trials on the correctness-bar datasets (DT: 1), 1 on the others.
 
-    ``quick`` (the test suite's smoke run) keeps BC's sweeps on the bar datasets as they are and
-    cuts every other sweep to one trial of 5 gradient steps (and the p95 retrains to 5 steps).
+    ``quick`` (the test suite's smoke run) keeps BC's sweeps on the bar datasets (Freeway's
+    included) as they are and cuts every other sweep to one trial of 5 gradient steps (and the
+    p95 retrains to 5 steps).
     """
     out = []
     for ds in CONTINUOUS:
@@ -118,7 +130,10 @@ def demo_sweeps(quick: bool = False) -> list[DemoSweep]:
             out.append(DemoSweep(algo, ds, 1, 5 if quick else steps, batch, "demo", "small",
                                  CHUNKED_INITIAL[algo]))
     for algo, (steps, batch) in ATARI_BUDGET.items():
-        out.append(DemoSweep(algo, ATARI, 1, 5 if quick else steps, batch, "demo-atari"))
+        trials = 2 if algo == "bc" else 1
+        if quick and algo != "bc":
+            trials, steps = 1, 5
+        out.append(DemoSweep(algo, ATARI, trials, steps, batch, "demo-atari"))
     return out
 
 
@@ -162,7 +177,7 @@ def _leaderboard_table(console: Console) -> None:
 def _check_bar(console: Console) -> None:
     from . import api
 
-    for ds in BAR_DATASETS:
+    for ds in BAR_DATASETS + DISCRETE_BAR:
         df = api.list_policies(algorithm="bc", dataset=ds, sort="score", top=None,
                                columns=["policy_id", "trial", "normalized_score"])
         df = df[df["trial"].notna()]

@@ -77,3 +77,24 @@ def test_waypoint_controller_plans_around_walls():
     a = c({"observation": np.array([*top_left, 0.0, 0.0]), "desired_goal": c.center((3, 1))},
           np.random.default_rng(0))
     assert a[0] > 0 and abs(a[1]) < 1e-6  # first heads right (east), along the top corridor
+
+
+def test_freeway_player_data_is_expert_and_deterministic(tmp_path, monkeypatch):
+    import numpy as np
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "a"))
+    ds = demo.generate("demo-atari-freeway", n_episodes=1, seed=0)
+    spec = json.loads(ds.storage.metadata["env_spec"])
+    assert spec["id"] == "ALE/Freeway-v5" and spec["max_episode_steps"] == 600  # the protocol's
+    assert spec["kwargs"]["repeat_action_probability"] == 0.0
+    (ep,) = list(ds.iterate_episodes())
+    assert ep.observations.shape == (601, 210, 160, 3) and ep.observations.dtype == np.uint8
+    assert ep.rewards.sum() >= 8  # random play scores 0 in 600 steps, holding UP 7
+    counts = np.bincount(ep.actions, minlength=3) / len(ep.actions)
+    assert counts[1] > 0.5 and 0.1 < counts[0] < 0.5  # mostly UP, waiting for cars read from the frame
+    from jumpstart_zoo.preprocessing import study_recipe
+
+    frames = to_mdp_dataset(ds, recipe=study_recipe("Atari")).mdp.episodes[0].observations
+    assert frames.shape == (600, 4, 84, 84) and frames.dtype == np.uint8
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "b"))
+    assert content_sha256(demo.generate("demo-atari-freeway", n_episodes=1, seed=0)) == content_sha256(ds)

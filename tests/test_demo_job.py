@@ -1,8 +1,8 @@
 """The README's main job, end to end, at smoke scale (slow: ~40 short trials and 5 retrains).
 
 ``jumpstart-zoo demo --quick`` runs the same code as ``make demo`` with one 5-step trial per
-sweep, except BC's sweeps on the correctness-bar datasets, which keep their real budget so the
-bar is checked here too.
+sweep, except BC's sweeps on the correctness-bar datasets (pendulum, PointMaze, Freeway), which
+keep their real budget so the bar is checked here too.
 """
 
 import json
@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 import jumpstart_zoo as jz
-from jumpstart_zoo.demo import demo_sweeps
+from jumpstart_zoo.demo import BAR_DATASETS, DISCRETE_BAR, demo_sweeps
 
 EXE = str(Path(sys.executable).with_name("jumpstart-zoo"))
 EV = str(Path(sys.executable).with_name("jumpstart-eval"))
@@ -27,6 +27,13 @@ def test_demo_sweep_plan_covers_the_study_algorithms():
     assert {a for a, _ in chunked} == {"act", "vqbet", "diffusion"} and len(chunked) == 6
     assert {s.algorithm for s in full if s.protocol == "demo-atari"} == {"bc", "bcp", "bcq", "cql", "dt"}
     assert len({s.dataset for s in full if s.protocol == "demo"}) == 4
+    assert {s.dataset for s in full if s.protocol == "demo-atari"} == set(DISCRETE_BAR)
+    # --quick keeps BC's real budget on every correctness-bar dataset, Freeway's included
+    quick = {(s.algorithm, s.dataset): (s.trials, s.steps) for s in demo_sweeps(quick=True)}
+    real = {(s.algorithm, s.dataset): (s.trials, s.steps) for s in full}
+    for ds in BAR_DATASETS + DISCRETE_BAR:
+        assert quick[("bc", ds)] == real[("bc", ds)] and real[("bc", ds)][0] == 2
+    assert quick[("cql", DISCRETE_BAR[0])] == (1, 5)
 
 
 @pytest.mark.slow
@@ -41,9 +48,10 @@ def test_demo_builds_a_zoo_sweeps_retrains_and_audits(tmp_path, monkeypatch):
                           columns=["policy_id", "algorithm", "dataset", "trial", "seed", "normalized_score"])
     assert len(df) == n_trials + 5
     assert df["normalized_score"].notna().all()  # every trial was evaluated by the harness
-    assert set(df[df["dataset"] == "demo-atari-breakout"]["algorithm"]) == {"bc", "bcp", "bcq", "cql", "dt"}
+    assert set(df[df["dataset"] == "demo-atari-freeway"]["algorithm"]) == {"bc", "bcp", "bcq", "cql", "dt"}
     assert {"act", "vqbet", "diffusion"} <= set(df["algorithm"])
     assert "correctness bar, demo-pointmaze-umaze" in r.stdout and "FAILS" not in r.stdout
+    assert "correctness bar, demo-atari-freeway" in r.stdout
     assert "leaderboard" in r.stdout and "return 1000.0 in 1000 steps" in r.stdout
     # the Makefile's steps after the demo: baseline, evaluation with an MCAP log, audit with replay
     r = subprocess.run([EXE, "baseline", "bc/demo-invertedpendulum-expert", "--json"],

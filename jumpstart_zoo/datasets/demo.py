@@ -11,7 +11,12 @@ mistaken for the study's data. The catalog lists them as collection ``Demo``.
 - ``demo-cartpole-scripted``: CartPole-v1, a linear bang-bang controller with 5% random actions
   (discrete actions, for the discrete algorithm variants);
 - ``demo-atari-breakout``: raw ``ALE/Breakout-v5`` frames with ``repeat_action_probability=0``
-  (as Minari's Atari datasets were recorded), a stochastic ball-tracking player.
+  (as Minari's Atari datasets were recorded), a stochastic ball-tracking player;
+- ``demo-atari-freeway``: raw ``ALE/Freeway-v5`` frames (``repeat_action_probability=0``,
+  600-step episodes, the ``demo-atari`` protocol's limit), a player that walks the chicken up
+  and waits when the cars it reads from the frame would hit it, 10% random actions (mean
+  return 8.6 over the 5 seed-0 episodes; holding UP scores 7 in 600 steps, random play 0).
+  The discrete demo's data.
 
 Same arguments and seed → same content hash (:func:`~jumpstart_zoo.datasets.minari_io.content_sha256`).
 """
@@ -69,6 +74,57 @@ def _breakout(random_prob: float) -> Controller:
             return 1  # FIRE: serve
         offset = ball.mean() - paddle.mean()
         return 0 if abs(offset) < 4 else (2 if offset > 0 else 3)
+
+    return act
+
+
+#: Freeway's frame layout (raw 210×160 RGB, default mode): the top row of each of the 10 lanes'
+#: 8-pixel-high cars, each lane's car speed in pixels per agent step (+ = rightward; measured
+#: from the frames, fixed in this mode), the road's colour and the chickens' colour.
+_FREEWAY_LANES = tuple(28 + 16 * i for i in range(10))
+_FREEWAY_SPEED = (-0.8, -1.0, -4 / 3, -2.0, -4.0, 4.0, 2.0, 4 / 3, 1.0, 0.8)
+_FREEWAY_ROAD = np.array([142, 142, 142], dtype=np.uint8)
+_FREEWAY_CHICKEN = np.array([252, 252, 84], dtype=np.uint8)
+
+
+def _freeway(random_prob: float, horizon: int = 6, margin: int = 2) -> Controller:
+    """UP (1) when ``horizon`` steps of UP hit no car, else NOOP (0) if standing still is safe.
+
+    The left chicken (columns 44–49, 8 rows; UP moves it 4 rows) is found by its colour, the
+    dashed median (rows 102 and 104) that shares it ignored; cars are the pixels neither road-
+    nor chicken-coloured in each lane, extrapolated at the lane's speed, a hit when a car comes
+    within ``margin`` pixels of the chicken's columns while it overlaps the lane. Scores 10 in
+    600 steps without random actions (holding UP: 7; random play: 0).
+    """
+
+    def cars(obs: np.ndarray) -> list[tuple[int, int] | None]:
+        out: list[tuple[int, int] | None] = []
+        for y0 in _FREEWAY_LANES:
+            band = obs[y0 + 1:y0 + 7]
+            cols = np.flatnonzero(((band != _FREEWAY_ROAD).any(-1)
+                                   & (band != _FREEWAY_CHICKEN).any(-1)).any(0))
+            cols = cols[cols >= 8]  # the black left border
+            out.append((int(cols.min()), int(cols.max())) if cols.size else None)
+        return out
+
+    def hit(lanes: list[tuple[int, int] | None], top: int, k: int) -> bool:
+        for (y0, v, car) in zip(_FREEWAY_LANES, _FREEWAY_SPEED, lanes, strict=True):
+            if car is not None and y0 - 7 <= top <= y0 + 7:
+                if car[1] + v * k >= 44 - margin and car[0] + v * k <= 49 + margin:
+                    return True
+        return False
+
+    def act(obs: np.ndarray, rng: np.random.Generator) -> int:
+        if rng.random() < random_prob:
+            return int(rng.integers(3))
+        rows = np.flatnonzero((obs[20:196, 44:50] == _FREEWAY_CHICKEN).all(-1).any(axis=1)) + 20
+        rows = rows[(rows < 102) | (rows > 104)]
+        if rows.size == 0:
+            return 1
+        top, lanes = int(rows.min()), cars(obs)
+        if not any(hit(lanes, top - 4 * k, k) for k in range(1, horizon + 1)):
+            return 1
+        return 0 if not any(hit(lanes, top, k) for k in (1, 2)) else 1
 
     return act
 
@@ -135,6 +191,13 @@ DEMO_SPECS: dict[str, DemoSpec] = {
                  "datasets were recorded); a stochastic player that tracks the ball from the "
                  "frame, 20% random actions.",
                  env_kwargs=(("repeat_action_probability", 0.0), ("max_episode_steps", 27000))),
+        DemoSpec("demo-atari-freeway", "ALE/Freeway-v5", _freeway(0.1),
+                 "scripted-car-avoiding-player", 5,
+                 "Raw ALE/Freeway-v5 RGB frames (repeat_action_probability=0, as Minari's Atari "
+                 "datasets were recorded), 600-step episodes; a player that moves the chicken up "
+                 "unless the cars it reads from the frame (extrapolated at each lane's speed) "
+                 "would hit it, then waits; 10% random actions.",
+                 env_kwargs=(("repeat_action_probability", 0.0), ("max_episode_steps", 600))),
     )
 }
 
