@@ -199,7 +199,10 @@ def test_imported_pointmaze_checkpoint_sees_no_goal_and_is_normalized(minari_dir
     from eval_harness.references import get_references
     from jumpstart_zoo.datasets.minari_io import content_sha256
 
-    refs = get_references(env_info(POINTMAZE, Protocol()), ds, content_sha256(ds))
+    from eval_harness.protocol import STUDY_PROTOCOL
+
+    # the importer scores under the study's protocol: PointMaze references at 10,000 steps
+    refs = get_references(env_info(POINTMAZE, STUDY_PROTOCOL), ds, content_sha256(ds))
     assert refs.r_expert == pytest.approx(float(np.mean(episode_returns(ds))))
     for trial, raw in ((0, 12.5), (1, 3.0)):
         row = jz.info(f"bc/{POINTMAZE}/trial-{trial}", zoo=zoo).row
