@@ -1,16 +1,21 @@
 """Chunked policies on CPU: training gradient steps/s and harness inference cost, beside BC.
 
-1. Training: gradient steps/s of ACT, VQ-BeT and Diffusion Policy at the study's default model
-   sizes (LeRobot's) and at the demo's ``small`` sizes, on the demo InvertedPendulum expert data
-   (batch 64, chunk 8), measured over ``--steps`` steps after 3 warm-up steps (BC's rate:
+1. Training: gradient steps/s of ACT, VQ-BeT and Diffusion Policy at the model presets given
+   by ``--sizes`` (default ``study,small``: the study's sizes from ``manifests/study/*.json``
+   and the demo's), on the demo InvertedPendulum expert data (batch 64, chunk 8), measured over
+   ``--steps`` steps after 3 warm-up steps, the median of ``--repeats`` such measurements (all
+   are printed: the spread shows how loaded the machine was; BC's rate:
    ``benchmarks/train_overhead.py``).
+   VQ-BeT's figure mixes its three stages as a run does (``vqvae_step_ratio`` 0.25).
 2. Inference: milliseconds per environment step of ``policy.act`` at batch 100 (the harness's
    vectorized batch) for ``action_horizon`` 1 and 4, averaged over ``--act-steps`` steps from
-   fresh queues, one torch thread (as in the harness), ``small`` models (Diffusion: 20 DDIM
-   steps), with BC's cost in the same run. With horizon 4 a chunked policy re-plans every
-   fourth step, so its per-step cost is about a quarter of horizon 1's.
+   fresh queues, one torch thread (as in the harness), at the presets given by
+   ``--inference-sizes`` (default ``study,small``; Diffusion: 20 DDIM steps), with BC's cost in
+   the same run. With horizon 4 a chunked policy re-plans every fourth step, so its per-step
+   cost is about a quarter of horizon 1's.
 
-Usage: python benchmarks/chunked_speed.py [--steps 20] [--act-steps 40]
+Usage: python benchmarks/chunked_speed.py [--steps 20] [--act-steps 40] [--repeats 3]
+       [--sizes study,small] [--inference-sizes study,small]
 """
 
 from __future__ import annotations
@@ -29,6 +34,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--act-steps", type=int, default=40)
+    parser.add_argument("--repeats", type=int, default=3, help="training measurements per row (median)")
+    parser.add_argument("--sizes", default="study,small", help="presets whose training rate to measure")
+    parser.add_argument("--inference-sizes", default="study,small", help="presets whose act() cost to measure")
     args = parser.parse_args()
     import torch
 
@@ -36,6 +44,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         os.environ.setdefault("JUMPSTART_ZOO_HOME", str(Path(tmp) / "home"))
         import jumpstart_zoo as jz
+        from jumpstart_zoo.chunked.base_models import resolve_model
         from jumpstart_zoo.chunked.train import train_chunked
         from jumpstart_zoo.datasets import demo
         from jumpstart_zoo.train.d3rlpy_run import export_run, quiet_d3rlpy, train
@@ -44,19 +53,26 @@ def main() -> None:
         quiet_d3rlpy()
         name = "demo-invertedpendulum-expert"
         demo.generate(name)
+        sizes = [s for s in args.sizes.split(",") if s]
+        inference_sizes = [s for s in args.inference_sizes.split(",") if s]
         rows = []
         # BC's training rate is measured by benchmarks/train_overhead.py (a warm/full difference
         # of d3rlpy's fit times is below timer resolution at these step counts).
         hps = {"act": {"chunk_size": 8}, "vqbet": {"chunk_size": 8},
                "diffusion": {"chunk_size": 8, "diffusion_steps": 100, "inference_steps": 20}}
         for algo, hp in hps.items():
-            for size in ("default", "small"):
+            for size in sizes:
+                resolve_model(algo, size)  # a typo fails here, not after the first runs
                 fixed = {"batch_size": 64, "model": size}
-                warm = train_chunked(algo, name, n_steps=3, hyperparameters=hp, fixed=fixed)
-                full = train_chunked(algo, name, n_steps=3 + args.steps, hyperparameters=hp, fixed=fixed)
-                rate = args.steps / max(full.wall_time_s - warm.wall_time_s, 1e-9)
-                rows.append({"algorithm": algo, "size": size, "steps_per_s": rate})
-        print(json.dumps({"training": rows}, indent=1))
+                samples = []
+                for _ in range(args.repeats):
+                    warm = train_chunked(algo, name, n_steps=3, hyperparameters=hp, fixed=fixed)
+                    full = train_chunked(algo, name, n_steps=3 + args.steps, hyperparameters=hp, fixed=fixed)
+                    samples.append(args.steps / max(full.wall_time_s - warm.wall_time_s, 1e-9))
+                params = sum(p.numel() for p in full.algo.module.parameters())
+                rows.append({"algorithm": algo, "size": size, "parameters": params,
+                             "steps_per_s": float(np.median(samples)), "samples": samples})
+        print(json.dumps({"training": rows}, indent=1), flush=True)
 
         torch.set_num_threads(1)  # as in the harness
         obs = np.random.default_rng(0).normal(size=(100, 4)).astype(np.float32)
@@ -65,14 +81,17 @@ def main() -> None:
         jz.publish(export_run(bc_run, Path(tmp) / "bc-run"), zoo=zoo)
         timing = [{"algorithm": "bc", "action_horizon": None,
                    "ms_per_step": _act_ms(jz.load(f"bc/{name}/seed-0", zoo=zoo), obs, args.act_steps)}]
+        trial = 0
         for algo, hp in hps.items():
-            for horizon in (1, 4):
-                pid, _ = train_and_publish(algo, name, hyperparameters={**hp, "action_horizon": horizon},
-                                           d3rlpy_kwargs={"batch_size": 64, "model": "small"},
-                                           steps=2, evaluate=False, zoo=zoo, trial=horizon,
-                                           show_progress=False)
-                timing.append({"algorithm": algo, "action_horizon": horizon, "model": "small",
-                               "ms_per_step": _act_ms(jz.load(pid, zoo=zoo), obs, args.act_steps)})
+            for size in inference_sizes:
+                for horizon in (1, 4):
+                    trial += 1
+                    pid, _ = train_and_publish(algo, name, hyperparameters={**hp, "action_horizon": horizon},
+                                               d3rlpy_kwargs={"batch_size": 64, "model": size},
+                                               steps=2, evaluate=False, zoo=zoo, trial=trial,
+                                               show_progress=False)
+                    timing.append({"algorithm": algo, "action_horizon": horizon, "model": size,
+                                   "ms_per_step": _act_ms(jz.load(pid, zoo=zoo), obs, args.act_steps)})
         base = timing[0]["ms_per_step"]
         for t in timing:
             t["vs_bc"] = t["ms_per_step"] / base

@@ -97,7 +97,7 @@ def test_bad_presets_sizes_and_schedules_raise_typed_errors_naming_the_choices(m
     with pytest.raises(InvalidOption, match=r"invalid fixed setting of act 'lr'.*'schedule'"):
         train_chunked("act", CONTINUOUS, n_steps=1, fixed={"lr": 1})
     with pytest.raises(InvalidOption, match="invalid ema setting 'warmup'"):
-        resolve_model("diffusion", {"ema": {"warmup": 3}}) and EMA.from_config(torch.nn.Linear(1, 1), {"warmup": 3})
+        resolve_model("diffusion", {"ema": {"warmup": 3}})
     # a dict overrides a preset, the study's unless it names one
     assert resolve_model("vqbet", {"preset": "small", "embed_dim": 8}).sizes == {
         **model_sizes("vqbet", "small"), "embed_dim": 8}

@@ -15,6 +15,7 @@ artifact never depends on what a preset says today.
 
 from __future__ import annotations
 
+import copy
 import inspect
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,7 +23,7 @@ from typing import Any
 from .. import study_config
 from ..errors import InvalidOption
 from .act import ACTModel
-from .diffusion import DiffusionModel
+from .diffusion import DiffusionModel, check_ema_config
 from .vqbet import VQBeTModel
 
 __all__ = ["MODELS", "PRESET_ALIASES", "TRAINING_KEYS", "ModelChoice", "resolve_model", "model_sizes",
@@ -114,8 +115,11 @@ def resolve_model(algorithm: str, model: str | dict[str, Any] | None) -> ModelCh
         doc = {**doc, **overrides}
     else:
         raise InvalidOption("model", model, [*_presets(algorithm), "a dict of sizes"])
+    doc = copy.deepcopy(doc)  # never share lists with the cached study file
     sizes = {k: v for k, v in doc.items() if k not in TRAINING_KEYS}
     training = {k: v for k, v in doc.items() if k in TRAINING_KEYS}
+    if "ema" in training:
+        training["ema"] = check_ema_config(training["ema"])
     return ModelChoice(name, sizes, training, overrides)
 
 

@@ -37,7 +37,7 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["DiffusionModel", "EMA", "cosine_alphas_cumprod", "ddim_timesteps"]
+__all__ = ["DiffusionModel", "EMA", "check_ema_config", "cosine_alphas_cumprod", "ddim_timesteps"]
 
 
 def ddim_timesteps(diffusion_steps: int, inference_steps: int) -> list[int]:
@@ -210,6 +210,23 @@ class DiffusionModel(nn.Module):
         return x
 
 
+def check_ema_config(cfg: dict[str, Any] | None) -> dict[str, Any]:
+    """A preset's ``ema`` entry, checked: keys among ``decay``, ``power``, ``max_decay``.
+
+    Raises:
+        InvalidOption: an unknown key, or not a dict.
+    """
+    from ..errors import InvalidOption
+
+    valid = ["decay", "max_decay", "power"]
+    if cfg is not None and not isinstance(cfg, dict):
+        raise InvalidOption("ema", cfg, ["a dict with keys " + ", ".join(valid)])
+    bad = sorted(set(cfg or {}) - set(valid))
+    if bad:
+        raise InvalidOption("ema setting", bad[0], valid)
+    return dict(cfg or {})
+
+
 class EMA:
     """Exponential moving average of a model's weights, updated after every optimizer step.
 
@@ -240,12 +257,7 @@ class EMA:
         Raises:
             InvalidOption: an unknown key.
         """
-        from ..errors import InvalidOption
-
-        cfg = dict(cfg or {})
-        for key in cfg:
-            if key not in ("decay", "power", "max_decay"):
-                raise InvalidOption("ema setting", key, ["decay", "power", "max_decay"])
+        cfg = check_ema_config(cfg)
         return cls(model, power=float(cfg.get("power", 0.75)), max_decay=float(cfg.get("max_decay", 0.9999)),
                    decay=cfg.get("decay"))
 
