@@ -4,8 +4,8 @@
 2. Run short sweeps (random search over the study's search spaces, Optuna study in
    ``$JUMPSTART_ZOO_HOME/sweeps.db``): BC, BCP, BCQ, CQL, DT, IQL, ReBRAC on the four continuous
    demo datasets, ACT, VQ-BeT and Diffusion Policy (native chunked policies) on the scripted
-   pendulum and PointMaze data, the discrete BC, BCP, BCQ, CQL, DT on the Atari one (Freeway,
-   study frames: 84×84 grayscale, 4 stacked). Every trial is evaluated by the harness
+   pendulum and PointMaze data, the discrete BC, BCP, BCQ, CQL, DT on the Atari one (Freeway
+   frames, 84×84 grayscale, 4 stacked). Every trial is evaluated by the harness
    (protocol ``demo``: 10 episodes; ``demo-atari``: 3 episodes of at most 600 steps, the
    length of the Freeway data's episodes) and published as ``<algo>/<dataset>/trial-<n>``.
 3. Retrain the 95th-percentile BC configuration on the InvertedPendulum expert data over 5 seeds
@@ -73,13 +73,15 @@ class DemoSweep:
 
 CONTINUOUS = ("demo-invertedpendulum-expert", "demo-pointmaze-umaze",
               "demo-invertedpendulum-medium", "demo-pointmaze-umaze-dense")
-#: The discrete demo data: Freeway, where holding UP scores 7 in 600 steps and random play 0
-#: (on Breakout a policy that never learned to serve scored exactly as every other one).
+#: The discrete demo data: Freeway, where the scripted player scores 8.6 in 600 steps, holding UP
+#: 7 (normalized 0.81) and random play 0 (on Breakout every policy that never learned to serve
+#: scored the same -0.198).
 ATARI = "demo-atari-freeway"
 #: The continuous datasets of the correctness bar (near-deterministic scripted experts); the
 #: chunked policies train on them.
 BAR_DATASETS = ("demo-invertedpendulum-expert", "demo-pointmaze-umaze")
-#: The discrete one: BC must learn the Freeway player from its frames.
+#: The discrete one: BC trained on the Freeway player's frames (a policy that has learned to
+#: hold UP clears it; one that has not scores about 0).
 DISCRETE_BAR = (ATARI,)
 #: algorithm → (gradient steps, batch size) on the continuous / Atari demo data.
 #: BC/BCP on the pendulum need ~3000 steps at the sampled learning rates (1000 left the first
@@ -103,8 +105,9 @@ CHUNKED_INITIAL = {
                   "action_horizon": 1},
 }
 #: On Freeway (the study: batch 256, ~15k steps for BC/BCP, 250k for BCQ/CQL): BC/BCP 500 steps
-#: of batch 64 (~30 s of training on one core; the first two BC trials score 0.83 and 1.17);
-#: the Q-learners and DT are 5-20× dearer per step and get a token budget.
+#: of batch 64, about 30 s of training on one core. Measured: both BC trials 0.81 (return 7 =
+#: holding UP; 1500 steps learn no more of the player's waiting), BCP 0.70, CQL 0.81, DT 0.81,
+#: BCQ 0.0. The Q-learners and DT cost 3-10× more per step than BC and get token budgets.
 ATARI_BUDGET = {"bc": (500, 64), "bcp": (500, 64), "bcq": (100, 32), "cql": (100, 32), "dt": (20, 8)}
 P95 = ("bc", "demo-invertedpendulum-expert")
 
