@@ -37,6 +37,27 @@ def _add_subcommands() -> None:
 
     app.add_typer(analyze_app, name="analyze")
     register(app)
+    _add_plugin_commands()
+
+
+#: Entry-point group of packages that add commands (e.g. ``serve`` from ``jumpstart_site``):
+#: each entry is a function called with the typer app; this package imports none of them.
+COMMANDS_GROUP = "jumpstart_zoo.commands"
+
+
+def _add_plugin_commands() -> None:
+    """Let installed packages register extra commands through :data:`COMMANDS_GROUP`."""
+    from importlib.metadata import entry_points
+
+    for ep in sorted(entry_points(group=COMMANDS_GROUP), key=lambda e: e.name):
+        try:
+            register = ep.load()
+        except ImportError as exc:  # a broken plugin must not take the core commands down
+            import warnings
+
+            warnings.warn(f"jumpstart-zoo: commands of '{ep.name}' not loaded: {exc}", stacklevel=1)
+            continue
+        register(app)
 
 ZooOpt = Annotated[str | None, typer.Option("--zoo", "-z", help="Zoo folder or hf://org/name "
                                              "(default: $JUMPSTART_ZOO_HOME/zoo).")]

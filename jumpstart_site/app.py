@@ -1,0 +1,131 @@
+"""The FastAPI application: pages (Jinja2, autoescaped), the same data under ``/api``, errors.
+
+``create_app(zoo=..., db_url=...)`` opens the zoo and the store (migrating it to the latest
+schema) and returns the app; ``/docs`` serves the OpenAPI documentation. Typed errors map to
+HTTP statuses through :data:`STATUS`: a page gets an HTML error page, ``/api`` a JSON body
+``{"error": {"type", "message"}}`` — one message that names the valid choices.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import jinja2
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from fastapi.templating import Jinja2Templates
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from jumpstart_zoo.errors import (
+    ArtifactError,
+    DatasetNotFound,
+    IntegrityError,
+    InvalidPolicyId,
+    JumpStartZooError,
+    ManifestError,
+    PolicyNotFound,
+)
+
+from .errors import InvalidQuery, NotFound
+from .state import Site
+
+__all__ = ["create_app", "STATUS", "templates_env"]
+
+_HERE = Path(__file__).resolve().parent
+
+#: Exception type → HTTP status, first match wins.
+STATUS: list[tuple[type[BaseException], int]] = [
+    (InvalidQuery, 422),
+    (InvalidPolicyId, 404),
+    (PolicyNotFound, 404),
+    (DatasetNotFound, 404),
+    (NotFound, 404),
+    (IntegrityError, 500),   # a file changed on disk: refused, never served
+    (ArtifactError, 500),
+    (ManifestError, 500),
+    (JumpStartZooError, 500),
+]
+
+
+def templates_env() -> jinja2.Environment:
+    """The pages' Jinja2 environment: templates from the package, autoescaping always on."""
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(_HERE / "templates")),
+                             autoescape=True, undefined=jinja2.StrictUndefined,
+                             trim_blocks=True, lstrip_blocks=True)
+    env.filters["num"] = lambda v, d=3: "—" if v is None else f"{v:.{d}f}"
+    return env
+
+
+def _is_api(request: Request) -> bool:
+    return request.url.path.startswith("/api/")
+
+
+def _error_response(request: Request, status: int, kind: str, message: str) -> Response:
+    if _is_api(request) or request.url.path.startswith("/plots/"):
+        return JSONResponse({"error": {"type": kind, "message": message}}, status_code=status)
+    templates: Jinja2Templates = request.app.state.templates
+    return templates.TemplateResponse(request, "error.html",
+                                      {"status": status, "kind": kind, "message": message},
+                                      status_code=status)
+
+
+def _one_line(errors: list[dict[str, Any]]) -> str:
+    e = errors[0]
+    where = ".".join(str(p) for p in e.get("loc", ())[1:]) or "request"
+    return f"invalid {where}: {e.get('msg', 'bad value')}"
+
+
+def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
+               site: Site | None = None) -> FastAPI:
+    """The site over ``zoo`` with its store at ``db_url`` (migrated on start).
+
+    Args:
+        zoo: a zoo folder, ``hf://org/name`` or None (``$JUMPSTART_ZOO_HOME/zoo``).
+        db_url: a SQLAlchemy URL (None: ``sqlite:///$JUMPSTART_ZOO_HOME/site.db``).
+        site: an already opened :class:`~jumpstart_site.state.Site` (then zoo/db_url are unused).
+    """
+    from .routes import api_router, page_router
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        yield
+        app.state.site.close()
+
+    app = FastAPI(title="JumpStart Zoo", description="Strong, audited offline-RL baselines: "
+                  "leaderboards, datasets, policies and search over one zoo.",
+                  docs_url="/docs", redoc_url=None, lifespan=lifespan)
+    app.state.site = site or Site(zoo, db_url)
+    app.state.templates = Jinja2Templates(env=templates_env())
+    app.mount("/static", StaticFiles(directory=str(_HERE / "static")), name="static")
+    app.include_router(api_router)
+    app.include_router(page_router)
+
+    @app.exception_handler(JumpStartZooError)
+    async def _typed(request: Request, exc: JumpStartZooError) -> Response:
+        status = next(code for kind, code in STATUS if isinstance(exc, kind))
+        message = " ".join(str(exc).split())
+        if status == 500:  # say what failed, not where the server keeps its files
+            message = f"{type(exc).__name__}: the zoo's data failed a check; the file was not served"
+        return _error_response(request, status, type(exc).__name__, message)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> Response:
+        return _error_response(request, 422, "InvalidQuery", _one_line(list(exc.errors())))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        message = "no such page" if exc.status_code == 404 else str(exc.detail)
+        return _error_response(request, exc.status_code, "HTTPError", message)
+
+    return app
+
+
+def html(request: Request, template: str, context: dict[str, Any]) -> HTMLResponse:
+    """Render a page template with ``context`` (autoescaped)."""
+    templates: Jinja2Templates = request.app.state.templates
+    return templates.TemplateResponse(request, template, context)

@@ -1,0 +1,78 @@
+"""The site's typed errors, beside the library's hierarchy (:mod:`jumpstart_zoo.errors`).
+
+Every class subclasses :class:`jumpstart_zoo.errors.JumpStartZooError` and a standard-library
+type. The app maps them to HTTP statuses in one table (:data:`jumpstart_site.app.STATUS`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from jumpstart_zoo.errors import JumpStartZooError, close_matches
+
+__all__ = ["SiteError", "InvalidQuery", "NotFound", "StoreError"]
+
+
+class SiteError(JumpStartZooError):
+    """Base class of every error the site raises deliberately."""
+
+
+class InvalidQuery(SiteError, ValueError):
+    """A query parameter is malformed or not one of its valid values (HTTP 422).
+
+    Attributes:
+        param: the parameter's name.
+        value: the value given.
+        choices: the valid values, when there is a finite set.
+    """
+
+    def __init__(self, param: str, value: object, reason: str = "", choices: Sequence[str] = ()):
+        self.param = param
+        self.value = value
+        self.choices = list(choices)
+        msg = f"invalid {param} {str(value)[:100]!r}"
+        if reason:
+            msg += f": {reason}"
+        if self.choices:
+            near = close_matches(str(value), self.choices)
+            if near:
+                msg += "; did you mean " + " or ".join(f"'{c}'" for c in near) + "?"
+            shown = self.choices if len(self.choices) <= 20 else [*self.choices[:20], "..."]
+            msg += "; valid: " + ", ".join(shown)
+        super().__init__(msg)
+
+
+class NotFound(SiteError, LookupError):
+    """A URL names nothing this site serves (HTTP 404).
+
+    Attributes:
+        what: what was looked up (``"file"``, ``"dataset"``, ...).
+        value: the name given.
+        choices: the valid names, when there is a finite set.
+    """
+
+    def __init__(self, what: str, value: str, choices: Sequence[str] = (), reason: str = ""):
+        self.what = what
+        self.value = value
+        self.choices = list(choices)
+        msg = f"no {what} {str(value)[:100]!r}"
+        if reason:
+            msg += f" ({reason})"
+        if self.choices:
+            msg += "; valid: " + ", ".join(self.choices)
+        super().__init__(msg)
+
+    def __str__(self) -> str:  # LookupError would otherwise repr() the message
+        return str(self.args[0])
+
+
+class StoreError(SiteError, RuntimeError):
+    """The site's database cannot be opened or migrated.
+
+    Attributes:
+        url: the database URL, password removed.
+    """
+
+    def __init__(self, url: str, reason: str):
+        self.url = url
+        super().__init__(f"site database {url}: {reason}")

@@ -1,0 +1,79 @@
+"""The site's state: one zoo (through its :class:`~jumpstart_zoo.Registry`) and one store.
+
+Everything derived from the manifest (the search index, the summary) is rebuilt when the
+registry hands out a new manifest table, i.e. when the manifest file was replaced by a publish.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+
+from sqlalchemy import Engine
+
+from jumpstart_zoo.manifest.evaluations import EVALUATIONS_RELPATH
+from jumpstart_zoo.registry.registry import Registry
+from jumpstart_zoo.registry.roots import LocalRoot
+
+from .search import SearchIndex
+from .store import open_store
+from .summary import ZooSummary
+
+__all__ = ["Site"]
+
+
+class Site:
+    """A zoo and a store, with caches keyed on the manifest they were built from.
+
+    Args:
+        zoo: a zoo folder, ``hf://org/name`` or None (``$JUMPSTART_ZOO_HOME/zoo``).
+        db_url: the store's SQLAlchemy URL (None: ``sqlite:///$JUMPSTART_ZOO_HOME/site.db``);
+            migrated to the latest schema on start.
+    """
+
+    def __init__(self, zoo: str | Path | None = None, db_url: str | None = None):
+        self.registry = Registry(zoo)
+        self.engine: Engine = open_store(db_url)
+        self._lock = threading.Lock()
+        self._index: SearchIndex | None = None
+        self._summary: tuple[object, ZooSummary] | None = None
+        self._table: object = None
+
+    @property
+    def zoo_url(self) -> str:
+        """Where the zoo is (folder or ``hf://`` name)."""
+        return self.registry.url
+
+    def index(self) -> SearchIndex:
+        """The search index of the current manifest (rebuilt when the manifest changed)."""
+        table = self.registry.manifest()
+        with self._lock:
+            if self._index is None or self._index.table is not table:
+                self._index = SearchIndex(table)
+            return self._index
+
+    def _evaluations_key(self) -> tuple[int, int] | None:
+        if not isinstance(self.registry.root, LocalRoot):
+            return None
+        try:
+            st = os.stat(self.registry.root.path / EVALUATIONS_RELPATH)
+        except FileNotFoundError:
+            return None
+        return (st.st_mtime_ns, st.st_size)
+
+    def summary(self) -> ZooSummary:
+        """Counts and leaderboards of the current manifest and evaluations (cached)."""
+        table = self.registry.manifest()
+        key = (id(table), self._evaluations_key())
+        with self._lock:
+            if self._summary is not None and self._summary[0] == key and self._table is table:
+                return self._summary[1]
+        summary = ZooSummary(table, self.registry.evaluations().num_rows)
+        with self._lock:
+            self._summary, self._table = (key, summary), table
+        return summary
+
+    def close(self) -> None:
+        """Release the store's connections."""
+        self.engine.dispose()

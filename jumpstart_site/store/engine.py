@@ -1,0 +1,115 @@
+"""Engines and migrations: SQLite in WAL mode by default, any SQLAlchemy URL through one path.
+
+``open_store(url)`` makes the engine and runs the shipped Alembic migrations to ``head``
+programmatically (no ``alembic.ini``). A PostgreSQL URL (``postgresql+psycopg://...``) takes the
+same path; only SQLite gets the connection pragmas (WAL, foreign keys, busy timeout).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError, SQLAlchemyError
+
+from jumpstart_zoo.paths import zoo_home
+
+from ..errors import StoreError
+
+__all__ = ["DEFAULT_DB_NAME", "MIGRATIONS_DIR", "default_db_url", "redact_url", "make_engine",
+           "migrate", "open_store", "current_revision"]
+
+DEFAULT_DB_NAME = "site.db"
+#: The Alembic scripts shipped in the package.
+MIGRATIONS_DIR = Path(__file__).resolve().parents[1] / "migrations"
+_BUSY_TIMEOUT_MS = 10_000
+
+
+def default_db_url() -> str:
+    """``sqlite:///$JUMPSTART_ZOO_HOME/site.db``."""
+    return f"sqlite:///{zoo_home() / DEFAULT_DB_NAME}"
+
+
+def redact_url(url: str) -> str:
+    """The URL with any password hidden (for messages)."""
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except ArgumentError:
+        return "<unparsable database URL>"
+
+
+def _sqlite_pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001 - DBAPI types vary by driver
+    cur = dbapi_conn.cursor()
+    try:
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute("PRAGMA foreign_keys=ON")
+        cur.execute(f"PRAGMA busy_timeout={_BUSY_TIMEOUT_MS}")
+        cur.execute("PRAGMA synchronous=NORMAL")
+    finally:
+        cur.close()
+
+
+def make_engine(url: str | None = None) -> Engine:
+    """An engine for ``url`` (default :func:`default_db_url`); SQLite connections in WAL mode.
+
+    Raises:
+        StoreError: the URL is malformed, names a driver that is not installed, or a SQLite
+            file's folder cannot be created.
+    """
+    url = url or default_db_url()
+    try:
+        parsed = make_url(url)
+    except ArgumentError as exc:
+        raise StoreError(redact_url(url), f"not a database URL ({exc})") from None
+    if parsed.get_backend_name() == "sqlite":
+        db = parsed.database
+        if not db or db == ":memory:":
+            raise StoreError(redact_url(url), "an in-memory SQLite database cannot be shared by the "
+                                              "site's processes; give a file")
+        Path(db).expanduser().parent.mkdir(parents=True, exist_ok=True)
+    try:
+        engine = create_engine(parsed, pool_pre_ping=True)
+    except (ArgumentError, ImportError, SQLAlchemyError) as exc:
+        raise StoreError(redact_url(url), f"cannot create an engine: {exc}") from None
+    if parsed.get_backend_name() == "sqlite":
+        event.listen(engine, "connect", _sqlite_pragmas)
+    return engine
+
+
+def _alembic_config(engine: Engine):  # noqa: ANN202 - alembic.config.Config, imported lazily
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    cfg.attributes["engine"] = engine
+    return cfg
+
+
+def migrate(engine: Engine, revision: str = "head") -> None:
+    """Apply the shipped migrations up to ``revision`` (idempotent: at head it does nothing).
+
+    Raises:
+        StoreError: the database cannot be reached or a migration fails.
+    """
+    from alembic import command
+
+    try:
+        command.upgrade(_alembic_config(engine), revision)
+    except SQLAlchemyError as exc:
+        raise StoreError(redact_url(str(engine.url)), f"migration failed: {exc}") from None
+
+
+def current_revision(engine: Engine) -> str | None:
+    """The Alembic revision the database is at (None: never migrated)."""
+    from alembic.runtime.migration import MigrationContext
+
+    with engine.connect() as conn:
+        return MigrationContext.configure(conn).get_current_revision()
+
+
+def open_store(url: str | None = None) -> Engine:
+    """An engine for ``url`` with the schema migrated to ``head``."""
+    engine = make_engine(url)
+    migrate(engine)
+    return engine

@@ -1,0 +1,148 @@
+"""The data of every page, as JSON-able dicts: the HTML pages render them, ``/api/...`` returns them.
+
+Inputs are already validated (:mod:`jumpstart_site.params`); every value shown comes from the
+zoo's validated manifest, its verified files, or the analysis library.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict
+from typing import Any
+from urllib.parse import quote
+
+import pyarrow.compute as pc
+
+from jumpstart_zoo.catalog import DatasetEntry
+from jumpstart_zoo.errors import PolicyNotFound
+from jumpstart_zoo.ids import PolicyId
+from jumpstart_zoo.manifest.query import filter_table
+from jumpstart_zoo.manifest.schema import ARTIFACT_FILES
+
+from .search import SearchQuery
+from .state import Site
+from .summary import BOOTSTRAP_REPS, records
+
+__all__ = ["home", "dataset", "policy", "search", "policy_url", "p95_row"]
+
+_DATASET_COLUMNS = ["policy_id", "algorithm", "selector", "selector_kind", "trial", "seed", "aliases",
+                    "normalized_score", "hyperparameters"]
+#: Manifest fields shown on a policy page (the rest stays in the JSON's ``row``).
+POLICY_FIELDS = ["algorithm", "dataset", "minari_id", "collection", "expert_source", "action_space",
+                 "selector", "trial", "seed", "aliases", "backend", "search", "study", "gradient_steps",
+                 "epochs", "wall_time_s", "normalized_score", "return_mean", "return_std",
+                 "n_episodes", "protocol_id", "dataset_sha256", "code_commit", "created_at"]
+
+
+def policy_url(policy_id: str) -> str:
+    """The page of a policy id (each segment percent-quoted)."""
+    return "/policies/" + "/".join(quote(p, safe="") for p in policy_id.split("/"))
+
+
+def _clean(v: Any) -> Any:
+    if hasattr(v, "isoformat"):
+        return v.isoformat()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def home(site: Site, group: str) -> dict[str, Any]:
+    """Counts and the leaderboard of the zoo's trials grouped by ``group``."""
+    summary = site.summary()
+    board = summary.board(group)
+    return {"zoo": site.zoo_url, "counts": summary.counts, "group": group,
+            "bootstrap": {"reps": BOOTSTRAP_REPS, "confidence": 0.95, "seed": 0,
+                          "dataset_score": "mean of the top 25% of trials"},
+            "leaderboard": records(board),
+            "plot": f"/plots/leaderboard.svg?group={group}" if not board.empty else None}
+
+
+def p95_row(trials: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The evaluated trial at the 95th percentile of score, nearest rank.
+
+    The rule of :func:`jumpstart_zoo.train.baselines.p95_trial`, over rows already in hand.
+    """
+    rows = sorted((r for r in trials if r["selector_kind"] == "trial" and r["normalized_score"] is not None),
+                  key=lambda r: (r["normalized_score"], -r["trial"]))
+    if not rows:
+        return None
+    return rows[max(1, math.ceil(0.95 * len(rows))) - 1]
+
+
+def _brief(row: dict[str, Any] | None) -> dict[str, Any] | None:
+    if row is None:
+        return None
+    return {"policy_id": row["policy_id"], "url": policy_url(row["policy_id"]),
+            "normalized_score": _clean(row["normalized_score"]),
+            "hyperparameters": json.loads(row["hyperparameters"])}
+
+
+def dataset(site: Site, entry: DatasetEntry) -> dict[str, Any]:
+    """Per algorithm: top-25% score, trial-score spread, best and p95 policies, how to pull them."""
+    table = filter_table(site.registry.manifest(), dataset=entry.dataset).select(_DATASET_COLUMNS)
+    scores = site.summary().dataset_scores_of(entry.dataset)
+    by_algo: dict[str, list[dict[str, Any]]] = {}
+    for r in table.to_pylist():
+        by_algo.setdefault(r["algorithm"], []).append(r)
+    algorithms = []
+    for algo in sorted(by_algo):
+        rows = by_algo[algo]
+        trial_scores = sorted(r["normalized_score"] for r in rows
+                              if r["selector_kind"] == "trial" and r["normalized_score"] is not None)
+        best = _resolve(site, f"{algo}/{entry.dataset}/best")
+        baseline = _resolve(site, f"{algo}/{entry.dataset}/p95")
+        p95 = p95_row(rows)
+        load_id = f"{algo}/{entry.dataset}/p95" if baseline else (p95 or {}).get("policy_id")
+        algorithms.append({
+            "algorithm": algo, "policies": len(rows),
+            "dataset_score": scores.get(algo, {}).get("score"),
+            "n_trials": len(trial_scores),
+            "trial_scores": {"min": trial_scores[0], "median": trial_scores[len(trial_scores) // 2],
+                             "max": trial_scores[-1]} if trial_scores else None,
+            "best": _brief(best), "p95_trial": _brief(p95), "p95_baseline": _brief(baseline),
+            "snippet": {
+                "load": (f'import jumpstart_zoo as jz\npolicy = jz.load("{load_id}")' if load_id else None),
+                "retrain": (f"jumpstart-zoo retrain-p95 --algorithm {algo} --dataset {entry.dataset} "
+                            "--seeds 5") if p95 else None,
+            },
+        })
+    return {"dataset": asdict(entry), "algorithms": algorithms}
+
+
+def _resolve(site: Site, pid: str) -> dict[str, Any] | None:
+    try:
+        return site.registry.resolve(pid)
+    except PolicyNotFound:
+        return None
+
+
+def policy(site: Site, pid: PolicyId) -> dict[str, Any]:
+    """Model card, config, provenance, files (with sha256 and download URLs), evaluations.
+
+    Raises:
+        PolicyNotFound, IntegrityError, ArtifactError: as :meth:`jumpstart_zoo.Registry.info`.
+    """
+    info = site.registry.info(pid)
+    card = site.registry.card(info.policy_id)
+    url = policy_url(info.policy_id)
+    files = [{"name": name, "sha256": info.row[f"{short}_sha256"], "size": info.row[f"{short}_size"],
+              "url": f"{url}/files/{quote(name)}"} for short, name in ARTIFACT_FILES.items()]
+    evals = site.registry.evaluations()
+    mine = evals.filter(pc.equal(evals.column("policy_id"), info.policy_id)).to_pylist()
+    evaluations = [{k: _clean(v) for k, v in e.items()} for e in mine]
+    row = {k: _clean(v) for k, v in info.row.items()}
+    return {"policy_id": info.policy_id, "requested": str(pid), "url": url,
+            "fields": {k: row.get(k) for k in POLICY_FIELDS},
+            "hyperparameters": info.config["hyperparameters"], "config": info.config,
+            "provenance": info.provenance, "card": card, "files": files,
+            "evaluations": evaluations, "row": row}
+
+
+def search(site: Site, q: SearchQuery) -> dict[str, Any]:
+    """One page of search results, each row with its page URL."""
+    page = site.index().search(q).to_dict()
+    for r in page["rows"]:
+        r["url"] = policy_url(r["policy_id"])
+    return page
