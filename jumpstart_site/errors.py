@@ -34,7 +34,8 @@ class InvalidQuery(SiteError, ValueError):
         if reason:
             msg += f": {reason}"
         if self.choices:
-            near = close_matches(str(value), self.choices)
+            same = [c for c in self.choices if c.lower() == str(value).lower()]
+            near = same or close_matches(str(value), self.choices)
             if near:
                 msg += "; did you mean " + " or ".join(f"'{c}'" for c in near) + "?"
             shown = self.choices if len(self.choices) <= 20 else [*self.choices[:20], "..."]

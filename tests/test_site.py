@@ -1,0 +1,267 @@
+"""The site's pages and JSON over a small real zoo (FastAPI's TestClient)."""
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+from conftest import CONTINUOUS, DISCRETE, TINY
+
+SCRIPT = "<script>alert('x')</script>"
+SCORES = {("bc", CONTINUOUS): [0.2, 0.9, 0.5, 0.7], ("iql", CONTINUOUS): [0.4, 0.6, None],
+          ("bc", DISCRETE): [0.1, 0.3]}
+
+
+def _hostile_copy(run_dir: Path, dest: Path, trial: int = 99) -> Path:
+    """The run with a hyperparameter whose text is a script (rewritten with matching hashes)."""
+    from safetensors.torch import load_file
+
+    from jumpstart_zoo.artifacts.files import write_run
+
+    tensors = load_file(str(run_dir / "model.safetensors"))
+    config = json.loads((run_dir / "config.json").read_text())
+    provenance = json.loads((run_dir / "provenance.json").read_text())
+    config["hyperparameters"]["note"] = SCRIPT
+    provenance["trial"] = trial
+    provenance["evaluation"] = {"normalized_score": 0.05, "return_mean": 1.0, "return_std": 0.0,
+                                "protocol_id": "p-test", "returns": [1.0]}
+    return write_run(dest, tensors, config, provenance)
+
+
+@pytest.fixture(scope="module")
+def zoo(minari_dir, tmp_path_factory):
+    """bc and iql trials on the pendulum, bc on CartPole, one hostile trial; scores set by hand."""
+    import jumpstart_zoo as jz
+    from jumpstart_zoo.train.d3rlpy_run import export_run, train
+
+    base = tmp_path_factory.mktemp("site")
+    z = base / "zoo"
+    runs = []
+    for (algo, ds), scores in SCORES.items():
+        run = train(algo, ds, n_steps=2, seed=0, d3rlpy_kwargs=dict(TINY))
+        for trial, score in enumerate(scores):
+            ev = None if score is None else {"normalized_score": score, "return_mean": 10 * score,
+                                             "return_std": 1.0, "protocol_id": "p-test",
+                                             "returns": [10 * score] * 2}
+            runs.append(export_run(run, base / f"{algo}-{ds}-{trial}", trial=trial, search="random",
+                                   evaluation=ev))
+        if (algo, ds) == ("bc", CONTINUOUS):
+            runs.append(_hostile_copy(runs[-1], base / "hostile"))
+    jz.publish(runs, zoo=z, verify=False)
+    return z
+
+
+@pytest.fixture(scope="module")
+def client(zoo, tmp_path_factory):
+    from fastapi.testclient import TestClient
+
+    from jumpstart_site import create_app
+
+    db = tmp_path_factory.mktemp("db") / "site.db"
+    with TestClient(create_app(zoo, f"sqlite:///{db}")) as c:
+        yield c
+
+
+def test_home_shows_counts_and_the_leaderboard_by_action_space(client):
+    data = client.get("/api/home").json()
+    assert data["counts"]["policies"] == 10 and data["counts"]["datasets"] == 2
+    assert data["counts"]["evaluated_policies"] == 9
+    groups = {(r["group"], r["algorithm"]) for r in data["leaderboard"]}
+    assert groups == {("continuous", "bc"), ("continuous", "iql"), ("discrete", "bc")}
+    [bc] = [r for r in data["leaderboard"] if r["group"] == "continuous" and r["algorithm"] == "bc"]
+    # top 25% of bc's 5 pendulum trials (0.2, 0.9, 0.5, 0.7, 0.05): ceil(1.25) = 2 → mean(0.9, 0.7)
+    assert bc["iqm"] == pytest.approx(0.8) and bc["iqm_low"] <= bc["iqm"] <= bc["iqm_high"]
+    assert client.get("/api/home").json()["leaderboard"] == data["leaderboard"]  # seeded bootstrap
+    page = client.get("/")
+    assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+    assert "IQM" in page.text and data["plot"] in page.text.replace("&amp;", "&")
+    svg = client.get(data["plot"])
+    assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
+    assert svg.content.lstrip().startswith(b"<?xml") and b"<svg" in svg.content
+    assert client.get("/api/home?group=collection").json()["leaderboard"][0]["group"] == "Demo"
+
+
+def test_dataset_page_has_scores_best_p95_and_the_snippet(client):
+    from jumpstart_zoo.train.baselines import p95_trial
+
+    data = client.get(f"/api/datasets/{CONTINUOUS}").json()
+    algos = {a["algorithm"]: a for a in data["algorithms"]}
+    assert set(algos) == {"bc", "iql"}
+    bc = algos["bc"]
+    assert bc["dataset_score"] == pytest.approx(0.8) and bc["n_trials"] == 5
+    assert bc["best"]["policy_id"] == f"bc/{CONTINUOUS}/trial-1"
+    zoo_url = client.app.state.site.zoo_url
+    assert bc["p95_trial"]["policy_id"] == p95_trial(zoo_url, "bc", CONTINUOUS)["policy_id"]
+    assert f'jz.load("{bc["p95_trial"]["policy_id"]}")' in bc["snippet"]["load"]
+    assert bc["snippet"]["retrain"] == f"jumpstart-zoo retrain-p95 --algorithm bc --dataset {CONTINUOUS} --seeds 5"
+    assert bc["best"]["hyperparameters"] == json.loads(
+        client.app.state.site.registry.resolve(f"bc/{CONTINUOUS}/trial-1")["hyperparameters"])
+    page = client.get(f"/datasets/{CONTINUOUS}")
+    assert page.status_code == 200 and "retrain-p95" in page.text and "jz.load(&#34;" in page.text
+
+
+def test_policy_page_and_verified_downloads(client, zoo):
+    from conftest import artifact_folder
+
+    pid = f"iql/{CONTINUOUS}/trial-1"
+    data = client.get(f"/api/policies/{pid}").json()
+    assert data["policy_id"] == pid and data["fields"]["normalized_score"] == 0.6
+    assert data["config"]["algorithm"] == "iql" and data["provenance"]["dataset"]["name"]
+    assert data["card"].startswith("---")
+    assert {f["name"] for f in data["files"]} == {"model.safetensors", "config.json", "provenance.json",
+                                                  "README.md"}
+    assert all("path" not in f for f in data["files"])  # server paths never shown
+    folder = artifact_folder(zoo, pid)
+    for f in data["files"]:
+        r = client.get(f["url"])
+        assert r.status_code == 200, r.text
+        assert hashlib.sha256(r.content).hexdigest() == f["sha256"] == r.headers["x-content-sha256"]
+        assert r.content == (folder / f["name"]).read_bytes()
+    page = client.get(f"/policies/{pid}")
+    assert page.status_code == 200 and data["files"][0]["sha256"] in page.text
+    best = client.get(f"/api/policies/iql/{CONTINUOUS}/best").json()
+    assert best["policy_id"] == pid and best["requested"] == f"iql/{CONTINUOUS}/best"
+
+
+def test_a_changed_file_is_refused_not_served(client, zoo):
+    from conftest import artifact_folder
+
+    pid = f"bc/{DISCRETE}/trial-0"
+    card = artifact_folder(zoo, pid) / "README.md"
+    original = card.read_bytes()
+    try:
+        card.write_bytes(original.replace(b"bc", b"xx", 1))
+        r = client.get(f"/policies/{pid}/files/README.md")
+        assert r.status_code == 500 and "IntegrityError" in r.text
+        assert original.decode()[:200] not in r.text and str(zoo) not in r.text
+    finally:
+        card.write_bytes(original)
+
+
+def test_script_text_is_escaped_on_every_page(client):
+    pid = f"bc/{CONTINUOUS}/trial-99"
+    data = client.get(f"/api/policies/{pid}").json()
+    assert data["hyperparameters"]["note"] == SCRIPT and SCRIPT in data["card"]
+    for url in (f"/policies/{pid}", f"/datasets/{CONTINUOUS}", "/search?sort=score&order=asc"):
+        page = client.get(url)
+        assert page.status_code == 200
+        assert "<script" not in page.text.lower(), url
+    assert "&lt;script&gt;" in client.get(f"/policies/{pid}").text
+    # the hostile row is the lowest-scored bc trial: the dataset page shows it nowhere as markup,
+    # and a search sorted ascending lists it first
+    assert client.get("/api/search?sort=score&order=asc&per_page=1").json()["rows"][0]["policy_id"] == pid
+
+
+@pytest.mark.parametrize("query", [
+    {}, {"algorithm": "bc"}, {"algorithm": ["bc", "iql"], "sort": "id", "order": "asc"},
+    {"dataset": CONTINUOUS, "min_score": "0.3", "max_score": "0.7"}, {"collection": "Demo", "sort": "trial"},
+    {"status": "any", "sort": "return", "order": "asc"}, {"expert_source": "scripted"},
+])
+def test_search_agrees_with_the_librarys_filter(client, zoo, query):
+    import jumpstart_zoo as jz
+
+    got = client.get("/api/search", params={**query, "per_page": 200}).json()
+    single = {k: v for k, v in query.items() if k in ("algorithm", "dataset", "collection", "expert_source")}
+    bounds = {k: float(query[k]) for k in ("min_score", "max_score") if k in query}
+    want = jz.list_policies(zoo=zoo, **single, **bounds,
+                            sort=query.get("sort", "score"), ascending=query.get("order") == "asc")
+    if query.get("status") == "any":
+        assert got["total"] == 10  # no failed rows in this zoo
+    assert [r["policy_id"] for r in got["rows"]] == list(want["policy_id"])
+    assert got["total"] == len(want)
+
+
+def test_search_paginates(client):
+    first = client.get("/api/search?per_page=3").json()
+    second = client.get("/api/search?per_page=3&page=2").json()
+    assert first["total"] == 10 and first["pages"] == 4 and len(first["rows"]) == 3
+    assert not {r["policy_id"] for r in first["rows"]} & {r["policy_id"] for r in second["rows"]}
+    page = client.get("/search?per_page=3&page=2&algorithm=bc")
+    assert page.status_code == 200 and "page=3" in page.text and "page=1" in page.text
+
+
+@pytest.mark.parametrize("url, status, words", [
+    ("/api/search?algorithm=iqll", 422, ["algorithm", "did you mean 'iql'", "valid: bc, bcp"]),
+    ("/api/search?dataset=nope", 422, ["invalid dataset 'nope'", "valid:"]),
+    ("/api/search?collection=mujoco", 422, ["did you mean 'MuJoCo'"]),
+    ("/api/search?status=deleted", 422, ["published, failed, any"]),
+    ("/api/search?sort=../../etc/passwd", 422, ["invalid sort", "score, return"]),
+    ("/api/search?order=sideways", 422, ["desc, asc"]),
+    ("/api/search?min_score=nan", 422, ["finite"]),
+    ("/api/search?min_score=1e999", 422, ["finite"]),
+    ("/api/search?max_score=abc", 422, ["expected a number"]),
+    ("/api/search?min_score=0.9&max_score=0.1", 422, ["greater than max_score"]),
+    ("/api/search?page=0", 422, ["invalid page"]),
+    ("/api/search?per_page=100000", 422, ["invalid per_page"]),
+    ("/api/search?page=x", 422, ["invalid page"]),
+    ("/api/home?group=../x", 422, ["action_space, collection, expert_source"]),
+    ("/api/datasets/antmaze-larg-play", 404, ["did you mean 'antmaze-large-play'"]),
+    ("/api/datasets/..%2F..%2Fetc", 404, ["no such page"]),  # %2F is a separator: no route
+    ("/api/policies/iqll/demo-invertedpendulum-expert/trial-0", 404, ["unknown algorithm 'iqll'"]),
+    ("/api/policies/iql/demo-invertedpendulum-expert/trial-x", 404, ["unknown selector"]),
+    ("/api/policies/iql/demo-invertedpendulum-expert/trial-7", 404, ["no policy"]),
+    ("/api/policies/IQL/demo-invertedpendulum-expert/trial-0", 404, ["lower-case"]),
+    ("/api/policies/iql/demo-invertedpendulum-expert/best@main", 404, ["one revision"]),
+    ("/policies/iql/demo-invertedpendulum-expert/trial-0/files/..%2F..%2Fmanifests%2Fpolicies.parquet", 404,
+     ["no such page"]),
+    ("/policies/iql/demo-invertedpendulum-expert/trial-0/files/%2E%2E", 404, ["no artifact file '..'"]),
+    ("/policies/iql/demo-invertedpendulum-expert/trial-0/files/.zoo.lock", 404,
+     ["no artifact file", "model.safetensors, config.json"]),
+    ("/policies/iql/demo-invertedpendulum-expert/trial-0/files/data.bin", 404, ["no artifact file"]),
+    ("/policies/iql/demo-invertedpendulum-expert/../../../manifests", 404, []),
+    ("/nowhere", 404, ["no such page"]),
+])
+def test_hostile_urls_get_one_clear_message(client, url, status, words):
+    r = client.get(url)
+    assert r.status_code == status, (url, r.text)
+    if url.startswith("/api/"):
+        message = r.json()["error"]["message"]
+        assert "\n" not in message
+    else:
+        message = r.text
+    for w in words:
+        assert w in message.replace("&#39;", "'"), (url, message)
+
+
+def test_hostile_pages_render_html_errors_and_escape_the_value(client):
+    r = client.get("/search", params={"algorithm": SCRIPT})
+    assert r.status_code == 422 and "text/html" in r.headers["content-type"]
+    assert "<script" not in r.text and "&lt;script&gt;" in r.text
+    r = client.get("/datasets/%3Cscript%3Ex")
+    assert r.status_code == 404 and "<script" not in r.text and "&lt;script&gt;x" in r.text
+
+
+def test_openapi_lists_the_json_routes(client):
+    spec = client.get("/openapi.json").json()
+    assert {"/api/home", "/api/search", "/api/datasets/{dataset}",
+            "/api/policies/{algorithm}/{dataset}/{selector}"} <= set(spec["paths"])
+    assert client.get("/docs").status_code == 200
+    css = client.get("/static/site.css")
+    assert css.status_code == 200 and "http" not in css.text  # vendored, nothing fetched
+
+
+def test_the_index_and_leaderboard_follow_a_new_publish(zoo, tmp_path):
+    import shutil
+
+    from conftest import artifact_folder
+    from fastapi.testclient import TestClient
+
+    import jumpstart_zoo as jz
+    from jumpstart_site import create_app
+
+    copy = tmp_path / "zoo"
+    shutil.copytree(zoo, copy)
+    run = tmp_path / "run"
+    run.mkdir()
+    for name in ("model.safetensors", "config.json", "provenance.json"):
+        shutil.copy(artifact_folder(copy, f"bc/{DISCRETE}/trial-0") / name, run / name)
+    with TestClient(create_app(copy, f"sqlite:///{tmp_path / 'db.sqlite'}")) as c:
+        site = c.app.state.site
+        assert c.get("/api/search").json()["total"] == 10
+        index = site.index()
+        assert site.index() is index  # unchanged manifest: the same index
+        jz.publish(_hostile_copy(run, tmp_path / "new", trial=7), zoo=copy, verify=False)
+        assert c.get("/api/search").json()["total"] == 11 and site.index() is not index
+        assert c.get("/api/home").json()["counts"]["policies"] == 11
+        assert c.get(f"/api/search?dataset={DISCRETE}&sort=trial").json()["rows"][0]["policy_id"] == \
+            f"bc/{DISCRETE}/trial-7"
