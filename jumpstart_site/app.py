@@ -81,13 +81,14 @@ def _one_line(errors: list[dict[str, Any]]) -> str:
 
 
 def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
-               site: Site | None = None) -> FastAPI:
+               site: Site | None = None, bootstrap_reps: int | None = None) -> FastAPI:
     """The site over ``zoo`` with its store at ``db_url`` (migrated on start).
 
     Args:
         zoo: a zoo folder, ``hf://org/name`` or None (``$JUMPSTART_ZOO_HOME/zoo``).
         db_url: a SQLAlchemy URL (None: ``sqlite:///$JUMPSTART_ZOO_HOME/site.db``).
-        site: an already opened :class:`~jumpstart_site.state.Site` (then zoo/db_url are unused).
+        site: an already opened :class:`~jumpstart_site.state.Site` (then the rest is unused).
+        bootstrap_reps: replicates of the pages' confidence intervals (default 1000).
     """
     from .routes import api_router, page_router
 
@@ -99,7 +100,10 @@ def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
     app = FastAPI(title="JumpStart Zoo", description="Strong, audited offline-RL baselines: "
                   "leaderboards, datasets, policies and search over one zoo.",
                   docs_url="/docs", redoc_url=None, lifespan=lifespan)
-    app.state.site = site or Site(zoo, db_url)
+    if site is None:
+        extra = {} if bootstrap_reps is None else {"bootstrap_reps": bootstrap_reps}
+        site = Site(zoo, db_url, **extra)
+    app.state.site = site
     app.state.templates = Jinja2Templates(env=templates_env())
     app.mount("/static", StaticFiles(directory=str(_HERE / "static")), name="static")
     app.include_router(api_router)

@@ -78,7 +78,24 @@ def api_search(
     return views.search(_site(request), q)
 
 
+@api_router.get("/analyze", summary="The paper's leaderboard beside the zoo's, and per-dataset differences")
+def api_analyze(request: Request, group: GroupQ = "collection") -> dict[str, Any]:
+    """The analyze page's data."""
+    from .analyze import analyze
+
+    return analyze(_site(request), params.choice("group", group, params.LEADERBOARD_GROUPS))
+
+
 # ---------------------------------------------------------------- pages
+@page_router.get("/analyze", response_class=HTMLResponse)
+def analyze_page(request: Request, group: str = "collection") -> HTMLResponse:
+    """The paper's table beside what this zoo has measured."""
+    from .analyze import analyze
+
+    data = analyze(_site(request), params.choice("group", group, params.LEADERBOARD_GROUPS))
+    return html(request, "analyze.html", {"data": data, "groups": params.LEADERBOARD_GROUPS})
+
+
 @page_router.get("/", response_class=HTMLResponse)
 def home_page(request: Request, group: str = "action_space") -> HTMLResponse:
     """Home: counts and leaderboards."""

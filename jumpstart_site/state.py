@@ -18,7 +18,7 @@ from jumpstart_zoo.registry.roots import LocalRoot
 
 from .search import SearchIndex
 from .store import open_store
-from .summary import ZooSummary
+from .summary import BOOTSTRAP_REPS, ZooSummary
 
 __all__ = ["Site"]
 
@@ -30,9 +30,12 @@ class Site:
         zoo: a zoo folder, ``hf://org/name`` or None (``$JUMPSTART_ZOO_HOME/zoo``).
         db_url: the store's SQLAlchemy URL (None: ``sqlite:///$JUMPSTART_ZOO_HOME/site.db``);
             migrated to the latest schema on start.
+        bootstrap_reps: replicates of every confidence interval the pages show.
     """
 
-    def __init__(self, zoo: str | Path | None = None, db_url: str | None = None):
+    def __init__(self, zoo: str | Path | None = None, db_url: str | None = None, *,
+                 bootstrap_reps: int = BOOTSTRAP_REPS):
+        self.bootstrap_reps = bootstrap_reps
         self.registry = Registry(zoo)
         self.engine: Engine = open_store(db_url)
         self._lock = threading.Lock()
@@ -69,7 +72,7 @@ class Site:
         with self._lock:
             if self._summary is not None and self._summary[0] == key and self._table is table:
                 return self._summary[1]
-        summary = ZooSummary(table, self.registry.evaluations().num_rows)
+        summary = ZooSummary(table, self.registry.evaluations().num_rows, self.bootstrap_reps)
         with self._lock:
             self._summary, self._table = (key, summary), table
         return summary

@@ -45,9 +45,11 @@ class ZooSummary:
     Args:
         table: the validated manifest.
         n_evaluations: rows of the zoo's ``evaluations.parquet``.
+        reps: bootstrap replicates of every interval.
     """
 
-    def __init__(self, table: pa.Table, n_evaluations: int):
+    def __init__(self, table: pa.Table, n_evaluations: int, reps: int = BOOTSTRAP_REPS):
+        self.reps = reps
         published = table.filter(pc.equal(table.column("status"), "published"))
         scored = pc.sum(pc.is_valid(published.column("normalized_score"))).as_py() or 0
         self.counts = {
@@ -78,7 +80,7 @@ class ZooSummary:
                     self._boards[group] = pd.DataFrame(columns=LEADERBOARD_COLUMNS)
                 else:
                     self._boards[group] = leaderboard(self.scores, np.random.default_rng(BOOTSTRAP_SEED),
-                                                      by=group, reps=BOOTSTRAP_REPS)
+                                                      by=group, reps=self.reps)
             return self._boards[group]
 
     def plot_svg(self, group: str) -> bytes | None:

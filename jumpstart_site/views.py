@@ -22,7 +22,7 @@ from jumpstart_zoo.manifest.schema import ARTIFACT_FILES
 
 from .search import SearchQuery
 from .state import Site
-from .summary import BOOTSTRAP_REPS, records
+from .summary import records
 
 __all__ = ["home", "dataset", "policy", "search", "policy_url", "p95_row"]
 
@@ -53,7 +53,7 @@ def home(site: Site, group: str) -> dict[str, Any]:
     summary = site.summary()
     board = summary.board(group)
     return {"zoo": site.zoo_url, "counts": summary.counts, "group": group,
-            "bootstrap": {"reps": BOOTSTRAP_REPS, "confidence": 0.95, "seed": 0,
+            "bootstrap": {"reps": summary.reps, "confidence": 0.95, "seed": 0,
                           "dataset_score": "mean of the top 25% of trials"},
             "leaderboard": records(board),
             "plot": f"/plots/leaderboard.svg?group={group}" if not board.empty else None}

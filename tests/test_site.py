@@ -8,6 +8,7 @@ import pytest
 from conftest import CONTINUOUS, DISCRETE, TINY
 
 SCRIPT = "<script>alert('x')</script>"
+REPS = 100  # bootstrap replicates: the analysis library's bootstrap is a Python loop; keep tests fast
 SCORES = {("bc", CONTINUOUS): [0.2, 0.9, 0.5, 0.7], ("iql", CONTINUOUS): [0.4, 0.6, None],
           ("bc", DISCRETE): [0.1, 0.3]}
 
@@ -58,7 +59,7 @@ def client(zoo, tmp_path_factory):
     from jumpstart_site import create_app
 
     db = tmp_path_factory.mktemp("db") / "site.db"
-    with TestClient(create_app(zoo, f"sqlite:///{db}")) as c:
+    with TestClient(create_app(zoo, f"sqlite:///{db}", bootstrap_reps=REPS)) as c:
         yield c
 
 
@@ -255,7 +256,7 @@ def test_the_index_and_leaderboard_follow_a_new_publish(zoo, tmp_path):
     run.mkdir()
     for name in ("model.safetensors", "config.json", "provenance.json"):
         shutil.copy(artifact_folder(copy, f"bc/{DISCRETE}/trial-0") / name, run / name)
-    with TestClient(create_app(copy, f"sqlite:///{tmp_path / 'db.sqlite'}")) as c:
+    with TestClient(create_app(copy, f"sqlite:///{tmp_path / 'db.sqlite'}", bootstrap_reps=REPS)) as c:
         site = c.app.state.site
         assert c.get("/api/search").json()["total"] == 10
         index = site.index()
@@ -265,3 +266,32 @@ def test_the_index_and_leaderboard_follow_a_new_publish(zoo, tmp_path):
         assert c.get("/api/home").json()["counts"]["policies"] == 11
         assert c.get(f"/api/search?dataset={DISCRETE}&sort=trial").json()["rows"][0]["policy_id"] == \
             f"bc/{DISCRETE}/trial-7"
+
+
+def test_analyze_shows_the_papers_table_beside_the_zoo(client):
+    data = client.get("/api/analyze").json()
+    assert data["paper_rows"] > 100 and data["zoo_rows"] == 3 and data["both"] == []
+    assert {r["group"] for r in data["paper_leaderboard"]} >= {"AntMaze", "MuJoCo"}
+    assert {r["group"] for r in data["zoo_leaderboard"]} == {"Demo"}
+    page = client.get("/analyze?group=expert_source")
+    assert page.status_code == 200 and "Published (paper" in page.text
+    assert client.get("/api/analyze?group=nope").status_code == 422
+
+
+def test_analyze_lists_the_differences_where_both_have_a_score():
+    from types import SimpleNamespace
+
+    import pandas as pd
+
+    from jumpstart_site.analyze import analyze, paper_scores
+
+    paper = paper_scores()
+    row = paper[(paper["dataset"] == "hopper-expert") & (paper["algorithm"] == "iql")].iloc[0]
+    zoo = pd.DataFrame([{"dataset": "hopper-expert", "algorithm": "iql", "score": row["score"] + 0.1,
+                         "n_trials": 4, "collection": "MuJoCo"}])
+    board = pd.DataFrame(columns=["group"])
+    site = SimpleNamespace(bootstrap_reps=REPS,
+                           summary=lambda: SimpleNamespace(scores=zoo, board=lambda g: board))
+    [both] = analyze(site, "collection")["both"]
+    assert both["dataset"] == "hopper-expert" and both["difference"] == pytest.approx(0.1)
+    assert both["zoo_trials"] == 4
