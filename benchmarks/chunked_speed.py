@@ -3,9 +3,10 @@
 1. Training: gradient steps/s of ACT, VQ-BeT and Diffusion Policy at the model presets given
    by ``--sizes`` (default ``study,small``: the study's sizes from ``manifests/study/*.json``
    and the demo's), on the demo InvertedPendulum expert data (batch 64, chunk 8), measured over
-   ``--steps`` steps after 3 warm-up steps, the median of ``--repeats`` such measurements (all
-   are printed: the spread shows how loaded the machine was; BC's rate:
-   ``benchmarks/train_overhead.py``).
+   ``--steps`` steps after 3 warm-up steps: one over the median step time (each step timed by
+   the trainer's ``elapsed_s`` metric, so a step slowed by another process on a shared machine
+   moves the median little; the min / median / max step times are printed too). BC's rate:
+   ``benchmarks/train_overhead.py``. ``--steps`` is at most 17, so that every step is logged.
    VQ-BeT's figure mixes its three stages as a run does (``vqvae_step_ratio`` 0.25).
 2. Inference: milliseconds per environment step of ``policy.act`` at batch 100 (the harness's
    vectorized batch) for ``action_horizon`` 1 and 4, averaged over ``--act-steps`` steps from
@@ -14,7 +15,7 @@
    the same run. With horizon 4 a chunked policy re-plans every fourth step, so its per-step
    cost is about a quarter of horizon 1's.
 
-Usage: python benchmarks/chunked_speed.py [--steps 20] [--act-steps 40] [--repeats 3]
+Usage: python benchmarks/chunked_speed.py [--steps 17] [--act-steps 40]
        [--sizes study,small] [--inference-sizes study,small]
 """
 
@@ -32,12 +33,13 @@ import numpy as np
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--steps", type=int, default=17)
     parser.add_argument("--act-steps", type=int, default=40)
-    parser.add_argument("--repeats", type=int, default=3, help="training measurements per row (median)")
     parser.add_argument("--sizes", default="study,small", help="presets whose training rate to measure")
     parser.add_argument("--inference-sizes", default="study,small", help="presets whose act() cost to measure")
     args = parser.parse_args()
+    if not 1 <= args.steps <= 17:
+        parser.error("--steps must be in [1, 17]: the trainer logs every step of runs of <= 20 steps")
     import torch
 
     torch.set_num_threads(max(1, os.cpu_count() or 1))
@@ -64,14 +66,14 @@ def main() -> None:
             for size in sizes:
                 resolve_model(algo, size)  # a typo fails here, not after the first runs
                 fixed = {"batch_size": 64, "model": size}
-                samples = []
-                for _ in range(args.repeats):
-                    warm = train_chunked(algo, name, n_steps=3, hyperparameters=hp, fixed=fixed)
-                    full = train_chunked(algo, name, n_steps=3 + args.steps, hyperparameters=hp, fixed=fixed)
-                    samples.append(args.steps / max(full.wall_time_s - warm.wall_time_s, 1e-9))
-                params = sum(p.numel() for p in full.algo.module.parameters())
+                run = train_chunked(algo, name, n_steps=3 + args.steps, hyperparameters=hp, fixed=fixed)
+                times = [m["elapsed_s"] for _, m in run.fit_metrics]  # after each step (all logged)
+                durations = np.diff(times)[2:]  # the steps after the 3 warm-up steps
+                params = sum(p.numel() for p in run.algo.module.parameters())
                 rows.append({"algorithm": algo, "size": size, "parameters": params,
-                             "steps_per_s": float(np.median(samples)), "samples": samples})
+                             "steps_per_s": 1.0 / float(np.median(durations)),
+                             "step_ms_min_median_max": [round(1000 * float(f(durations)), 1)
+                                                        for f in (np.min, np.median, np.max)]})
         print(json.dumps({"training": rows}, indent=1), flush=True)
 
         torch.set_num_threads(1)  # as in the harness

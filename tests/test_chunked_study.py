@@ -104,9 +104,22 @@ def test_bad_presets_sizes_and_schedules_raise_typed_errors_naming_the_choices(m
     assert resolve_model("act", TINY_ACT).sizes == {**model_sizes("act", "study"), **TINY_ACT}
 
 
+#: sha256[:16] of the sorted (tensor name, shape) list the code before the presets moved built
+#: for OLD_DEFAULT at obs 4 / action 1 / chunk 8 (computed with that code, commit 94b2111~1).
+OLD_LAYOUTS = {"act": "d8c514d22c36291a", "diffusion": "424c1361fd102b47", "vqbet": "43539b783e815904"}
+
+
 def test_earlier_artifacts_sizes_still_build_with_their_layout():
     """Artifacts store their sizes; those written before the presets moved (no head_hidden,
-    activation, temperature, dead_code_threshold) rebuild the same module layout."""
+    activation, temperature, dead_code_threshold) rebuild exactly the same tensors."""
+    import hashlib
+
+    for algorithm, digest in OLD_LAYOUTS.items():
+        cfg = {"algorithm": algorithm, "obs_dim": 4, "act_dim": 1, "chunk_size": 8,
+               "model": OLD_DEFAULT[algorithm], "diffusion_steps": 100, "inference_steps": 20}
+        with torch.device("meta"):
+            layout = sorted((k, list(v.shape)) for k, v in build_model(cfg).state_dict().items())
+        assert hashlib.sha256(json.dumps(layout).encode()).hexdigest()[:16] == digest, algorithm
     bc = {"algorithm": "vqbet", "obs_dim": 4, "act_dim": 1, "chunk_size": 8, "model": OLD_DEFAULT["vqbet"]}
     with torch.device("meta"):
         net = build_model(bc)
@@ -114,11 +127,6 @@ def test_earlier_artifacts_sizes_still_build_with_their_layout():
     assert {"code_heads.0.weight", "code_heads.1.weight", "offset_head.2.weight", "codebooks"} <= keys
     assert not any(k.startswith("bin_head") for k in keys)
     assert net.temperature == 1.0 and isinstance(net.encoder[1], torch.nn.GELU)
-    for algorithm in ("act", "diffusion"):
-        cfg = {"algorithm": algorithm, "obs_dim": 4, "act_dim": 1, "chunk_size": 8,
-               "model": OLD_DEFAULT[algorithm], "diffusion_steps": 100, "inference_steps": 20}
-        with torch.device("meta"):
-            assert _n_params(build_model(cfg)) > 0
 
 
 # -- 6. parameter counts ------------------------------------------------------------------------

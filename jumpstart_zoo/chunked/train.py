@@ -19,6 +19,9 @@ every random draw seeded; the result exports through the ``chunked`` backend.
   its warmup from the study file (VQ-BeT's ``schedule.optimizers``); a schedule advances only
   when its optimizer steps. Recorded in the hyperparameters (``schedule``) and in
   ``extra["schedule"]`` (per optimizer: steps, warmup, base rate).
+- **Metrics** (``fit_metrics``, every ``max(1, N // 20)`` steps): the loss and its parts, the
+  stage, each stepped optimizer's rate before the step (``lr_<optimizer>``), VQ-BeT's code
+  usage, and ``elapsed_s`` (seconds since the loop started, after the step).
 - A non-finite loss stops the run early; the pipeline then refuses to publish it.
 """
 
@@ -181,7 +184,8 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
             if ema is not None:
                 ema.update(net)
             if step % log_every == 0 or step == n_steps:
-                metrics.append((step, {"loss": float(loss.detach()), "stage": stage, **parts, **lrs}))
+                metrics.append((step, {"loss": float(loss.detach()), "stage": stage, **parts, **lrs,
+                                       "elapsed_s": time.perf_counter() - t0}))
             if bar is not None:
                 bar.update(1)
         if diverged:
