@@ -1,6 +1,7 @@
 """``jumpstart-zoo serve`` starts a real server process that serves pages and JSON."""
 
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -55,3 +56,16 @@ def test_serve_refuses_a_bad_database_url_in_one_line(tmp_path):
                        capture_output=True, text=True, timeout=120,
                        env={**os.environ, "JUMPSTART_ZOO_HOME": str(tmp_path / "home")})
     assert r.returncode == 2 and "site database" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_nothing_imports_the_site():
+    root = Path(__file__).resolve().parents[1]
+    hits = [str(p.relative_to(root)) for pkg in ("jumpstart_zoo", "eval_harness")
+            for p in (root / pkg).rglob("*.py")
+            if re.search(r"^\s*(from|import)\s+jumpstart_site", p.read_text(encoding="utf-8"), re.M)]
+    assert hits == []
+    out = subprocess.run([sys.executable, "-c", "import sys, jumpstart_zoo.cli, eval_harness; "
+                          "print(sorted(m for m in sys.modules if m.startswith('jumpstart_site')) == "
+                          "['jumpstart_site', 'jumpstart_site.cli'], 'fastapi' in sys.modules)"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["True", "False"], out.stderr  # serve registers; fastapi loads on use
