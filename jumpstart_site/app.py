@@ -34,7 +34,7 @@ from jumpstart_zoo.errors import (
 from .errors import InvalidQuery, NotFound
 from .state import Site
 
-__all__ = ["create_app", "STATUS", "templates_env"]
+__all__ = ["create_app", "STATUS", "SECURITY_HEADERS", "templates_env", "html"]
 
 _HERE = Path(__file__).resolve().parent
 
@@ -52,12 +52,24 @@ STATUS: list[tuple[type[BaseException], int]] = [
 ]
 
 
+#: Sent with every response (a handler may set a stricter Content-Security-Policy): nothing is
+#: loaded from another origin and no inline script runs.
+SECURITY_HEADERS = {
+    "Content-Security-Policy": "default-src 'self'; img-src 'self'; style-src 'self'; "
+                               "frame-ancestors 'none'; form-action 'self'",
+    "X-Content-Type-Options": "nosniff",
+    "Referrer-Policy": "same-origin",
+    "X-Frame-Options": "DENY",
+}
+
+
 def templates_env() -> jinja2.Environment:
     """The pages' Jinja2 environment: templates from the package, autoescaping always on."""
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(_HERE / "templates")),
                              autoescape=True, undefined=jinja2.StrictUndefined,
                              trim_blocks=True, lstrip_blocks=True)
     env.filters["num"] = lambda v, d=3: "—" if v is None else f"{v:.{d}f}"
+    env.filters["zip"] = lambda a, b: list(zip(a or [], b or [], strict=False))
     return env
 
 
@@ -99,7 +111,7 @@ def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
 
     app = FastAPI(title="JumpStart Zoo", description="Strong, audited offline-RL baselines: "
                   "leaderboards, datasets, policies and search over one zoo.",
-                  docs_url="/docs", redoc_url=None, lifespan=lifespan)
+                  docs_url=None, redoc_url=None, lifespan=lifespan)  # /docs: our own page, no CDN
     if site is None:
         extra = {} if bootstrap_reps is None else {"bootstrap_reps": bootstrap_reps}
         site = Site(zoo, db_url, **extra)
@@ -109,10 +121,17 @@ def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
     app.include_router(api_router)
     app.include_router(page_router)
 
+    @app.middleware("http")
+    async def _headers(request: Request, call_next: Any) -> Response:
+        response = await call_next(request)
+        for key, value in SECURITY_HEADERS.items():
+            response.headers.setdefault(key, value)
+        return response
+
     @app.exception_handler(JumpStartZooError)
     async def _typed(request: Request, exc: JumpStartZooError) -> Response:
         status = next(code for kind, code in STATUS if isinstance(exc, kind))
-        message = " ".join(str(exc).split())
+        message = " ".join(str(exc).split()).replace(request.app.state.site.zoo_url, "this zoo")
         if status == 500:  # say what failed, not where the server keeps its files
             message = f"{type(exc).__name__}: the zoo's data failed a check; the file was not served"
         return _error_response(request, status, type(exc).__name__, message)

@@ -96,6 +96,26 @@ def analyze_page(request: Request, group: str = "collection") -> HTMLResponse:
     return html(request, "analyze.html", {"data": data, "groups": params.LEADERBOARD_GROUPS})
 
 
+@page_router.get("/docs", response_class=HTMLResponse)
+def docs_page(request: Request) -> HTMLResponse:
+    """The API documentation, rendered from the app's OpenAPI document (no script, no CDN)."""
+    spec = request.app.openapi()
+    ops = []
+    for path, methods in sorted(spec["paths"].items()):
+        for method, op in sorted(methods.items()):
+            rows = []
+            for p in op.get("parameters", []):
+                schema = p.get("schema", {})
+                kinds = [schema["type"]] if "type" in schema else \
+                    [s.get("type", "") for s in schema.get("anyOf", [])]
+                rows.append({"name": p["name"], "in": p["in"], "required": p.get("required", False),
+                             "type": " | ".join(k for k in kinds if k), "default": schema.get("default"),
+                             "description": p.get("description", "")})
+            ops.append({"method": method.upper(), "path": path, "summary": op.get("summary", ""),
+                        "description": op.get("description", ""), "parameters": rows})
+    return html(request, "docs.html", {"info": spec["info"], "version": spec["openapi"], "ops": ops})
+
+
 @page_router.get("/", response_class=HTMLResponse)
 def home_page(request: Request, group: str = "action_space") -> HTMLResponse:
     """Home: counts and leaderboards."""

@@ -77,6 +77,16 @@ class Site:
             self._summary, self._table = (key, summary), table
         return summary
 
+    def verified_results(self) -> int:
+        """How many results this site's workers measured (tier ``verified``) are in the store."""
+        from sqlalchemy import func, select
+
+        from .store.models import Tier, VerifiedResult
+
+        with self.engine.connect() as conn:
+            return int(conn.scalar(select(func.count()).select_from(VerifiedResult)
+                                   .where(VerifiedResult.tier == Tier.VERIFIED)) or 0)
+
     def close(self) -> None:
         """Release the store's connections."""
         self.engine.dispose()

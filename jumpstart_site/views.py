@@ -52,7 +52,8 @@ def home(site: Site, group: str) -> dict[str, Any]:
     """Counts and the leaderboard of the zoo's trials grouped by ``group``."""
     summary = site.summary()
     board = summary.board(group)
-    return {"zoo": site.zoo_url, "counts": summary.counts, "group": group,
+    counts = {**summary.counts, "site_verified_results": site.verified_results()}
+    return {"counts": counts, "group": group,
             "bootstrap": {"reps": summary.reps, "confidence": 0.95, "seed": 0,
                           "dataset_score": "mean of the top 25% of trials"},
             "leaderboard": records(board),

@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -49,6 +50,14 @@ def zoo(minari_dir, tmp_path_factory):
         if (algo, ds) == ("bc", CONTINUOUS):
             runs.append(_hostile_copy(runs[-1], base / "hostile"))
     jz.publish(runs, zoo=z, verify=False)
+    from jumpstart_zoo.manifest.evaluations import record_evaluations
+
+    for protocol, score in (("p-study", 0.55), ("p-legacy", 0.65)):
+        record_evaluations(z, [{"policy_id": f"iql/{CONTINUOUS}/trial-1", "protocol_id": protocol,
+                                "protocol": json.dumps({"name": protocol}), "normalized_score": score,
+                                "return_mean": 5.0, "return_std": 1.0, "n_episodes": 3,
+                                "returns": [4.0, 5.0, 6.0], "lengths": [60, 60, 60], "seeds": [0, 1, 2],
+                                "env_id": "InvertedPendulum-v5"}])
     return z
 
 
@@ -120,6 +129,11 @@ def test_policy_page_and_verified_downloads(client, zoo):
         assert r.content == (folder / f["name"]).read_bytes()
     page = client.get(f"/policies/{pid}")
     assert page.status_code == 200 and data["files"][0]["sha256"] in page.text
+    assert {(e["protocol_id"], e["normalized_score"]) for e in data["evaluations"]} == \
+        {("p-study", 0.55), ("p-legacy", 0.65)}
+    assert [e["returns"] for e in data["evaluations"]] == [[4.0, 5.0, 6.0]] * 2
+    assert "p-legacy" in page.text and "0: 4.0, 1: 5.0, 2: 6.0" in page.text
+    assert client.get("/api/home").json()["counts"]["recorded_evaluations"] == 2
     best = client.get(f"/api/policies/iql/{CONTINUOUS}/best").json()
     assert best["policy_id"] == pid and best["requested"] == f"iql/{CONTINUOUS}/best"
 
@@ -211,13 +225,14 @@ def test_search_paginates(client):
     ("/policies/iql/demo-invertedpendulum-expert/trial-0/files/data.bin", 404, ["no artifact file"]),
     ("/policies/iql/demo-invertedpendulum-expert/../../../manifests", 404, []),
     ("/nowhere", 404, ["no such page"]),
+    ("/api/policies/iql/demo-invertedpendulum-expert/p95", 404, ["no policy", "in zoo this zoo", "alias 'p95'"]),
 ])
 def test_hostile_urls_get_one_clear_message(client, url, status, words):
     r = client.get(url)
     assert r.status_code == status, (url, r.text)
     if url.startswith("/api/"):
         message = r.json()["error"]["message"]
-        assert "\n" not in message
+        assert "\n" not in message and str(client.app.state.site.zoo_url) not in message
     else:
         message = r.text
     for w in words:
@@ -232,11 +247,17 @@ def test_hostile_pages_render_html_errors_and_escape_the_value(client):
     assert r.status_code == 404 and "<script" not in r.text and "&lt;script&gt;x" in r.text
 
 
-def test_openapi_lists_the_json_routes(client):
+def test_openapi_and_docs_need_no_network(client):
     spec = client.get("/openapi.json").json()
-    assert {"/api/home", "/api/search", "/api/datasets/{dataset}",
+    assert {"/api/home", "/api/search", "/api/datasets/{dataset}", "/api/analyze",
             "/api/policies/{algorithm}/{dataset}/{selector}"} <= set(spec["paths"])
-    assert client.get("/docs").status_code == 200
+    docs = client.get("/docs")
+    assert docs.status_code == 200 and "GET /api/search" in docs.text and "per_page" in docs.text
+    for url in ("/", "/docs", "/search", f"/datasets/{CONTINUOUS}", f"/policies/bc/{CONTINUOUS}/trial-0"):
+        page = client.get(url)
+        assert not re.search(r"(src|href)\s*=\s*[\"']?(https?:)?//", page.text), url  # nothing from elsewhere
+        assert "default-src 'self'" in page.headers["content-security-policy"]
+        assert page.headers["x-content-type-options"] == "nosniff"
     css = client.get("/static/site.css")
     assert css.status_code == 200 and "http" not in css.text  # vendored, nothing fetched
 
