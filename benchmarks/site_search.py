@@ -8,7 +8,11 @@ Measures, in one process:
   builds its index);
 - search API and search page: latency of a mix of queries (filters by algorithm, dataset,
   collection, expert source, score range; every sort; deep pages), median and p95;
-- home: the first home page (dataset-level scores, bootstrap leaderboards, counts) and a cached one.
+- home: the first home page (dataset-level scores, bootstrap leaderboards, counts) and a cached one;
+- dataset page (1,430 policies of 10 algorithms) and policy page (verified config, provenance, card).
+
+The client is created without entering its lifespan, so the start-up warm-up does not run and
+the first search and home page are measured cold.
 
 Usage: python benchmarks/site_search.py [--rows 162864] [--repeats 20]
 """
@@ -107,6 +111,9 @@ def main() -> None:
                 page.append(_ms(lambda: get("/search?" + q)))
         home_first = _ms(lambda: client.get("/").raise_for_status())
         home_cached = statistics.median(_ms(lambda: client.get("/").raise_for_status()) for _ in range(5))
+        dataset_ms = [_ms(lambda: client.get("/datasets/antmaze-large-play").raise_for_status())
+                      for _ in range(5)]
+        policy_ms = [_ms(lambda: client.get("/policies/" + real_id).raise_for_status()) for _ in range(5)]
         client.close()
 
     result = {
@@ -114,6 +121,8 @@ def main() -> None:
         "first_search_ms": round(first_ms, 1),
         "search_api": _stats(api), "search_page": _stats(page),
         "home_first_ms": round(home_first, 1), "home_cached_ms": round(home_cached, 2),
+        "dataset_page_ms": round(statistics.median(dataset_ms), 1),
+        "policy_page_ms": round(statistics.median(policy_ms), 1),
         "totals": totals, "goal": {"search_p95_ms": 100},
         "measured_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }

@@ -9,6 +9,8 @@ HTTP statuses through :data:`STATUS`: a page gets an HTML error page, ``/api`` a
 from __future__ import annotations
 
 import contextlib
+import logging
+import threading
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -73,6 +75,14 @@ def templates_env() -> jinja2.Environment:
     return env
 
 
+def _warm(site: Site) -> None:
+    """Precompute what the home page needs; a failure here shows again on the page that needs it."""
+    try:
+        site.warm()
+    except Exception:  # the request that needs the data raises it properly
+        logging.getLogger(__name__).warning("warm-up of the site's caches failed", exc_info=True)
+
+
 def _is_api(request: Request) -> bool:
     return request.url.path.startswith("/api/")
 
@@ -106,6 +116,8 @@ def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        threading.Thread(target=_warm, args=(app.state.site,), name="jumpstart-site-warm",
+                         daemon=True).start()
         yield
         app.state.site.close()
 

@@ -159,6 +159,10 @@ class SearchIndex:
             mask &= self._score <= q.max_score
         return mask
 
+    def rows(self, q: SearchQuery, columns: list[str]) -> pa.Table:
+        """All rows matching ``q``'s filters (manifest order), projected to ``columns``."""
+        return self.table.select(columns).filter(pa.array(self.mask(q), type=pa.bool_()))
+
     def search(self, q: SearchQuery) -> SearchPage:
         """The page of rows ``q`` asks for, and how many match in all."""
         mask = self.mask(q)

@@ -77,6 +77,16 @@ class Site:
             self._summary, self._table = (key, summary), table
         return summary
 
+    def warm(self, group: str = "action_space") -> None:
+        """Build the index, the summary, the default leaderboard and its plot.
+
+        Run at start-up in a thread, so the first visitor does not wait for the bootstrap.
+        """
+        self.index()
+        summary = self.summary()
+        summary.board(group)
+        summary.plot_svg(group)
+
     def verified_results(self) -> int:
         """How many results this site's workers measured (tier ``verified``) are in the store."""
         from sqlalchemy import func, select

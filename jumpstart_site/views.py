@@ -12,19 +12,18 @@ from dataclasses import asdict
 from typing import Any
 from urllib.parse import quote
 
+import numpy as np
 import pyarrow.compute as pc
 
 from jumpstart_zoo.catalog import DatasetEntry
-from jumpstart_zoo.errors import PolicyNotFound
 from jumpstart_zoo.ids import PolicyId
-from jumpstart_zoo.manifest.query import filter_table
 from jumpstart_zoo.manifest.schema import ARTIFACT_FILES
 
 from .search import SearchQuery
 from .state import Site
 from .summary import records
 
-__all__ = ["home", "dataset", "policy", "search", "policy_url", "p95_row"]
+__all__ = ["home", "dataset", "policy", "search", "policy_url", "p95_row", "alias_row"]
 
 _DATASET_COLUMNS = ["policy_id", "algorithm", "selector", "selector_kind", "trial", "seed", "aliases",
                     "normalized_score", "hyperparameters"]
@@ -82,7 +81,7 @@ def _brief(row: dict[str, Any] | None) -> dict[str, Any] | None:
 
 def dataset(site: Site, entry: DatasetEntry) -> dict[str, Any]:
     """Per algorithm: top-25% score, trial-score spread, best and p95 policies, how to pull them."""
-    table = filter_table(site.registry.manifest(), dataset=entry.dataset).select(_DATASET_COLUMNS)
+    table = site.index().rows(SearchQuery(dataset=(entry.dataset,)), _DATASET_COLUMNS)
     scores = site.summary().dataset_scores_of(entry.dataset)
     by_algo: dict[str, list[dict[str, Any]]] = {}
     for r in table.to_pylist():
@@ -92,16 +91,15 @@ def dataset(site: Site, entry: DatasetEntry) -> dict[str, Any]:
         rows = by_algo[algo]
         trial_scores = sorted(r["normalized_score"] for r in rows
                               if r["selector_kind"] == "trial" and r["normalized_score"] is not None)
-        best = _resolve(site, f"{algo}/{entry.dataset}/best")
-        baseline = _resolve(site, f"{algo}/{entry.dataset}/p95")
+        best = alias_row(rows, "best")
+        baseline = alias_row(rows, "p95")
         p95 = p95_row(rows)
         load_id = f"{algo}/{entry.dataset}/p95" if baseline else (p95 or {}).get("policy_id")
         algorithms.append({
             "algorithm": algo, "policies": len(rows),
             "dataset_score": scores.get(algo, {}).get("score"),
             "n_trials": len(trial_scores),
-            "trial_scores": {"min": trial_scores[0], "median": trial_scores[len(trial_scores) // 2],
-                             "max": trial_scores[-1]} if trial_scores else None,
+            "trial_scores": _quantiles(trial_scores),
             "best": _brief(best), "p95_trial": _brief(p95), "p95_baseline": _brief(baseline),
             "snippet": {
                 "load": (f'import jumpstart_zoo as jz\npolicy = jz.load("{load_id}")' if load_id else None),
@@ -112,11 +110,27 @@ def dataset(site: Site, entry: DatasetEntry) -> dict[str, Any]:
     return {"dataset": asdict(entry), "algorithms": algorithms}
 
 
-def _resolve(site: Site, pid: str) -> dict[str, Any] | None:
-    try:
-        return site.registry.resolve(pid)
-    except PolicyNotFound:
+def _quantiles(scores: list[float]) -> dict[str, float] | None:
+    """Min, quartiles and max of a dataset's trial scores (None: no evaluated trial)."""
+    if not scores:
         return None
+    q = np.quantile(np.asarray(scores, dtype=float), [0, 0.25, 0.5, 0.75, 1])
+    return dict(zip(("min", "q1", "median", "q3", "max"), (float(v) for v in q), strict=True))
+
+
+def alias_row(rows: list[dict[str, Any]], alias: str) -> dict[str, Any] | None:
+    """The row an alias of one algorithm and dataset resolves to, among its published rows.
+
+    The rule of :meth:`jumpstart_zoo.Registry.resolve`: the first row carrying the alias; for
+    ``best`` without one, the highest normalized score (ties: the smallest id).
+    """
+    for r in rows:
+        if alias in (r["aliases"] or []):
+            return r
+    scored = [r for r in rows if r["normalized_score"] is not None]
+    if alias != "best" or not scored:
+        return None
+    return min(scored, key=lambda r: (-r["normalized_score"], r["policy_id"]))
 
 
 def policy(site: Site, pid: PolicyId) -> dict[str, Any]:

@@ -102,6 +102,10 @@ def test_dataset_page_has_scores_best_p95_and_the_snippet(client):
     assert bc["best"]["policy_id"] == f"bc/{CONTINUOUS}/trial-1"
     zoo_url = client.app.state.site.zoo_url
     assert bc["p95_trial"]["policy_id"] == p95_trial(zoo_url, "bc", CONTINUOUS)["policy_id"]
+    registry = client.app.state.site.registry
+    for a in data["algorithms"]:  # the page's alias rule is the registry's
+        assert a["best"]["policy_id"] == registry.resolve(f"{a['algorithm']}/{CONTINUOUS}/best")["policy_id"]
+        assert a["p95_baseline"] is None
     assert f'jz.load("{bc["p95_trial"]["policy_id"]}")' in bc["snippet"]["load"]
     assert bc["snippet"]["retrain"] == f"jumpstart-zoo retrain-p95 --algorithm bc --dataset {CONTINUOUS} --seeds 5"
     assert bc["best"]["hyperparameters"] == json.loads(
@@ -316,3 +320,16 @@ def test_analyze_lists_the_differences_where_both_have_a_score():
     [both] = analyze(site, "collection")["both"]
     assert both["dataset"] == "hopper-expert" and both["difference"] == pytest.approx(0.1)
     assert both["zoo_trials"] == 4
+
+
+def test_alias_rule_prefers_the_tagged_row():
+    from jumpstart_site.views import alias_row
+
+    rows = [{"policy_id": "bc/x/trial-0", "aliases": [], "normalized_score": 0.9},
+            {"policy_id": "bc/x/seed-0", "aliases": ["p95", "best"], "normalized_score": 0.5},
+            {"policy_id": "bc/x/trial-1", "aliases": None, "normalized_score": None}]
+    assert alias_row(rows, "best")["policy_id"] == "bc/x/seed-0"
+    assert alias_row(rows, "p95")["policy_id"] == "bc/x/seed-0"
+    untagged = [rows[0], rows[2], {**rows[0], "policy_id": "bc/x/trial-2"}]
+    assert alias_row(untagged, "best")["policy_id"] == "bc/x/trial-0"  # ties: smallest id
+    assert alias_row(untagged, "p95") is None
