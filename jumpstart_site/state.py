@@ -10,6 +10,7 @@ import os
 import threading
 from pathlib import Path
 
+import pyarrow as pa
 from sqlalchemy import Engine
 
 from jumpstart_zoo.manifest.evaluations import EVALUATIONS_RELPATH
@@ -42,6 +43,7 @@ class Site:
         self._index: SearchIndex | None = None
         self._summary: tuple[object, ZooSummary] | None = None
         self._table: object = None
+        self._evaluations: tuple[object, pa.Table] | None = None
 
     @property
     def zoo_url(self) -> str:
@@ -56,14 +58,25 @@ class Site:
                 self._index = SearchIndex(table)
             return self._index
 
-    def _evaluations_key(self) -> tuple[int, int] | None:
+    def _evaluations_key(self) -> tuple[int, int, int] | None:
         if not isinstance(self.registry.root, LocalRoot):
             return None
         try:
             st = os.stat(self.registry.root.path / EVALUATIONS_RELPATH)
         except FileNotFoundError:
             return None
-        return (st.st_mtime_ns, st.st_size)
+        return (st.st_ino, st.st_mtime_ns, st.st_size)
+
+    def evaluations(self) -> pa.Table:
+        """The zoo's recorded evaluations (cached; re-read when the file changes)."""
+        key = self._evaluations_key()
+        with self._lock:
+            if self._evaluations is not None and self._evaluations[0] == key:
+                return self._evaluations[1]
+        table = self.registry.evaluations()
+        with self._lock:
+            self._evaluations = (key, table)
+        return table
 
     def summary(self) -> ZooSummary:
         """Counts and leaderboards of the current manifest and evaluations (cached)."""
@@ -72,7 +85,7 @@ class Site:
         with self._lock:
             if self._summary is not None and self._summary[0] == key and self._table is table:
                 return self._summary[1]
-        summary = ZooSummary(table, self.registry.evaluations().num_rows, self.bootstrap_reps)
+        summary = ZooSummary(table, self.evaluations().num_rows, self.bootstrap_reps)
         with self._lock:
             self._summary, self._table = (key, summary), table
         return summary

@@ -144,7 +144,7 @@ def policy(site: Site, pid: PolicyId) -> dict[str, Any]:
     url = policy_url(info.policy_id)
     files = [{"name": name, "sha256": info.row[f"{short}_sha256"], "size": info.row[f"{short}_size"],
               "url": f"{url}/files/{quote(name)}"} for short, name in ARTIFACT_FILES.items()]
-    evals = site.registry.evaluations()
+    evals = site.evaluations()
     mine = evals.filter(pc.equal(evals.column("policy_id"), info.policy_id)).to_pylist()
     evaluations = [{k: _clean(v) for k, v in e.items()} for e in mine]
     row = {k: _clean(v) for k, v in info.row.items()}

@@ -291,6 +291,15 @@ def test_the_index_and_leaderboard_follow_a_new_publish(zoo, tmp_path):
         assert c.get("/api/home").json()["counts"]["policies"] == 11
         assert c.get(f"/api/search?dataset={DISCRETE}&sort=trial").json()["rows"][0]["policy_id"] == \
             f"bc/{DISCRETE}/trial-7"
+        from jumpstart_zoo.manifest.evaluations import record_evaluations
+
+        pid = f"bc/{DISCRETE}/trial-7"
+        assert c.get(f"/api/policies/{pid}").json()["evaluations"] == []
+        record_evaluations(copy, [{"policy_id": pid, "protocol_id": "p-new", "protocol": "{}",
+                                   "normalized_score": 0.5, "return_mean": 1.0, "return_std": 0.0,
+                                   "n_episodes": 1, "returns": [1.0], "lengths": [5], "seeds": [0]}])
+        assert [e["protocol_id"] for e in c.get(f"/api/policies/{pid}").json()["evaluations"]] == ["p-new"]
+        assert c.get("/api/home").json()["counts"]["recorded_evaluations"] == 3
 
 
 def test_analyze_shows_the_papers_table_beside_the_zoo(client):
