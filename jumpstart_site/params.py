@@ -42,9 +42,12 @@ def choice(param: str, value: str, valid: Sequence[str]) -> str:
 def choices(param: str, values: Sequence[str] | None, valid: Sequence[str]) -> tuple[str, ...]:
     """Every value of a repeatable parameter checked by :func:`choice` (duplicates dropped).
 
+    Empty values are dropped: a form's "any" option submits ``name=``.
+
     Raises:
         InvalidQuery: a value is not valid, or more than 200 values were given.
     """
+    values = [v for v in values or () if v != ""]
     if not values:
         return ()
     if len(values) > _MAX_VALUES:

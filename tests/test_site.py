@@ -190,6 +190,16 @@ def test_search_agrees_with_the_librarys_filter(client, zoo, query):
     assert got["total"] == len(want)
 
 
+def test_the_search_form_as_a_browser_submits_it(client):
+    form = {"algorithm": "", "dataset": "", "collection": "Demo", "expert_source": "", "status": "published",
+            "min_score": "", "max_score": "0.5", "sort": "score", "order": "desc"}
+    r = client.get("/search", params=form)
+    assert r.status_code == 200, r.text
+    got = client.get("/api/search", params=form).json()
+    assert got["total"] == 6 and f"{got['total']} policies" in r.text  # 0.2 0.5 0.05 0.4 0.1 0.3
+    assert all(row["normalized_score"] <= 0.5 for row in got["rows"])
+
+
 def test_search_paginates(client):
     first = client.get("/api/search?per_page=3").json()
     second = client.get("/api/search?per_page=3&page=2").json()
