@@ -39,6 +39,7 @@ from .state import Site
 __all__ = ["create_app", "STATUS", "SECURITY_HEADERS", "templates_env", "html"]
 
 _HERE = Path(__file__).resolve().parent
+_MAX_MESSAGE = 600  # characters of an error message (a URL can be long)
 
 #: Exception type → HTTP status, first match wins.
 STATUS: list[tuple[type[BaseException], int]] = [
@@ -144,6 +145,8 @@ def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
     async def _typed(request: Request, exc: JumpStartZooError) -> Response:
         status = next(code for kind, code in STATUS if isinstance(exc, kind))
         message = " ".join(str(exc).split()).replace(request.app.state.site.zoo_url, "this zoo")
+        if len(message) > _MAX_MESSAGE:
+            message = message[:_MAX_MESSAGE] + "…"
         if status == 500:  # say what failed, not where the server keeps its files
             message = f"{type(exc).__name__}: the zoo's data failed a check; the file was not served"
         return _error_response(request, status, type(exc).__name__, message)

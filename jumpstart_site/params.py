@@ -26,6 +26,7 @@ __all__ = ["choice", "choices", "score_bound", "search_query", "dataset_entry", 
 #: How the home page's leaderboard can be grouped (catalog columns).
 LEADERBOARD_GROUPS = ("action_space", "collection", "expert_source")
 _MAX_VALUES = 200  # values of one repeatable parameter
+_MAX_SEGMENT = 100  # characters of one part of a policy id in a URL
 
 
 def choice(param: str, value: str, valid: Sequence[str]) -> str:
@@ -126,6 +127,10 @@ def policy_id(algorithm: str, dataset: str, selector: str) -> PolicyId:
     """
     from jumpstart_zoo.errors import InvalidPolicyId
 
+    for part, value in (("algorithm", algorithm), ("dataset", dataset), ("selector", selector)):
+        if len(value) > _MAX_SEGMENT:
+            raise InvalidPolicyId(value[:40] + "…", part,
+                                  f"the {part} is longer than {_MAX_SEGMENT} characters")
     text = f"{algorithm}/{dataset}/{selector}"
     if "@" in text:
         raise InvalidPolicyId(text, "revision", "this site serves one revision of its zoo; drop '@...'")

@@ -239,6 +239,8 @@ def test_search_paginates(client):
     ("/policies/iql/demo-invertedpendulum-expert/trial-0/files/data.bin", 404, ["no artifact file"]),
     ("/policies/iql/demo-invertedpendulum-expert/../../../manifests", 404, []),
     ("/nowhere", 404, ["no such page"]),
+    ("/api/policies/iql/demo-invertedpendulum-expert/" + "x" * 5000, 404, ["selector is longer than 100"]),
+    ("/api/search?max_score=" + "9" * 5000, 422, ["invalid max_score", "finite"]),
     ("/api/policies/iql/demo-invertedpendulum-expert/p95", 404, ["no policy", "in zoo this zoo", "alias 'p95'"]),
 ])
 def test_hostile_urls_get_one_clear_message(client, url, status, words):

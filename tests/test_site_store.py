@@ -68,6 +68,14 @@ def test_job_states_are_constrained(tmp_path):
                           "VALUES (1, 'p', 'EXPLODED', '', 0)"))
 
 
+def test_a_database_from_a_newer_schema_is_refused(tmp_path):
+    engine = open_store(f"sqlite:///{tmp_path / 'site.db'}")
+    with engine.begin() as conn:
+        conn.execute(text("UPDATE alembic_version SET version_num = '9999'"))
+    with pytest.raises(StoreError, match="newer version"):
+        migrate(engine)
+
+
 def test_default_url_is_under_the_home_and_bad_urls_are_typed(tmp_path, monkeypatch):
     monkeypatch.setenv("JUMPSTART_ZOO_HOME", str(tmp_path / "home"))
     assert default_db_url() == f"sqlite:///{tmp_path / 'home' / 'site.db'}"

@@ -93,11 +93,15 @@ def migrate(engine: Engine, revision: str = "head") -> None:
         StoreError: the database cannot be reached or a migration fails.
     """
     from alembic import command
+    from alembic.util import CommandError
 
+    url = redact_url(engine.url.render_as_string(hide_password=True))
     try:
         command.upgrade(_alembic_config(engine), revision)
+    except CommandError as exc:  # e.g. the database is at a revision this version does not ship
+        raise StoreError(url, f"cannot migrate: {exc}; is it from a newer version of the site?") from None
     except SQLAlchemyError as exc:
-        raise StoreError(redact_url(str(engine.url)), f"migration failed: {exc}") from None
+        raise StoreError(url, f"migration failed: {' '.join(str(exc).split())[:300]}") from None
 
 
 def current_revision(engine: Engine) -> str | None:
