@@ -31,8 +31,11 @@ def serve_cmd(
     import uvicorn
 
     from .app import create_app
+    from .store.engine import default_db_url, redact_url
 
     app = create_app(zoo, db)  # opens the zoo and migrates the store before listening
+    typer.echo(f"JumpStart Zoo site: http://{host}:{port}/ (zoo {app.state.site.zoo_url}; store "
+               f"{redact_url(db or default_db_url())}); Ctrl-C stops it", err=True)
     uvicorn.run(app, host=host, port=port, log_level="warning")
 
 

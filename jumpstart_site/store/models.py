@@ -54,8 +54,8 @@ class Tier(enum.StrEnum):
 
 
 def _enum(kind: type[enum.Enum], name: str) -> Enum:
-    return Enum(kind, name=name, native_enum=False, validate_strings=True, length=16,
-                values_callable=lambda k: [m.value for m in k])
+    return Enum(kind, name=name, native_enum=False, create_constraint=True, validate_strings=True,
+                length=16, values_callable=lambda k: [m.value for m in k])
 
 
 def _created_at() -> Mapped[dt.datetime]:
