@@ -114,3 +114,27 @@ def test_dataset_score_is_the_mean_of_the_top_quarter_of_trials():
     assert out.loc["iql", "collection"] == "MuJoCo"
     with pytest.raises(ScoresError, match="no evaluated trials"):
         dataset_scores(trials.assign(normalized_score=None))
+
+
+def test_batched_bootstrap_equals_one_draw_per_replicate():
+    """The vectorized bootstrap draws the same indices as a per-replicate loop: same interval."""
+    from jumpstart_zoo.analysis import metrics as m
+
+    def loop(x, metric, rng, reps):
+        x = np.atleast_2d(np.asarray(x, dtype=np.float64))
+        runs, tasks = x.shape
+        stats = []
+        for _ in range(reps):
+            if runs == 1:
+                stats.append(metric(x[0, rng.integers(0, tasks, size=tasks)]))
+            else:
+                idx = rng.integers(0, runs, size=(runs, tasks))
+                stats.append(metric(np.take_along_axis(x, idx, axis=0)))
+        return (metric(x), *np.quantile(stats, [0.025, 0.975]))
+
+    data = (np.random.default_rng(1).normal(size=37), np.random.default_rng(2).normal(size=(5, 23)))
+    for metric in (m.iqm, m.optimality_gap, m.mean, m.median, lambda v: float(np.max(v))):
+        for x in data:
+            want = loop(x, metric, np.random.default_rng(7), 300)
+            got = m.stratified_bootstrap_ci(x, metric, np.random.default_rng(7), reps=300)
+            assert np.allclose(got, want, rtol=0, atol=1e-12)

@@ -68,17 +68,33 @@ def stratified_bootstrap_ci(scores: np.ndarray, metric: Metric, rng: np.random.G
     _flat(x)
     runs, tasks = x.shape
     point = metric(x)
-    stats = np.empty(reps)
-    for b in range(reps):
-        if runs == 1:
-            sample = x[0, rng.integers(0, tasks, size=tasks)]
-        else:
-            idx = rng.integers(0, runs, size=(runs, tasks))
-            sample = np.take_along_axis(x, idx, axis=0)
-        stats[b] = metric(sample)
+    # One draw of all indices: the same stream, in the same order, as one draw per replicate.
+    if runs == 1:
+        samples = x[0, rng.integers(0, tasks, size=(reps, tasks))]
+    else:
+        idx = rng.integers(0, runs, size=(reps, runs, tasks))
+        samples = np.take_along_axis(np.broadcast_to(x, (reps, runs, tasks)), idx, axis=1)
+    samples = samples.reshape(reps, -1)
+    batched = _BATCHED.get(metric)
+    stats = batched(samples) if batched is not None else np.array([metric(r) for r in samples])
     alpha = (1.0 - confidence) / 2
     low, high = np.quantile(stats, [alpha, 1 - alpha])
     return point, float(low), float(high)
+
+
+def _batched_iqm(x: np.ndarray) -> np.ndarray:
+    from scipy.stats import trim_mean
+
+    return np.asarray(trim_mean(x, 0.25, axis=1), dtype=np.float64)
+
+
+#: Row-wise versions of the metrics above, for ``(reps, n)`` bootstrap samples.
+_BATCHED: dict[Metric, Callable[[np.ndarray], np.ndarray]] = {
+    iqm: _batched_iqm,
+    optimality_gap: lambda x: np.mean(np.maximum(1.0 - x, 0.0), axis=1),
+    mean: lambda x: np.mean(x, axis=1),
+    median: lambda x: np.median(x, axis=1),
+}
 
 
 def kendall_tau(a: dict[str, float], b: dict[str, float]) -> float:
