@@ -62,12 +62,12 @@ def optimizer_plan(algorithm: str, net: Any, params: dict[str, Any], n_steps: in
     Raises:
         InvalidOption: an unknown schedule kind.
     """
+    from ..train.schedules import check_schedule
+
     plan = (net.training_plan(params, n_steps) if hasattr(net, "training_plan") else
             {"optimizers": {"main": {"params": list(net.parameters()),
                                      "lr": float(params["learning_rate"]), "steps": n_steps}},
              "stages": [("train", n_steps, ["main"])]})
-    from ..train.schedules import check_schedule
-
     sched = study_config.load(algorithm).get("schedule", {})
     per = sched.get("optimizers", {})
     opts = {}
