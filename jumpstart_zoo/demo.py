@@ -67,8 +67,21 @@ class DemoSweep:
 
     @property
     def fixed(self) -> dict:
-        """The sweep's fixed settings (batch size; model size preset of chunked policies)."""
-        return {"batch_size": self.batch_size, **({"model": self.model} if self.model else {})}
+        """The sweep's fixed settings.
+
+        Batch size; the model size preset of chunked policies; a constant LR for the d3rlpy
+        algorithms the study warms up (:data:`CONSTANT_LR`).
+        """
+        return {"batch_size": self.batch_size, **({"model": self.model} if self.model else {}),
+                **({"schedule": "constant"} if self.algorithm in CONSTANT_LR else {})}
+
+
+#: d3rlpy algorithms whose study schedule (1000-step warmup, then cosine to 0) the demo's budgets
+#: of 20-3000 steps cannot carry: measured, BC's first pendulum trial (3000 steps) scored 0.605
+#: with the study's warmup + cosine and 1.000 with a constant rate (seeds 0 and 2 alike). The
+#: demo trains them at a constant rate and records it (``schedule`` in the manifest's
+#: hyperparameters); ``train``/``sweep`` keep the study's schedule by default.
+CONSTANT_LR = frozenset({"bc", "bcp", "dt"})
 
 
 CONTINUOUS = ("demo-invertedpendulum-expert", "demo-pointmaze-umaze",
@@ -272,6 +285,11 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
         pool.shutdown(wait=True)
         task = prog.add_task(f"retrain p95 {P95[0]}/{P95[1]} over 5 seeds", total=1)
         p95_steps = 5 if quick else next(s.steps for s in sweeps if (s.algorithm, s.dataset) == P95)
+        import torch
+
+        # One torch thread here as in the workers: on a loaded 2-core machine two threads made
+        # each 3000-step BC retrain ~10x slower (85 s against 9 s per 500 steps, measured).
+        torch.set_num_threads(1)
         seeds = retrain_p95(*P95, seeds=5, steps=p95_steps, protocol="demo", show_progress=False)
         prog.advance(task)
     for name, digest in hashes.items():

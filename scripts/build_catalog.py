@@ -69,6 +69,8 @@ DEMO = [
      "continuous", "PointMaze_UMazeDense-v3"),
     ("demo-atari-breakout", "jumpstart-demo/breakout/scripted-v0", "scripted",
      "discrete", "ALE/Breakout-v5"),
+    ("demo-atari-freeway", "jumpstart-demo/freeway/scripted-v0", "scripted", "discrete",
+     "ALE/Freeway-v5"),
 ]
 
 FIELDS = ["dataset", "minari_id", "collection", "domain", "expert_source", "action_space",

@@ -196,10 +196,9 @@ def test_imported_pointmaze_checkpoint_sees_no_goal_and_is_normalized(minari_dir
     report = import_release(db, files, zoo)
     assert sorted(report.imported) == [f"bc/{POINTMAZE}/trial-0", f"bc/{POINTMAZE}/trial-1"]
     assert report.unnormalized == {} and list(report.normalized) == [POINTMAZE]
+    from eval_harness.protocol import STUDY_PROTOCOL
     from eval_harness.references import get_references
     from jumpstart_zoo.datasets.minari_io import content_sha256
-
-    from eval_harness.protocol import STUDY_PROTOCOL
 
     # the importer scores under the study's protocol: PointMaze references at 10,000 steps
     refs = get_references(env_info(POINTMAZE, STUDY_PROTOCOL), ds, content_sha256(ds))

@@ -258,6 +258,8 @@ def _fixed(batch_size: int | None, model: str | None,
     from ..study_config import MODEL_PRESETS
     from ..train.schedules import SCHEDULE_KINDS
 
+    if model == "default":  # the old name of LeRobot's sizes, recorded by earlier sweeps
+        model = "lerobot"
     if model is not None and model not in MODEL_PRESETS:
         raise InvalidOption("--model", model, list(MODEL_PRESETS))
     if schedule is not None and schedule not in SCHEDULE_KINDS:
