@@ -36,6 +36,15 @@ def test_demo_sweep_plan_covers_the_study_algorithms():
     assert quick[("cql", DISCRETE_BAR[0])] == (1, 5)
 
 
+def test_demo_trains_bc_bcp_dt_at_a_constant_rate_and_the_rest_under_the_studys_schedule():
+    fixed = {(s.algorithm, s.dataset): s.fixed for s in demo_sweeps()}
+    for (algorithm, _), f in fixed.items():
+        if algorithm in ("bc", "bcp", "dt"):
+            assert f["schedule"] == "constant"
+        else:  # the study file's schedule (value-based: constant; chunked: warmup + cosine)
+            assert "schedule" not in f
+
+
 @pytest.mark.slow
 def test_demo_builds_a_zoo_sweeps_retrains_and_audits(tmp_path, monkeypatch):
     home = tmp_path / "demo_home"
