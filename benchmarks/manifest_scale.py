@@ -24,6 +24,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -84,6 +85,27 @@ def _synthetic_rows(template: dict, n: int, rng: np.random.Generator) -> list[di
     return rows
 
 
+def seed_zoo(tmp: Path) -> tuple[Path, str, dict, Any]:
+    """A zoo under ``tmp`` holding one real (tiny) IQL policy.
+
+    Returns ``(zoo, its id, its manifest row, the trained run)``.
+
+    Points ``JUMPSTART_ZOO_HOME`` and ``MINARI_DATASETS_PATH`` into ``tmp``; the row is the
+    template the synthetic rows copy.
+    """
+    os.environ["JUMPSTART_ZOO_HOME"] = str(tmp / "home")
+    os.environ["MINARI_DATASETS_PATH"] = str(tmp / "minari")
+    import jumpstart_zoo as jz
+    from jumpstart_zoo.datasets import demo
+    from jumpstart_zoo.train.d3rlpy_run import export_run, train
+
+    zoo = tmp / "zoo"
+    demo.generate("demo-invertedpendulum-expert", n_episodes=2, max_episode_steps=50)
+    run = train("iql", "demo-invertedpendulum-expert", n_steps=2, d3rlpy_kwargs={"batch_size": 8})
+    [real_id] = jz.publish(export_run(run, tmp / "run"), zoo=zoo)
+    return zoo, real_id, jz.info(real_id, zoo=zoo).row, run
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rows", type=int, default=162_864)
@@ -91,19 +113,12 @@ def main() -> None:
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
-        os.environ["JUMPSTART_ZOO_HOME"] = str(Path(tmp) / "home")
-        os.environ["MINARI_DATASETS_PATH"] = str(Path(tmp) / "minari")
         import jumpstart_zoo as jz
-        from jumpstart_zoo.datasets import demo
         from jumpstart_zoo.manifest.schema import rows_to_table
         from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, write_manifest_atomic
-        from jumpstart_zoo.train.d3rlpy_run import export_run, train
 
-        zoo = Path(tmp) / "zoo"
-        demo.generate("demo-invertedpendulum-expert", n_episodes=2, max_episode_steps=50)
-        run = train("iql", "demo-invertedpendulum-expert", n_steps=2, d3rlpy_kwargs={"batch_size": 8})
-        [real_id] = jz.publish(export_run(run, Path(tmp) / "run"), zoo=zoo)
-        template = jz.info(real_id, zoo=zoo).row
+        zoo, real_id, template, run = seed_zoo(Path(tmp))
+        from jumpstart_zoo.train.d3rlpy_run import export_run
 
         t0 = time.perf_counter()
         rows = _synthetic_rows(template, args.rows - 1, np.random.default_rng(0))

@@ -23,7 +23,6 @@ import argparse
 import datetime as dt
 import importlib.util
 import json
-import os
 import statistics
 import tempfile
 import time
@@ -70,23 +69,15 @@ def main() -> None:
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
-        os.environ["JUMPSTART_ZOO_HOME"] = str(Path(tmp) / "home")
-        os.environ["MINARI_DATASETS_PATH"] = str(Path(tmp) / "minari")
+        scale = _manifest_scale()
+        zoo, real_id, template, _ = scale.seed_zoo(Path(tmp))
         from fastapi.testclient import TestClient
 
-        import jumpstart_zoo as jz
         from jumpstart_site import create_app
-        from jumpstart_zoo.datasets import demo
         from jumpstart_zoo.manifest.schema import rows_to_table
         from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, write_manifest_atomic
-        from jumpstart_zoo.train.d3rlpy_run import export_run, train
 
-        zoo = Path(tmp) / "zoo"
-        demo.generate("demo-invertedpendulum-expert", n_episodes=2, max_episode_steps=50)
-        run = train("iql", "demo-invertedpendulum-expert", n_steps=2, d3rlpy_kwargs={"batch_size": 8})
-        [real_id] = jz.publish(export_run(run, Path(tmp) / "run"), zoo=zoo)
-        template = jz.info(real_id, zoo=zoo).row
-        rows = _manifest_scale()._synthetic_rows(template, args.rows - 1, np.random.default_rng(0))
+        rows = scale._synthetic_rows(template, args.rows - 1, np.random.default_rng(0))
         rows.append(template)
         table = rows_to_table(rows)
         write_manifest_atomic(table, zoo / MANIFEST_RELPATH)
