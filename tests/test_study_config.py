@@ -189,3 +189,15 @@ def test_a_policy_trained_under_a_schedule_loads_in_a_fresh_process(minari_dir, 
     optim = json.loads(r.stdout.strip().splitlines()[-1])
     assert optim["type"] == "adam_w"
     assert optim["params"]["lr_scheduler_factory"]["type"] == "jz_warmup_cosine"
+
+
+def test_dt_max_timestep_is_the_longest_training_episode(minari_dir):
+    from jumpstart_zoo.datasets.minari_io import load_dataset
+    from jumpstart_zoo.train.d3rlpy_run import train
+
+    longest = max(len(e.actions) for e in load_dataset("demo-invertedpendulum-expert").iterate_episodes())
+    run = train("dt", "demo-invertedpendulum-expert", n_steps=2, d3rlpy_kwargs={"batch_size": 4})
+    assert run.algo.config.max_timestep == longest == run.extra["study_settings"]["max_timestep"]
+    explicit = train("dt", "demo-invertedpendulum-expert", n_steps=2,
+                     d3rlpy_kwargs={"batch_size": 4, "max_timestep": 5000})
+    assert explicit.algo.config.max_timestep == 5000

@@ -98,6 +98,9 @@ def make_d3rlpy_config(algorithm: str, action_kind: str, kwargs: dict[str, Any] 
     return d3rlpy_config_class(d3rlpy_config_type(algorithm, action_kind))(**(kwargs or {}))
 
 
+#: A study file's value for DT's ``max_timestep``: the longest training episode, set once the
+#: data is converted.
+LONGEST_EPISODE = "longest-episode"
 #: Fixed settings of a run that are not d3rlpy config fields.
 RUN_SETTINGS = ("schedule",)
 
@@ -176,6 +179,9 @@ def train(
         extra["bcp_kept_episodes"] = len(indices)
         extra["bcp_total_episodes"] = int(returns.size)
     data = to_mdp_dataset(minari_ds, indices, recipe=recipe)
+    if getattr(config, "max_timestep", None) == LONGEST_EPISODE:  # DT: the study's rule
+        config.max_timestep = max(int(e.size()) for e in data.mdp.episodes)
+        extra["study_settings"]["max_timestep"] = config.max_timestep
     inference: dict[str, Any] = {}
     if algorithm == "dt":
         inference["target_return"] = float(returns.max() if target_return is None else target_return)
