@@ -7,6 +7,8 @@ on the real envs and kept in a session folder pointed to by ``MINARI_DATASETS_PA
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import subprocess
 import sys
@@ -118,3 +120,39 @@ def reweighted_run(run_dir: Path, dest: Path, scale: float) -> Path:
     config = json.loads((Path(run_dir) / "config.json").read_text())
     provenance = json.loads((Path(run_dir) / "provenance.json").read_text())
     return write_run(dest, tensors, config, provenance)
+
+
+@contextlib.contextmanager
+def stored_spec_edited(minari_dir: Path, minari_id: str, edit, key: str = "env_spec"):
+    """Rewrite a local dataset's stored env spec with ``edit(spec_doc)``; restore afterwards.
+
+    ``key`` is ``env_spec`` or ``eval_env_spec`` of the Minari metadata.
+    """
+    path = minari_dir / minari_id / "data" / "metadata.json"
+    original = path.read_text()
+    meta = json.loads(original)
+    doc = json.loads(meta[key])
+    edit(doc)
+    meta[key] = json.dumps(doc)
+    path.write_text(json.dumps(meta))
+    try:
+        yield
+    finally:
+        path.write_text(original)
+
+
+def record_d4rl_pointmaze(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, steps: int) -> None:
+    """A tiny dataset recorded like Minari's D4RL PointMaze data: a continuing task with a huge
+    limit, its eval env at 300 steps, under ``D4RL/pointmaze/umaze-v2`` in ``tmp_path/minari``."""
+    import gymnasium as gym
+    import gymnasium_robotics
+    from minari import DataCollector
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    gym.register_envs(gymnasium_robotics)
+    env = DataCollector(gym.make("PointMaze_UMaze-v3", continuing_task=True, max_episode_steps=1_000_000))
+    env.reset(seed=0)
+    for _ in range(steps):
+        env.step(env.action_space.sample())
+    env.create_dataset(dataset_id="D4RL/pointmaze/umaze-v2", algorithm_name="random (test fixture)",
+                       eval_env=gym.make("PointMaze_UMaze-v3", max_episode_steps=300).spec)

@@ -5,14 +5,13 @@ the public API (and the CLI), and checks the typed error, that the planted comma
 and that the zoo, the home folder and the working directory are unchanged.
 """
 
-import contextlib
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from conftest import CONTINUOUS, tree_snapshot
+from conftest import CONTINUOUS, stored_spec_edited, tree_snapshot
 
 import jumpstart_zoo as jz
 from eval_harness import Protocol, evaluate
@@ -25,20 +24,9 @@ PENDULUM = "jumpstart-demo/invertedpendulum/expert-v0"
 EVAL_EXE = str(Path(sys.executable).with_name("jumpstart-eval"))
 
 
-@contextlib.contextmanager
 def crafted(minari_dir, edit, key="env_spec"):
     """Rewrite the pendulum dataset's stored spec with ``edit(spec_doc)``, restore afterwards."""
-    path = minari_dir / PENDULUM / "data" / "metadata.json"
-    original = path.read_text()
-    meta = json.loads(original)
-    doc = json.loads(meta[key])
-    edit(doc)
-    meta[key] = json.dumps(doc)
-    path.write_text(json.dumps(meta))
-    try:
-        yield
-    finally:
-        path.write_text(original)
+    return stored_spec_edited(minari_dir, PENDULUM, edit, key)
 
 
 @pytest.fixture

@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import ALGO_CASES, ATARI, CONTINUOUS, DISCRETE, ROOT
+from conftest import ALGO_CASES, ATARI, CONTINUOUS, DISCRETE, ROOT, record_d4rl_pointmaze
 
 import jumpstart_zoo as jz
 from eval_harness import EnvMismatchError, Protocol, ProtocolError, evaluate, load_protocol
@@ -213,18 +213,7 @@ def test_env_version_mismatch_raises_unless_allowed(zoo, minari_dir):
 
 def test_pointmaze_continuing_collection_env_gets_the_recipes_time_limit(tmp_path, monkeypatch):
     """A tiny dataset recorded like Minari's D4RL PointMaze data (continuing task, huge limit)."""
-    import gymnasium as gym
-    import gymnasium_robotics
-    from minari import DataCollector
-
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    gym.register_envs(gymnasium_robotics)
-    env = DataCollector(gym.make("PointMaze_UMaze-v3", continuing_task=True, max_episode_steps=1_000_000))
-    env.reset(seed=0)
-    for _ in range(20):
-        env.step(env.action_space.sample())
-    env.create_dataset(dataset_id="D4RL/pointmaze/umaze-v2", algorithm_name="random (test fixture)",
-                       eval_env=gym.make("PointMaze_UMaze-v3", max_episode_steps=300).spec)
+    record_d4rl_pointmaze(tmp_path, monkeypatch, steps=20)
     collection = env_info("pointmaze-umaze", Protocol())
     assert collection.env_id == "PointMaze_UMaze-v3" and collection.max_episode_steps == 300
     assert env_info("pointmaze-umaze", Protocol(env="eval")).max_episode_steps == 300

@@ -16,7 +16,7 @@ from types import SimpleNamespace
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import ATARI, CONTINUOUS, DISCRETE, ROOT
+from conftest import ATARI, CONTINUOUS, DISCRETE, ROOT, record_d4rl_pointmaze, stored_spec_edited
 
 import jumpstart_zoo as jz
 from eval_harness import AuditError, Protocol, ProtocolError, evaluate, load_protocol
@@ -43,18 +43,6 @@ def _fresh_warnings(monkeypatch):
     import eval_harness.requirements as req
 
     monkeypatch.setattr(req, "_WARNED", set())
-
-
-def _edit_spec(minari_dir, name, edit, key="env_spec"):
-    """Rewrite a demo dataset's stored spec with ``edit(doc)``; returns a restore function."""
-    path = minari_dir / catalog.get(name).minari_id / "data" / "metadata.json"
-    original = path.read_text()
-    meta = json.loads(original)
-    doc = json.loads(meta[key])
-    edit(doc)
-    meta[key] = json.dumps(doc)
-    path.write_text(json.dumps(meta))
-    return lambda: path.write_text(original)
 
 
 # ---------------------------------------------------------------- a tiny env of chosen lengths
@@ -123,17 +111,7 @@ def test_shipped_study_protocol_is_the_studys_settings_as_data():
 def test_pointmaze_gets_10000_steps_under_the_study_others_keep_their_own(tmp_path, monkeypatch,
                                                                           minari_dir):
     assert env_info(CONTINUOUS, STUDY_PROTOCOL).max_episode_steps == 60  # MuJoCo: its own
-    import gymnasium_robotics
-    from minari import DataCollector
-
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    gym.register_envs(gymnasium_robotics)
-    env = DataCollector(gym.make("PointMaze_UMaze-v3", continuing_task=True, max_episode_steps=1_000_000))
-    env.reset(seed=0)
-    for _ in range(5):
-        env.step(env.action_space.sample())
-    env.create_dataset(dataset_id="D4RL/pointmaze/umaze-v2", algorithm_name="random (test fixture)",
-                       eval_env=gym.make("PointMaze_UMaze-v3", max_episode_steps=300).spec)
+    record_d4rl_pointmaze(tmp_path, monkeypatch, steps=5)
     assert env_info("pointmaze-umaze", STUDY_PROTOCOL).max_episode_steps == 10_000
     assert env_info("pointmaze-umaze", LEGACY_STUDY_PROTOCOL).max_episode_steps == 10_000
     assert env_info("pointmaze-umaze", Protocol()).max_episode_steps == 300  # the recipe's
@@ -224,19 +202,15 @@ def test_atari_recipe_fills_only_what_the_dataset_did_not_record(minari_dir, cap
 
     def recorded_other(d):
         d["kwargs"].update(repeat_action_probability=0.1, frameskip=5)
-    restore = _edit_spec(minari_dir, ATARI, recorded_other)
-    try:
+    with stored_spec_edited(minari_dir, catalog.get(ATARI).minari_id, recorded_other):
         kwargs = json.loads(env_info(ATARI, Protocol()).spec_json)["kwargs"]
         assert kwargs["repeat_action_probability"] == 0.1 and kwargs["frameskip"] == 5  # never overwritten
-    finally:
-        restore()
     assert not caplog.records
 
     def silent(d):
         del d["kwargs"]["repeat_action_probability"], d["kwargs"]["frameskip"]
         d["max_episode_steps"] = None
-    restore = _edit_spec(minari_dir, ATARI, silent)
-    try:
+    with stored_spec_edited(minari_dir, catalog.get(ATARI).minari_id, silent):
         info = env_info(ATARI, Protocol())
         env_info(ATARI, Protocol())  # warned once per process
         kwargs = json.loads(info.spec_json)["kwargs"]
@@ -245,8 +219,6 @@ def test_atari_recipe_fills_only_what_the_dataset_did_not_record(minari_dir, cap
         assert info.spec_fills == [
             {"field": "kwargs.repeat_action_probability", "value": 0.0, "registered_default": 0.25},
             {"field": "max_episode_steps", "value": 27_000, "registered_default": None}]
-    finally:
-        restore()
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 2 and all("\n" not in m for m in lines)
     assert "does not record kwargs.repeat_action_probability; filled with 0.0" in lines[0]
