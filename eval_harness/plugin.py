@@ -51,6 +51,8 @@ def references_for_import(dataset: str) -> dict[str, Any]:
         DatasetNotFound: not in the catalog. FileNotFoundError: not available locally.
         EnvMismatchError, UnsafeEnvSpecError: its env cannot be rebuilt here.
     """
+    import logging
+
     from jumpstart_zoo import catalog
     from jumpstart_zoo.datasets.minari_io import content_sha256, load_dataset
 
@@ -58,7 +60,15 @@ def references_for_import(dataset: str) -> dict[str, Any]:
     from .references import get_references, with_expert_override
 
     ds = load_dataset(dataset)
-    info = env_info(dataset, STUDY_PROTOCOL, ds)
+    # No version-mismatch warning here: it belongs to evaluation results, which record it, and
+    # the importer's CLI keeps its one-line errors.
+    logger = logging.getLogger("eval_harness")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        info = env_info(dataset, STUDY_PROTOCOL, ds)
+    finally:
+        logger.setLevel(level)
     refs = with_expert_override(get_references(info, ds, content_sha256(ds)),
                                 STUDY_PROTOCOL.expert_overrides, catalog.get(dataset).minari_id)
     return {"r_random": refs.r_random, "r_expert": refs.r_expert,

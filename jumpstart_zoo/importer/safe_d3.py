@@ -130,6 +130,11 @@ def _build(config: dict[str, Any], device: str) -> tuple[Any, dict[str, Any]]:
     import torch
     from d3rlpy.base import LearnableConfigWithShape
 
+    from ..train.schedules import register_d3rlpy_factories
+
+    # a .d3 written by a run trained here names our LR schedule factories (by type name only:
+    # the classes are ours, registered here, never taken from the file)
+    register_d3rlpy_factories()
     # d3rlpy builds modules on the default device, then moves them: for "meta", build there
     where = torch.device("meta") if device == "meta" else contextlib.nullcontext()
     with where:
