@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import catalog
+from .. import catalog, study_config
 from ..artifacts.files import write_run
 from ..artifacts.provenance import make_config, make_provenance
 from ..backends import backend_for
@@ -24,6 +24,7 @@ from ..datasets.convert import ConvertedDataset, to_mdp_dataset, top_percentile_
 from ..datasets.minari_io import content_sha256, episode_returns, load_dataset
 from ..preprocessing import default_recipe
 from .hyperparameters import to_d3rlpy, validate
+from .study_settings import LONGEST_EPISODE
 
 __all__ = ["TrainedRun", "quiet_d3rlpy", "d3rlpy_config_class", "make_d3rlpy_config", "RUN_SETTINGS", "train",
            "export_run"]
@@ -98,9 +99,6 @@ def make_d3rlpy_config(algorithm: str, action_kind: str, kwargs: dict[str, Any] 
     return d3rlpy_config_class(d3rlpy_config_type(algorithm, action_kind))(**(kwargs or {}))
 
 
-#: A study file's value for DT's ``max_timestep``: the longest training episode, set once the
-#: data is converted.
-LONGEST_EPISODE = "longest-episode"
 #: Fixed settings of a run that are not d3rlpy config fields.
 RUN_SETTINGS = ("schedule",)
 
@@ -179,8 +177,9 @@ def train(
         extra["bcp_kept_episodes"] = len(indices)
         extra["bcp_total_episodes"] = int(returns.size)
     data = to_mdp_dataset(minari_ds, indices, recipe=recipe)
-    if getattr(config, "max_timestep", None) == LONGEST_EPISODE:  # DT: the study's rule
-        config.max_timestep = max(int(e.size()) for e in data.mdp.episodes)
+    rule = study_config.load(algorithm).get("d3rlpy", {}).get(entry.action_space, {})
+    if rule.get("max_timestep") == LONGEST_EPISODE and "max_timestep" not in fixed:
+        config.max_timestep = max(int(e.size()) for e in data.mdp.episodes)  # DT: the study's rule
         extra["study_settings"]["max_timestep"] = config.max_timestep
     inference: dict[str, Any] = {}
     if algorithm == "dt":

@@ -28,8 +28,10 @@ import numpy as np
 from .. import study_config
 from .schedules import SCHEDULE_KINDS, check_schedule, d3rlpy_scheduler_factory
 
-__all__ = ["StudySettings", "study_settings", "REWARD_EPS"]
+__all__ = ["StudySettings", "study_settings", "REWARD_EPS", "LONGEST_EPISODE"]
 
+#: A study file's value for DT's ``max_timestep``: the longest training episode.
+LONGEST_EPISODE = "longest-episode"
 #: The study's epsilon in ``1 / (std(returns) + eps)`` (ut/data_stats.py).
 REWARD_EPS = 1e-8
 #: Optimizers the study left at d3rlpy's default Adam (no decay, clip or schedule).
@@ -110,7 +112,10 @@ def study_settings(algorithm: str, action_kind: str, searched: dict[str, Any], *
             norm = bool(enc.get("critic_layer_norm")) and name == "critic_encoder_factory"
             kwargs[name] = VectorEncoderFactory(hidden_units=[width] * int(enc["layers"]),
                                                 dropout_rate=dropout, use_layer_norm=norm)
-    kwargs.update(doc.get("d3rlpy", {}).get(action_kind, {}))
+    # A rule the data resolves ("longest-episode": DT's max_timestep) is left to the trainer,
+    # which sets it once the episodes are converted; d3rlpy never sees the placeholder.
+    kwargs.update({k: v for k, v in doc.get("d3rlpy", {}).get(action_kind, {}).items()
+                   if v != LONGEST_EPISODE})
     record: dict[str, Any] = {
         "source": doc["source"], "optimizer": {"name": "adamw", "betas": list(opt["betas"]),
                                                "eps": opt["eps"], "weight_decay": wd, "grad_clip": clip},
