@@ -26,7 +26,7 @@ from ..preprocessing import default_recipe
 from .hyperparameters import to_d3rlpy, validate
 from .study_settings import LONGEST_EPISODE
 
-__all__ = ["TrainedRun", "quiet_d3rlpy", "d3rlpy_config_class", "make_d3rlpy_config", "RUN_SETTINGS", "train",
+__all__ = ["TrainedRun", "quiet_d3rlpy", "d3rlpy_config_class", "make_d3rlpy_config", "train",
            "export_run"]
 
 
@@ -97,10 +97,6 @@ def make_d3rlpy_config(algorithm: str, action_kind: str, kwargs: dict[str, Any] 
         TypeError: a keyword is not a field of that d3rlpy config.
     """
     return d3rlpy_config_class(d3rlpy_config_type(algorithm, action_kind))(**(kwargs or {}))
-
-
-#: Fixed settings of a run that are not d3rlpy config fields.
-RUN_SETTINGS = ("schedule",)
 
 
 def train(

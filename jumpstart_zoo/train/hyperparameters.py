@@ -35,7 +35,7 @@ from typing import Any
 from .. import search_spaces
 from ..errors import JumpStartZooError
 
-__all__ = ["HyperparameterError", "D3rlpyArgs", "validate", "check_constraints", "clamp_chunking",
+__all__ = ["HyperparameterError", "D3rlpyArgs", "validate", "clamp_chunking",
            "CLAMPS", "to_d3rlpy", "RENAMES"]
 
 
@@ -169,15 +169,6 @@ def clamp_chunking(params: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str,
             clamped[name] = {"requested": int(value), "used": int(limit)}
             out[name] = limit
     return out, clamped
-
-
-def check_constraints(algorithm: str, params: Mapping[str, Any]) -> None:
-    """Kept for callers of the old API; checks nothing.
-
-    The chunking parameters are now clamped, never rejected (:func:`clamp_chunking`), so no
-    combination of in-range values is invalid.
-    """
-    del algorithm, params
 
 
 def to_d3rlpy(algorithm: str, action_kind: str, params: Mapping[str, Any], *,

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from .. import study_config
-from .schedules import SCHEDULE_KINDS, check_schedule, d3rlpy_scheduler_factory
+from .schedules import check_schedule, d3rlpy_scheduler_factory
 
 __all__ = ["StudySettings", "study_settings", "REWARD_EPS", "LONGEST_EPISODE"]
 
@@ -83,16 +83,14 @@ def study_settings(algorithm: str, action_kind: str, searched: dict[str, Any], *
     from d3rlpy.optimizers import AdamWFactory
     from d3rlpy.preprocessing import MultiplyRewardScaler, StandardObservationScaler
 
-    from ..errors import InvalidOption
 
     doc = study_config.load(algorithm)
     opt = doc["optimizer"]
     kind, warmup = study_config.schedule(algorithm, atari=atari)
     if schedule is not None:
-        if schedule not in SCHEDULE_KINDS:
-            raise InvalidOption("schedule", schedule, list(SCHEDULE_KINDS))
         kind = schedule
-    _, warmup = check_schedule(kind, n_steps, warmup)  # W is clamped to N - 1, as the study
+    # validates the kind (InvalidOption) and clamps W to N - 1, as the study
+    _, warmup = check_schedule(kind, n_steps, warmup)
     kwargs: dict[str, Any] = {}
     wd = float(searched.get("weight_decay", opt["weight_decay"]))
     clip = searched.get("grad_clip", opt["grad_clip"])
