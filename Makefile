@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-fast lint bench clean
+.PHONY: demo test test-fast lint bench clean system
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,14 +26,18 @@ demo: $(STAMP)
 	$(BIN)/jumpstart-eval audit $(DEMO_LOG) --replay
 	$(BIN)/jumpstart-eval run bc/demo-pointmaze-umaze/best --record
 
-test: $(STAMP)
+# Debian packages the tests need (PostgreSQL, Chromium), installed only when missing.
+system:
+	bash scripts/system_packages.sh
+
+test: $(STAMP) system
 	$(BIN)/python -m pytest
 
-test-fast: $(STAMP)
+test-fast: $(STAMP) system
 	$(BIN)/python -m pytest -m "not slow"
 
 lint: $(STAMP)
-	$(BIN)/ruff check jumpstart_zoo eval_harness tests benchmarks scripts
+	$(BIN)/ruff check jumpstart_zoo eval_harness jumpstart_site tests benchmarks scripts
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/manifest_scale.py
