@@ -113,6 +113,7 @@ def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
         site: an already opened :class:`~jumpstart_site.state.Site` (then the rest is unused).
         bootstrap_reps: replicates of the pages' confidence intervals (default 1000).
     """
+    from .analysis_routes import router as analysis_router
     from .routes import api_router, page_router
 
     @contextlib.asynccontextmanager
@@ -132,6 +133,7 @@ def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
     app.state.templates = Jinja2Templates(env=templates_env())
     app.mount("/static", StaticFiles(directory=str(_HERE / "static")), name="static")
     app.include_router(api_router)
+    app.include_router(analysis_router)
     app.include_router(page_router)
 
     @app.middleware("http")

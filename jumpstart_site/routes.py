@@ -87,15 +87,6 @@ def api_analyze(request: Request, group: GroupQ = "collection") -> dict[str, Any
 
 
 # ---------------------------------------------------------------- pages
-@page_router.get("/analyze", response_class=HTMLResponse)
-def analyze_page(request: Request, group: str = "collection") -> HTMLResponse:
-    """The paper's table beside what this zoo has measured."""
-    from .analyze import analyze
-
-    data = analyze(_site(request), params.choice("group", group, params.LEADERBOARD_GROUPS))
-    return html(request, "analyze.html", {"data": data, "groups": params.LEADERBOARD_GROUPS})
-
-
 @page_router.get("/docs", response_class=HTMLResponse)
 def docs_page(request: Request) -> HTMLResponse:
     """The API documentation, rendered from the app's OpenAPI document (no script, no CDN)."""

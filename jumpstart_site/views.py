@@ -10,7 +10,7 @@ import json
 import math
 from dataclasses import asdict
 from typing import Any
-from urllib.parse import quote
+from urllib.parse import quote, urlencode
 
 import numpy as np
 import pyarrow.compute as pc
@@ -19,6 +19,7 @@ from jumpstart_zoo.catalog import DatasetEntry
 from jumpstart_zoo.ids import PolicyId
 from jumpstart_zoo.manifest.schema import ARTIFACT_FILES
 
+from .analyze import mcap_log, score_ci
 from .search import SearchQuery
 from .state import Site
 from .summary import records
@@ -100,6 +101,8 @@ def dataset(site: Site, entry: DatasetEntry) -> dict[str, Any]:
             "dataset_score": scores.get(algo, {}).get("score"),
             "n_trials": len(trial_scores),
             "trial_scores": _quantiles(trial_scores),
+            # the dataset-level score's seeded 95% bootstrap interval over these trials
+            "score_ci": score_ci(trial_scores, site.bootstrap_reps),
             "best": _brief(best), "p95_trial": _brief(p95), "p95_baseline": _brief(baseline),
             "snippet": {
                 "load": (f'import jumpstart_zoo as jz\npolicy = jz.load("{load_id}")' if load_id else None),
@@ -107,7 +110,9 @@ def dataset(site: Site, entry: DatasetEntry) -> dict[str, Any]:
                             "--seeds 5") if p95 else None,
             },
         })
-    return {"dataset": asdict(entry), "algorithms": algorithms}
+    has_trials = any(a["n_trials"] for a in algorithms)
+    return {"dataset": asdict(entry), "algorithms": algorithms,
+            "trials_plot": f"/plots/datasets/{quote(entry.dataset)}/trials.svg" if has_trials else None}
 
 
 def _quantiles(scores: list[float]) -> dict[str, float] | None:
@@ -146,7 +151,12 @@ def policy(site: Site, pid: PolicyId) -> dict[str, Any]:
               "url": f"{url}/files/{quote(name)}"} for short, name in ARTIFACT_FILES.items()]
     evals = site.evaluations()
     mine = evals.filter(pc.equal(evals.column("policy_id"), info.policy_id)).to_pylist()
-    evaluations = [{k: _clean(v) for k, v in e.items()} for e in mine]
+    evaluations = []
+    for e in mine:  # each with its returns plot and how its MCAP log is offered
+        q = urlencode({"protocol": e["protocol_id"]})
+        evaluations.append({**{k: _clean(v) for k, v in e.items()},
+                            "returns_plot": f"/plots{url}/returns.svg?{q}" if e["returns"] else None,
+                            "mcap": mcap_log(site, e["mcap_path"], f"{url}/mcap?{q}")})
     row = {k: _clean(v) for k, v in info.row.items()}
     return {"policy_id": info.policy_id, "requested": str(pid), "url": url,
             "fields": {k: row.get(k) for k in POLICY_FIELDS},
