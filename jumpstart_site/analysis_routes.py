@@ -143,7 +143,6 @@ def analyze_page(request: Request, group: str = "collection", form: str | None =
     return html(request, "analyze.html", {
         "data": data, "groups": params.LEADERBOARD_GROUPS, "suites": _suites(site),
         "subset": picked, "rec": rec, "rec_source": source if form == "recommend" else "paper",
-        "rec_datasets": sorted(an.paper_scores()["dataset"].unique()),
         "all_datasets": catalog.names(), "categorical": {c: an.CATEGORY_CHOICES[c] for c in CATEGORICAL},
         "numeric": {n: an.NUMERIC_RANGES[n] for n in NUMERIC}, "sources": an.SOURCES})
 
