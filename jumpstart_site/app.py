@@ -33,7 +33,15 @@ from jumpstart_zoo.errors import (
     PolicyNotFound,
 )
 
-from .errors import InvalidQuery, NotFound
+from .errors import (
+    Forbidden,
+    InvalidQuery,
+    InvalidSubmission,
+    NotFound,
+    RateLimited,
+    Unauthorized,
+    UploadTooLarge,
+)
 from .state import Site
 
 __all__ = ["create_app", "STATUS", "SECURITY_HEADERS", "templates_env", "html"]
@@ -44,6 +52,11 @@ _MAX_MESSAGE = 600  # characters of an error message (a URL can be long)
 #: Exception type → HTTP status, first match wins.
 STATUS: list[tuple[type[BaseException], int]] = [
     (InvalidQuery, 422),
+    (InvalidSubmission, 422),
+    (UploadTooLarge, 413),
+    (Unauthorized, 401),
+    (Forbidden, 403),
+    (RateLimited, 429),
     (InvalidPolicyId, 404),
     (PolicyNotFound, 404),
     (DatasetNotFound, 404),
@@ -104,7 +117,9 @@ def _one_line(errors: list[dict[str, Any]]) -> str:
 
 
 def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
-               site: Site | None = None, bootstrap_reps: int | None = None) -> FastAPI:
+               site: Site | None = None, bootstrap_reps: int | None = None,
+               data_dir: str | Path | None = None, protocol: Any = None,
+               model_max_bytes: int | None = None) -> FastAPI:
     """The site over ``zoo`` with its store at ``db_url`` (migrated on start).
 
     Args:
@@ -112,8 +127,13 @@ def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
         db_url: a SQLAlchemy URL (None: ``sqlite:///$JUMPSTART_ZOO_HOME/site.db``).
         site: an already opened :class:`~jumpstart_site.state.Site` (then the rest is unused).
         bootstrap_reps: replicates of the pages' confidence intervals (default 1000).
+        data_dir: the site's data folder (submitted blobs, job folders).
+        protocol: the official protocol submissions are verified under (name, file or Protocol).
+        model_max_bytes: cap of a submitted ``model.safetensors`` (see :class:`~jumpstart_site.state.Site`).
     """
     from .analysis_routes import router as analysis_router
+    from .contrib_routes import api as contrib_api
+    from .contrib_routes import pages as contrib_pages
     from .routes import api_router, page_router
 
     @contextlib.asynccontextmanager
@@ -128,12 +148,15 @@ def create_app(zoo: str | Path | None = None, db_url: str | None = None, *,
                   docs_url=None, redoc_url=None, lifespan=lifespan)  # /docs: our own page, no CDN
     if site is None:
         extra = {} if bootstrap_reps is None else {"bootstrap_reps": bootstrap_reps}
-        site = Site(zoo, db_url, **extra)
+        site = Site(zoo, db_url, data_dir=data_dir, protocol=protocol, model_max_bytes=model_max_bytes,
+                    **extra)
     app.state.site = site
     app.state.templates = Jinja2Templates(env=templates_env())
     app.mount("/static", StaticFiles(directory=str(_HERE / "static")), name="static")
     app.include_router(api_router)
     app.include_router(analysis_router)
+    app.include_router(contrib_api)
+    app.include_router(contrib_pages)
     app.include_router(page_router)
 
     @app.middleware("http")

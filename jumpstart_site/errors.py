@@ -10,7 +10,8 @@ from collections.abc import Sequence
 
 from jumpstart_zoo.errors import JumpStartZooError, close_matches
 
-__all__ = ["SiteError", "InvalidQuery", "NotFound", "StoreError"]
+__all__ = ["SiteError", "InvalidQuery", "NotFound", "StoreError", "InvalidSubmission", "UploadTooLarge",
+           "Unauthorized", "Forbidden", "RateLimited", "JobError"]
 
 
 class SiteError(JumpStartZooError):
@@ -77,3 +78,62 @@ class StoreError(SiteError, RuntimeError):
     def __init__(self, url: str, reason: str):
         self.url = url
         super().__init__(f"site database {url}: {reason}")
+
+
+class InvalidSubmission(SiteError, ValueError):
+    """A submitted part failed validation before anything was stored (HTTP 422).
+
+    Attributes:
+        part: the part (``model.safetensors``, ``config.json``, a form field, ...).
+        reason: what is wrong, naming the valid choices where there is a finite set.
+    """
+
+    def __init__(self, part: str, reason: str, choices: Sequence[str] = ()):
+        self.part = part
+        self.reason = reason
+        self.choices = list(choices)
+        msg = f"submission part {str(part)[:100]!r}: {reason}"
+        if self.choices:
+            msg += "; valid: " + ", ".join(self.choices)
+        super().__init__(msg)
+
+
+class UploadTooLarge(SiteError, ValueError):
+    """An upload (or one of its parts) is over its size cap, counted while streaming (HTTP 413).
+
+    Attributes:
+        part: the part, or ``"request"`` for the whole body.
+        limit: the cap in bytes.
+    """
+
+    def __init__(self, part: str, limit: int):
+        self.part = part
+        self.limit = limit
+        super().__init__(f"upload part {str(part)[:100]!r} is larger than its limit of {limit} bytes")
+
+
+class Unauthorized(SiteError, PermissionError):
+    """No API token, or a token that is unknown or revoked (HTTP 401)."""
+
+
+class Forbidden(SiteError, PermissionError):
+    """The token may not do this (maintainer-only route), or a form's CSRF check failed (HTTP 403)."""
+
+
+class RateLimited(SiteError, RuntimeError):
+    """The token has used its submissions for this hour (HTTP 429).
+
+    Attributes:
+        limit: submissions allowed per hour.
+        retry_after_s: seconds until the oldest counted submission leaves the window.
+    """
+
+    def __init__(self, limit: int, retry_after_s: int):
+        self.limit = limit
+        self.retry_after_s = retry_after_s
+        super().__init__(f"rate limit: {limit} submissions per hour for this token; retry in "
+                         f"{retry_after_s} s")
+
+
+class JobError(SiteError, RuntimeError):
+    """An evaluation job cannot be run, or its result is malformed (the job is marked FAILED)."""

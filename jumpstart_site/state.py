@@ -12,13 +12,17 @@ from pathlib import Path
 
 import pyarrow as pa
 from sqlalchemy import Engine
+from sqlalchemy.orm import sessionmaker
 
+from eval_harness.protocol import Protocol, load_protocol
 from jumpstart_zoo.manifest.evaluations import EVALUATIONS_RELPATH
 from jumpstart_zoo.registry.registry import Registry
 from jumpstart_zoo.registry.roots import LocalRoot
 
 from .search import SearchIndex
 from .store import open_store
+from .submissions.blobs import BlobStore
+from .submissions.service import MODEL_MAX_BYTES
 from .summary import BOOTSTRAP_REPS, ZooSummary
 
 __all__ = ["Site"]
@@ -32,13 +36,30 @@ class Site:
         db_url: the store's SQLAlchemy URL (None: ``sqlite:///$JUMPSTART_ZOO_HOME/site.db``);
             migrated to the latest schema on start.
         bootstrap_reps: replicates of every confidence interval the pages show.
+        data_dir: the site's data folder: submitted blobs and the workers' job folders (default
+            ``$JUMPSTART_ZOO_HOME/site-data``).
+        protocol: the official protocol submissions are verified under (a name under
+            ``manifests/protocols/``, a file, or a Protocol; default ``jumpstart-study``).
+        model_max_bytes: cap of a submitted ``model.safetensors`` (default 256 MiB).
     """
 
     def __init__(self, zoo: str | Path | None = None, db_url: str | None = None, *,
-                 bootstrap_reps: int = BOOTSTRAP_REPS):
+                 bootstrap_reps: int = BOOTSTRAP_REPS, data_dir: str | Path | None = None,
+                 protocol: str | Path | Protocol | None = None, model_max_bytes: int | None = None):
+        from jumpstart_zoo.paths import zoo_home
+
+        from .store.engine import default_db_url
+
         self.bootstrap_reps = bootstrap_reps
         self.registry = Registry(zoo)
-        self.engine: Engine = open_store(db_url)
+        self.db_url = db_url or default_db_url()
+        self.engine: Engine = open_store(self.db_url)
+        self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self.data_dir = Path(data_dir) if data_dir is not None else zoo_home() / "site-data"
+        self.blobs = BlobStore(self.data_dir)
+        self.model_max_bytes = model_max_bytes or MODEL_MAX_BYTES
+        self.protocol: Protocol = (protocol if isinstance(protocol, Protocol)
+                                   else load_protocol(protocol or "jumpstart-study"))
         self._lock = threading.Lock()
         self._index: SearchIndex | None = None
         self._summary: tuple[object, ZooSummary] | None = None

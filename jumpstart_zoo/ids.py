@@ -4,8 +4,9 @@ A policy id is ``<algorithm>/<dataset>/<selector>[@<revision>]``, lower-case:
 
 - ``algorithm`` is one of :data:`ALGORITHMS`;
 - ``dataset`` is a short name from the dataset catalog (:mod:`jumpstart_zoo.catalog`);
-- ``selector`` is ``trial-<n>``, ``seed-<k>`` or an alias (:data:`ALIASES`) that the manifest
-  resolves;
+- ``selector`` is ``trial-<n>`` (a trial of a sweep), ``seed-<k>`` (a seed of a fixed
+  configuration), ``sub-<n>`` (submission ``n`` to a site, published once the site's harness
+  run verified it) or an alias (:data:`ALIASES`) that the manifest resolves;
 - ``revision`` (optional) is a revision of a Hugging Face zoo (branch, tag or commit).
 
 Examples: ``iql/antmaze-large-play/trial-42``, ``cql/hopper-expert/seed-3``,
@@ -28,10 +29,10 @@ ALGORITHMS: tuple[str, ...] = (
 )
 ALIASES: tuple[str, ...] = ("best", "p95")
 
-_SELECTOR_RE = re.compile(r"^(?:(?P<kind>trial|seed)-(?P<num>0|[1-9][0-9]*)|(?P<alias>[a-z0-9]+))$")
+_SELECTOR_RE = re.compile(r"^(?:(?P<kind>trial|seed|sub)-(?P<num>0|[1-9][0-9]*)|(?P<alias>[a-z0-9]+))$")
 _REVISION_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._/-]{0,99}$")
 
-SelectorKind = Literal["trial", "seed", "alias"]
+SelectorKind = Literal["trial", "seed", "sub", "alias"]
 
 
 @dataclass(frozen=True, order=True)
@@ -52,14 +53,14 @@ class PolicyId:
 
     @property
     def kind(self) -> SelectorKind:
-        """``"trial"``, ``"seed"`` or ``"alias"``."""
+        """``"trial"``, ``"seed"``, ``"sub"`` or ``"alias"``."""
         m = _SELECTOR_RE.match(self.selector)
         assert m is not None  # guaranteed by parse_policy_id
         return "alias" if m.group("alias") else m.group("kind")  # type: ignore[return-value]
 
     @property
     def number(self) -> int | None:
-        """The trial or seed number, or None for an alias."""
+        """The trial, seed or submission number, or None for an alias."""
         m = _SELECTOR_RE.match(self.selector)
         return int(m.group("num")) if m and m.group("num") is not None else None
 
@@ -132,8 +133,8 @@ def parse_policy_id(value: str | PolicyId) -> PolicyId:
         near = close_matches(selector, [*ALIASES, "trial-0", "seed-0"])
         raise InvalidPolicyId(
             value, "selector",
-            f"unknown selector '{selector}'; expected 'trial-<n>', 'seed-<k>' or an alias "
-            f"({', '.join(ALIASES)})" + (f"; did you mean '{near[0]}'?" if near else ""),
+            f"unknown selector '{selector}'; expected 'trial-<n>', 'seed-<k>', 'sub-<n>' or an "
+            f"alias ({', '.join(ALIASES)})" + (f"; did you mean '{near[0]}'?" if near else ""),
             near,
         )
     return PolicyId(algorithm, dataset, selector, revision)

@@ -53,6 +53,18 @@ class Backend(ABC):
             ArtifactError: the backend config is invalid, or tensors are missing/unexpected.
         """
 
+    def check_shapes(self, config: dict[str, Any], tensors: dict[str, Any]) -> None:
+        """Refuse a config whose modules' parameter names and shapes differ from ``tensors``.
+
+        Only ``tensor.shape`` is read, so ``tensors`` may live on torch's ``meta`` device (a
+        submission's header, checked before its data is read). Backends build on ``meta``; this
+        default builds for real.
+
+        Raises:
+            ArtifactError: names the first differences.
+        """
+        self.build(config, tensors)
+
     @abstractmethod
     def policy(self, module: Any, config: dict[str, Any], *, policy_id: str | None = None,
                files: dict[str, str] | None = None) -> Policy:

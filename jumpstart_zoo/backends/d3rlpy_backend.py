@@ -115,14 +115,8 @@ class D3rlpyBackend(Backend):
                         observation_shape=[int(d) for d in obs_shape],
                         action_space=dict(action_space), inference=inference)
 
-    def build(self, config: dict[str, Any], tensors: dict[str, Any], *,
-              device: str = "cpu:0") -> Any:
-        """Rebuild a d3rlpy algorithm from config.json and load its tensors strictly.
-
-        Raises:
-            ArtifactError: the backend config does not deserialize, names another algorithm,
-                disagrees with the artifact's shapes, or the tensors do not fit the modules.
-        """
+    def _planned(self, config: dict[str, Any], tensors: dict[str, Any]) -> tuple[Any, str]:
+        """Deserialize the backend config and check its modules, built on ``meta``, against the tensors."""
         import torch
         from d3rlpy.base import LearnableConfigWithShape
 
@@ -149,9 +143,30 @@ class D3rlpyBackend(Backend):
             assert planned.impl is not None
             check_planned_shapes(planned.impl.modules.create_checkpointer("meta").modules,
                                  tensors, where)
-            algo = shaped.create(device=device)
         except ArtifactError:
             raise
+        except Exception as exc:  # d3rlpy raises assorted errors on bad configs
+            raise ArtifactError(where, f"d3rlpy cannot rebuild backend_config: "
+                                       f"{type(exc).__name__}: {str(exc)[:300]}") from None
+        return shaped, where
+
+    def check_shapes(self, config: dict[str, Any], tensors: dict[str, Any]) -> None:
+        """Refuse a config whose modules' names and shapes differ from ``tensors`` (meta: no memory)."""
+        self._planned(config, tensors)
+
+    def build(self, config: dict[str, Any], tensors: dict[str, Any], *,
+              device: str = "cpu:0") -> Any:
+        """Rebuild a d3rlpy algorithm from config.json and load its tensors strictly.
+
+        Raises:
+            ArtifactError: the backend config does not deserialize, names another algorithm,
+                disagrees with the artifact's shapes, or the tensors do not fit the modules.
+        """
+        import torch
+
+        shaped, where = self._planned(config, tensors)
+        try:
+            algo = shaped.create(device=device)
         except Exception as exc:  # d3rlpy raises assorted errors on bad configs
             raise ArtifactError(where, f"d3rlpy cannot rebuild backend_config: "
                                        f"{type(exc).__name__}: {str(exc)[:300]}") from None

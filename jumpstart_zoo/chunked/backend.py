@@ -55,6 +55,19 @@ class ChunkedBackend(Backend):
         return Exported(tensors=tensors, backend_config=bc, observation_shape=[int(bc["obs_dim"])],
                         action_space=action_space, inference=dict(inference or {}))
 
+    def check_shapes(self, config: dict[str, Any], tensors: dict[str, Any]) -> None:
+        """Refuse a config whose model's names and shapes differ from ``tensors`` (meta: no memory)."""
+        import torch
+
+        from ..backends.shape_check import check_planned_shapes
+
+        try:
+            with torch.device("meta"):
+                planned = build_model(config.get("backend_config") or {})
+        except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
+            raise ArtifactError("config.json", f"invalid chunked backend config: {exc}") from None
+        check_planned_shapes({"": planned}, tensors, "config.json")
+
     def build(self, config: dict[str, Any], tensors: dict[str, Any], *, device: str = "cpu:0") -> Any:
         """The model in eval mode with exactly the stored tensors.
 

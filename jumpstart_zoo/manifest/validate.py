@@ -4,7 +4,7 @@ A manifest is a file anyone can craft (a downloaded ``hf://`` zoo, a zoo folder 
 :func:`validate_table` checks the whole table with vectorized Arrow compute (fast at the
 study's 162,864 rows) before any row is used:
 
-- ``policy_id`` is unique, well-formed (``<algorithm>/<dataset>/trial-<n>|seed-<k>``, a known
+- ``policy_id`` is unique, well-formed (``<algorithm>/<dataset>/trial-<n>|seed-<k>|sub-<n>``, a known
   algorithm and a catalog dataset) and equals ``algorithm/dataset/selector``;
 - ``status`` is ``published`` or ``failed``; ``aliases`` are known aliases; scores, returns and
   wall times are finite (or null);
@@ -38,7 +38,7 @@ __all__ = ["STATUSES", "validate_table", "check_row_path"]
 
 STATUSES = ("published", "failed")
 _ID_RE = (r"^(" + "|".join(ALGORITHMS) + r")/[a-z0-9][a-z0-9._-]{0,127}/"
-          r"(trial|seed)-(0|[1-9][0-9]{0,17})$")
+          r"(trial|seed|sub)-(0|[1-9][0-9]{0,17})$")
 _SHA_RE = r"^[0-9a-f]{64}$"
 _DIGEST_RE = rf"/[0-9a-f]{{{DIGEST_CHARS}}}$"
 
@@ -82,7 +82,7 @@ def validate_table(table: pa.Table, source: str) -> pa.Table:
           "is not a timestamp between 1970 and 9000")
     pid = table.column("policy_id")
     _fail(table, pc.invert(pc.match_substring_regex(pid, _ID_RE)), "policy_id", source,
-          "is not '<algorithm>/<dataset>/trial-<n>|seed-<k>' with a known algorithm")
+          "is not '<algorithm>/<dataset>/trial-<n>|seed-<k>|sub-<n>' with a known algorithm")
     joined = pc.binary_join_element_wise(table.column("algorithm"), table.column("dataset"),
                                          table.column("selector"), "/")
     _fail(table, pc.not_equal(joined, pid), "policy_id", source,

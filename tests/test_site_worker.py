@@ -1,0 +1,312 @@
+"""The queue and its workers: atomic claims (SQLite and PostgreSQL), heartbeats, a killed worker,
+the sandboxed child's limits, and a verified submission reaching the zoo and the leaderboard."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from conftest import CONTINUOUS, TINY, reweighted_run
+
+EXE = str(Path(sys.executable).with_name("jumpstart-zoo"))
+
+
+def _auth(token: str) -> dict:
+    return {"Authorization": f"Bearer {token}"}
+
+
+def _parts(run_dir: Path, **extra: bytes) -> dict:
+    files = {name: (name, (run_dir / name).read_bytes(), "application/octet-stream")
+             for name in ("model.safetensors", "config.json", "provenance.json")}
+    files.update({k.replace("_", "."): (k.replace("_", "."), v, "application/json") for k, v in extra.items()})
+    return files
+
+
+@pytest.fixture(scope="module")
+def env(minari_dir, tmp_path_factory):
+    """A zoo, a run to submit, a site (protocol ``demo``) and a token."""
+    from fastapi.testclient import TestClient
+
+    import jumpstart_zoo as jz
+    from jumpstart_site import create_app
+    from jumpstart_site.auth import create_token
+    from jumpstart_zoo.train.d3rlpy_run import export_run, train
+
+    base = tmp_path_factory.mktemp("worker")
+    run = train("bc", CONTINUOUS, n_steps=2, seed=0, d3rlpy_kwargs=dict(TINY))
+    jz.publish([export_run(run, base / "published", trial=0, search="random")], zoo=base / "zoo", verify=False)
+    submitted = export_run(run, base / "submitted", trial=3, search="random")
+    db = f"sqlite:///{base / 'site.db'}"
+    app = create_app(base / "zoo", db, bootstrap_reps=50, data_dir=base / "data", protocol="demo")
+    token = create_token(app.state.site.engine, "alice", rate_per_hour=1000)
+    with TestClient(app) as client:
+        yield {"base": base, "zoo": base / "zoo", "run": submitted, "db": db, "data": base / "data",
+               "client": client, "token": token, "env_vars": dict(os.environ)}
+
+
+def _worker(env, **kw):
+    from eval_harness.protocol import load_protocol
+    from jumpstart_site.worker import Worker, WorkerConfig
+
+    return Worker(WorkerConfig(zoo=env["zoo"], db_url=env["db"], data_dir=env["data"],
+                               protocol=load_protocol("demo"), heartbeat_s=0.5, **kw))
+
+
+def _submit(env, run: Path, **extra: bytes) -> dict:
+    r = env["client"].post("/api/submissions", files=_parts(run, **extra), headers=_auth(env["token"]))
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def _job(env, job_id: int):
+    from sqlalchemy.orm import Session
+
+    from jumpstart_site.store.models import Job
+
+    with Session(env["client"].app.state.site.engine) as s:
+        job = s.get(Job, job_id)
+        s.expunge(job)
+        return job
+
+
+# ----------------------------------------------------------------- the whole path
+def test_a_verified_submission_reaches_the_zoo_the_evaluations_and_the_leaderboard(env):
+    import jumpstart_zoo as jz
+    from jumpstart_zoo.manifest.evaluations import read_evaluations
+
+    claimed = json.dumps({"normalized_score": 0.99}).encode()
+    sub = _submit(env, env["run"], claimed_json=claimed)
+    worker = _worker(env)
+    assert worker.run_once() == sub["job_id"]
+    job = _job(env, sub["job_id"])
+    assert job.state == "FINISHED", job.reason
+    assert "verified under demo" in job.reason
+    if os.geteuid() == 0:  # root may always unshare its network namespace
+        assert "network isolated" in job.reason and "NOT" not in job.reason
+    pid = f"bc/{CONTINUOUS}/sub-{sub['submission_id']}"
+    data = env["client"].get(f"/api/submissions/{sub['submission_id']}").json()
+    assert data["tier"] == "verified" and data["policy_id"] == pid
+    measured = data["verified_score"]
+    assert measured is not None and measured != 0.99 and data["claimed"]["normalized_score"] == 0.99
+    # the zoo: published, its provenance's evaluation is the measured one, the row and the MCAP log
+    info = jz.info(pid, zoo=env["zoo"])
+    assert info.provenance["evaluation"]["normalized_score"] == pytest.approx(measured)
+    assert "site submission" in info.provenance["evaluation"]["source"]
+    evs = read_evaluations(env["zoo"]).to_pylist()
+    row = next(r for r in evs if r["policy_id"] == pid)
+    assert row["protocol_id"] == worker.config.protocol.id and row["n_episodes"] == 10
+    assert Path(row["mcap_path"]).is_file() and Path(row["mcap_path"]).is_relative_to(env["zoo"])
+    from eval_harness.audit import audit
+
+    assert audit(row["mcap_path"]).episodes == 10  # raises AuditError on any mismatch
+    policy = jz.load(pid, zoo=env["zoo"])
+    assert policy.algorithm == "bc"
+    # the site's pages: the results leaderboard lists it as verified, beside the claim
+    results = env["client"].get("/api/results?tier=verified").json()["results"]
+    assert [r["policy_id"] for r in results] == [pid]
+    page = env["client"].get(f"/submissions/{sub['submission_id']}").text
+    assert "FINISHED" in page and "verified" in page and pid in page
+    assert env["client"].get(f"/policies/{pid}").status_code == 200
+    assert not list((env["data"] / "jobs").glob("*")), "job folders are removed"
+
+
+def test_weights_that_do_not_fit_their_config_are_refused_before_storage(env, tmp_path):
+    """The header is self-consistent and bound to the config, but one layer is a row short."""
+    from safetensors.torch import load_file, save_file
+
+    from jumpstart_zoo.hashing import sha256_bytes
+
+    run = reweighted_run(env["run"], tmp_path / "misfit", 1.1)
+    tensors = load_file(str(run / "model.safetensors"))
+    name = next(k for k, v in tensors.items() if v.ndim == 2)
+    tensors[name] = tensors[name][:-1].contiguous()
+    cfg_sha = sha256_bytes((run / "config.json").read_bytes())
+    save_file(tensors, str(run / "model.safetensors"), metadata={"format": "jumpstart-zoo",
+                                                                "config_sha256": cfg_sha, "backend": "d3rlpy"})
+    r = env["client"].post("/api/submissions", files=_parts(run), headers=_auth(env["token"]))
+    assert r.status_code == 422, r.text
+    assert "do not match model.safetensors" in r.json()["error"]["message"] and name in r.json()["error"]["message"]
+    # a config asking for a 20,000-wide network is compared on torch's meta device: nothing allocated
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["backend_config"]["config"]["params"]["encoder_factory"]["params"]["hidden_units"] = [20000, 20000]
+    cfg_bytes = json.dumps(cfg).encode()
+    save_file(load_file(str(env["run"] / "model.safetensors")), str(run / "model.safetensors"),
+              metadata={"format": "jumpstart-zoo", "config_sha256": sha256_bytes(cfg_bytes), "backend": "d3rlpy"})
+    (run / "config.json").write_bytes(cfg_bytes)
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    r = env["client"].post("/api/submissions", files=_parts(run), headers=_auth(env["token"]))
+    assert r.status_code == 422 and "(20000,)" in r.json()["error"]["message"], r.text
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 500_000  # KiB: not 3 GB
+
+
+def test_the_child_runs_under_its_memory_limit(env, tmp_path):
+    from jumpstart_site.worker import Limits
+
+    run = reweighted_run(env["run"], tmp_path / "mem", 1.2)
+    sub = _submit(env, run)
+    _worker(env, limits=Limits(address_space_bytes=200 * 2**20)).run_once()
+    job = _job(env, sub["job_id"])
+    assert job.state == "FAILED" and job.reason, job.reason
+    assert "Memory" in job.reason or "memory" in job.reason or "signal" in job.reason \
+        or "cannot allocate" in job.reason.lower() or "ImportError" in job.reason, job.reason
+
+
+def test_the_sandbox_has_no_network_where_the_kernel_allows(tmp_path):
+    from jumpstart_site.worker.sandbox import Limits, run_sandboxed
+
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen()
+        port = srv.getsockname()[1]
+        code = (f"import socket\ntry:\n socket.create_connection(('127.0.0.1', {port}), timeout=2)\n"
+                " raise SystemExit(0)\nexcept OSError:\n raise SystemExit(7)\n")
+        out = run_sandboxed([sys.executable, "-c", code], Limits(), cwd=tmp_path, env=dict(os.environ))
+        if os.geteuid() == 0:
+            assert out.network_isolated
+        assert out.returncode == (7 if out.network_isolated else 0), out
+        free = run_sandboxed([sys.executable, "-c", code], Limits(isolate_network=False), cwd=tmp_path,
+                             env=dict(os.environ))
+        assert free.returncode == 0 and not free.network_isolated
+
+
+def test_the_wall_clock_limit_kills_the_child(tmp_path):
+    from jumpstart_site.worker.sandbox import Limits, run_sandboxed
+
+    out = run_sandboxed([sys.executable, "-c", "import time; time.sleep(60)"], Limits(wall_s=1.0),
+                        cwd=tmp_path, env=dict(os.environ), tick_s=0.2)
+    assert out.timed_out and out.wall_s < 10 and "wall-clock" in out.reason
+
+
+# ----------------------------------------------------------------- a worker killed mid-job
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                stat = (p / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(p.name))
+    return out
+
+
+def test_a_job_whose_worker_was_killed_is_requeued_and_finished_by_another(env, tmp_path):
+    run = reweighted_run(env["run"], tmp_path / "killed", 1.3)
+    sub = _submit(env, run)
+    proc = subprocess.Popen([EXE, "worker", "--zoo", str(env["zoo"]), "--db", env["db"], "--data",
+                             str(env["data"]), "--protocol", "demo", "--heartbeat", "0.5"],
+                            env=env["env_vars"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        child = []
+        while time.monotonic() < deadline:
+            job = _job(env, sub["job_id"])
+            child = _children_of(proc.pid)
+            if job.state == "RUNNING" and child:
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            time.sleep(0.2)
+        assert job.state == "RUNNING" and child, "the worker never started the job's child"
+        os.kill(proc.pid, signal.SIGKILL)  # the worker only: its child must die with it
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    time.sleep(1.0)
+    assert not any(Path(f"/proc/{c}").exists() and "zombie" not in Path(f"/proc/{c}/status").read_text()
+                   for c in child), "the evaluation child outlived its worker"
+    assert _job(env, sub["job_id"]).state == "RUNNING"  # nobody knows yet
+    rescuer = _worker(env, stale_s=1.0)
+    time.sleep(1.2)
+    assert rescuer.run_once() == sub["job_id"]
+    job = _job(env, sub["job_id"])
+    assert job.state == "FINISHED" and job.attempts == 2, job.reason
+    assert job.worker_id == rescuer.id
+
+
+# ----------------------------------------------------------------- the queue itself
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store_url(request, tmp_path):
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'q.db'}"
+    return request.getfixturevalue("postgres_url")
+
+
+def _jobs(engine, n: int) -> list[int]:
+    from sqlalchemy.orm import Session
+
+    from jumpstart_site.store.models import Job, Submission
+
+    with Session(engine) as s, s.begin():
+        sub = Submission(algorithm="bc", dataset=CONTINUOUS, model_sha256="a" * 64, model_size=1,
+                         config_sha256="b" * 64, provenance_sha256="c" * 64)
+        s.add(sub)
+        s.flush()
+        jobs = [Job(submission_id=sub.id, protocol_id="p-x") for _ in range(n)]
+        s.add_all(jobs)
+        s.flush()
+        return [j.id for j in jobs]
+
+
+def test_concurrent_workers_claim_every_job_exactly_once(store_url):
+    from jumpstart_site import queue
+    from jumpstart_site.store import open_store
+
+    engine = open_store(store_url)
+    ids = _jobs(engine, 40)
+    claims: dict[str, list[int]] = {}
+    errors: list[BaseException] = []
+
+    def work(name: str) -> None:
+        mine = claims.setdefault(name, [])
+        try:
+            while (c := queue.claim(engine, name)) is not None:
+                mine.append(c.job_id)
+                assert queue.finish(engine, c.job_id, name)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(f"w{i}",)) for i in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    got = [j for js in claims.values() for j in js]
+    assert sorted(got) == sorted(ids), "every job claimed exactly once"
+    engine.dispose()
+
+
+def test_stale_jobs_are_requeued_then_failed_after_three_attempts(store_url):
+    from jumpstart_site import queue
+    from jumpstart_site.store import open_store
+
+    engine = open_store(store_url)
+    (job_id,) = _jobs(engine, 1)
+    for attempt in range(1, queue.MAX_ATTEMPTS + 1):
+        c = queue.claim(engine, f"dead-{attempt}")
+        assert c is not None and c.attempt == attempt
+        time.sleep(0.05)
+        assert queue.requeue_stale(engine, timeout_s=0.01) == [job_id]
+    from sqlalchemy.orm import Session
+
+    from jumpstart_site.store.models import Job
+
+    with Session(engine) as s:
+        job = s.get(Job, job_id)
+        assert job.state == "FAILED" and "3 times" in job.reason
+    assert queue.claim(engine, "late") is None
+    assert not queue.finish(engine, job_id, "dead-3"), "a presumed-dead worker cannot overwrite the outcome"
+    engine.dispose()
