@@ -16,6 +16,8 @@ from pathlib import Path
 
 import pytest
 
+pytest_plugins = ["pg_server"]  # a real PostgreSQL server: postgres_server, postgres_url
+
 ROOT = Path(__file__).resolve().parents[1]
 
 #: (algorithm, dataset, d3rlpy kwargs) for every d3rlpy-backed (algorithm, action kind) pair.

@@ -2,14 +2,18 @@
 
 ``open_store(url)`` makes the engine and runs the shipped Alembic migrations to ``head``
 programmatically (no ``alembic.ini``). A PostgreSQL URL (``postgresql+psycopg://...``) takes the
-same path; only SQLite gets the connection pragmas (WAL, foreign keys, busy timeout).
+same path; only SQLite gets the connection pragmas (WAL, foreign keys, busy timeout). On
+PostgreSQL the upgrade holds an advisory lock, so several workers starting at once on a fresh
+database migrate it one after the other instead of racing to create the same tables.
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError, SQLAlchemyError
 
@@ -24,6 +28,8 @@ DEFAULT_DB_NAME = "site.db"
 #: The Alembic scripts shipped in the package.
 MIGRATIONS_DIR = Path(__file__).resolve().parents[1] / "migrations"
 _BUSY_TIMEOUT_MS = 10_000
+#: The PostgreSQL advisory lock key that serializes migrations of one database ("JZST").
+_MIGRATION_LOCK_KEY = 0x4A5A5354
 
 
 def default_db_url() -> str:
@@ -86,8 +92,26 @@ def _alembic_config(engine: Engine):  # noqa: ANN202 - alembic.config.Config, im
     return cfg
 
 
+@contextlib.contextmanager
+def _migration_lock(engine: Engine) -> Iterator[None]:
+    """On PostgreSQL, hold a session-level advisory lock (scoped to the database) meanwhile."""
+    if engine.dialect.name != "postgresql":
+        yield
+        return
+    with engine.connect() as conn:
+        conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": _MIGRATION_LOCK_KEY})
+        conn.commit()  # the lock outlives the transaction; it is released below, or with the connection
+        try:
+            yield
+        finally:
+            conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": _MIGRATION_LOCK_KEY})
+            conn.commit()
+
+
 def migrate(engine: Engine, revision: str = "head") -> None:
     """Apply the shipped migrations up to ``revision`` (idempotent: at head it does nothing).
+
+    Several processes may call it at once on one PostgreSQL database: they take turns.
 
     Raises:
         StoreError: the database cannot be reached or a migration fails.
@@ -97,7 +121,8 @@ def migrate(engine: Engine, revision: str = "head") -> None:
 
     url = redact_url(engine.url.render_as_string(hide_password=True))
     try:
-        command.upgrade(_alembic_config(engine), revision)
+        with _migration_lock(engine):
+            command.upgrade(_alembic_config(engine), revision)
     except CommandError as exc:  # e.g. the database is at a revision this version does not ship
         raise StoreError(url, f"cannot migrate: {exc}; is it from a newer version of the site?") from None
     except SQLAlchemyError as exc:
