@@ -188,6 +188,12 @@ def api_rerun(request: Request, submission_id: int,
 
 
 # ---------------------------------------------------------------- pages
+@pages.get("/favicon.ico")
+def favicon() -> Response:
+    """Browsers ask for /favicon.ico whatever the page links: send them to the SVG icon."""
+    return RedirectResponse("/static/favicon.svg", status_code=308)
+
+
 @pages.get("/submit", response_class=HTMLResponse)
 def submit_page(request: Request) -> HTMLResponse:
     """The submission form (sets the CSRF cookie)."""

@@ -53,7 +53,11 @@ def home(site: Site, group: str) -> dict[str, Any]:
     summary = site.summary()
     board = summary.board(group)
     counts = {**summary.counts, "site_verified_results": site.verified_results()}
-    return {"counts": counts, "group": group,
+    from .contrib_views import results
+
+    with site.sessions() as s:
+        verified = results(s, tier="verified")[:10]
+    return {"counts": counts, "group": group, "verified": verified,
             "bootstrap": {"reps": summary.reps, "confidence": 0.95, "seed": 0,
                           "dataset_score": "mean of the top 25% of trials"},
             "leaderboard": records(board),
@@ -111,7 +115,11 @@ def dataset(site: Site, entry: DatasetEntry) -> dict[str, Any]:
             },
         })
     has_trials = any(a["n_trials"] for a in algorithms)
-    return {"dataset": asdict(entry), "algorithms": algorithms,
+    from .contrib_views import results
+
+    with site.sessions() as s:
+        submitted = results(s, dataset=entry.dataset)
+    return {"dataset": asdict(entry), "algorithms": algorithms, "results": submitted,
             "trials_plot": f"/plots/datasets/{quote(entry.dataset)}/trials.svg" if has_trials else None}
 
 
@@ -158,7 +166,14 @@ def policy(site: Site, pid: PolicyId) -> dict[str, Any]:
                             "returns_plot": f"/plots{url}/returns.svg?{q}" if e["returns"] else None,
                             "mcap": mcap_log(site, e["mcap_path"], f"{url}/mcap?{q}")})
     row = {k: _clean(v) for k, v in info.row.items()}
+    from .contrib_views import policy_tier
+
+    with site.sessions() as s:
+        tier = policy_tier(s, info.policy_id, row.get("protocol_id"), site.protocol.id,
+                           {e["protocol_id"] for e in mine})
+    submission = (int(info.policy_id.rsplit("/sub-", 1)[1]) if "/sub-" in info.policy_id else None)
     return {"policy_id": info.policy_id, "requested": str(pid), "url": url,
+            "tier": tier, "site_protocol": site.protocol.id, "submission_id": submission,
             "fields": {k: row.get(k) for k in POLICY_FIELDS},
             "hyperparameters": info.config["hyperparameters"], "config": info.config,
             "provenance": info.provenance, "card": card, "files": files,

@@ -331,3 +331,13 @@ def test_a_claimed_scores_table_is_stored_as_claimed_only(client, tokens):
         r = client.post("/api/claimed-scores", files={"scores.csv": ("scores.csv", bad, "text/csv")},
                         headers=_auth(tokens["user"]))
         assert r.status_code == 422 and needle in r.json()["error"]["message"], r.text
+
+
+def test_tiers_follow_where_a_score_comes_from():
+    from jumpstart_site.contrib_views import tier_of
+    from jumpstart_zoo.importer.release import RELEASE_PROTOCOL_ID
+
+    assert tier_of(RELEASE_PROTOCOL_ID, verified=False) == "imported"
+    assert tier_of("p-test", verified=False) == "claimed"
+    assert tier_of(RELEASE_PROTOCOL_ID, verified=True) == "verified"
+    assert tier_of(None, verified=False) == "claimed"

@@ -114,7 +114,12 @@ def test_a_verified_submission_reaches_the_zoo_the_evaluations_and_the_leaderboa
     assert [r["policy_id"] for r in results] == [pid]
     page = env["client"].get(f"/submissions/{sub['submission_id']}").text
     assert "FINISHED" in page and "verified" in page and pid in page
-    assert env["client"].get(f"/policies/{pid}").status_code == 200
+    policy_page = env["client"].get(f"/policies/{pid}")
+    assert policy_page.status_code == 200 and 'id="tier" class="tier">verified<' in policy_page.text
+    assert env["client"].get(f"/api/policies/{pid}").json()["tier"] == "verified"
+    assert env["client"].get(f"/api/policies/bc/{CONTINUOUS}/trial-0").json()["tier"] == "claimed"
+    assert pid in env["client"].get(f"/datasets/{CONTINUOUS}").text
+    assert [r["policy_id"] for r in env["client"].get("/api/home").json()["verified"]] == [pid]
     assert not list((env["data"] / "jobs").glob("*")), "job folders are removed"
 
 
@@ -309,4 +314,31 @@ def test_stale_jobs_are_requeued_then_failed_after_three_attempts(store_url):
         assert job.state == "FAILED" and "3 times" in job.reason
     assert queue.claim(engine, "late") is None
     assert not queue.finish(engine, job_id, "dead-3"), "a presumed-dead worker cannot overwrite the outcome"
+    engine.dispose()
+
+
+def test_the_worker_and_token_commands_refuse_bad_input_in_one_line(tmp_path):
+    db = f"sqlite:///{tmp_path / 'cli.db'}"
+    env = {**os.environ, "JUMPSTART_ZOO_HOME": str(tmp_path / "home")}
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([EXE, *args], capture_output=True, text=True, env=env, timeout=120)
+
+    made = run("token", "create", "--name", "bob", "--db", db)
+    token = made.stdout.strip()
+    assert made.returncode == 0 and token.startswith("jz_") and len(token) == 46
+    from jumpstart_site.auth import authenticate
+    from jumpstart_site.store import open_store
+
+    engine = open_store(db)
+    assert authenticate(engine, token).name == "bob"
+    assert token not in (tmp_path / "cli.db").read_bytes().decode("latin-1"), "only the hash is stored"
+    assert run("token", "revoke", token, "--db", db).returncode == 0
+    for args, needle in ((("token", "revoke", token, "--db", db), "unknown or already revoked"),
+                         (("token", "create", "--name", " ", "--db", db), "invalid name"),
+                         (("worker", "--db", "bogus://x", "--once"), "cannot create an engine"),
+                         (("worker", "--db", db, "--protocol", "nope", "--once"), "jumpstart-study")):
+        out = run(*args)
+        assert out.returncode == 2 and needle in out.stderr, (args, out.stderr)
+        assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
     engine.dispose()
