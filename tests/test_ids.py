@@ -51,3 +51,13 @@ def test_dataset_error_message_is_the_one_users_see():
 def test_non_string_id():
     with pytest.raises(InvalidPolicyId):
         parse_policy_id(42)  # type: ignore[arg-type]
+
+
+def test_a_submission_selector_parses_and_is_not_an_alias():
+    from jumpstart_zoo.ids import parse_policy_id
+
+    pid = parse_policy_id("iql/hopper-expert/sub-12")
+    assert pid.kind == "sub" and pid.number == 12
+    for bad in ("iql/hopper-expert/sub-", "iql/hopper-expert/sub-01", "iql/hopper-expert/sub-x"):
+        with pytest.raises(InvalidPolicyId, match="sub-<n>"):
+            parse_policy_id(bad)
