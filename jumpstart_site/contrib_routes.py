@@ -5,7 +5,8 @@
   submission and job ids (200 with ``duplicate: true`` for parts already submitted).
 - ``GET /api/submissions[?state=]``, ``GET /api/submissions/{id}``: state, reason, claims, results.
 - ``POST /api/claimed-scores`` — a per-dataset scores table (the analysis module's CSV format:
-  ``dataset,algorithm,score``) for an algorithm whose policies are not submitted yet: stored as
+  ``dataset,algorithm,score`` + optional ``collection, expert_source, ci95_halfwidth``; any
+  algorithm name, since it is for an algorithm the zoo does not have) for an algorithm whose policies are not submitted yet: stored as
   tier ``claimed`` until its policies are submitted and verified.
 - ``POST /api/results/{id}/flag``, ``POST /api/submissions/{id}/rerun`` — maintainers only.
 - Pages: ``/submit`` (the form; CSRF double-submit), ``/submissions``, ``/submissions/{id}``
@@ -40,6 +41,7 @@ pages = APIRouter(include_in_schema=False)
 
 _SCORES_MAX_BYTES = 1 * 2**20
 _SCORES_MAX_ROWS = 20_000
+_SCORES_COLUMNS = {"dataset", "algorithm", "score", "collection", "expert_source", "ci95_halfwidth"}
 
 
 def _site(request: Request) -> Site:
@@ -107,9 +109,11 @@ def _scores_rows(data: bytes) -> list[dict[str, Any]]:
                             nrows=_SCORES_MAX_ROWS + 1)
     except (ValueError, UnicodeDecodeError) as exc:
         raise InvalidSubmission("scores.csv", f"not a CSV table ({str(exc)[:120]})") from None
-    if list(frame.columns) != ["dataset", "algorithm", "score"]:
-        raise InvalidSubmission("scores.csv", f"columns must be dataset,algorithm,score; got "
-                                              f"{','.join(map(str, frame.columns))[:120]}")
+    cols = [str(c) for c in frame.columns]
+    if not {"dataset", "algorithm", "score"} <= set(cols) or not set(cols) <= _SCORES_COLUMNS:
+        raise InvalidSubmission("scores.csv", f"columns must be dataset, algorithm, score (+ optional "
+                                              f"collection, expert_source, ci95_halfwidth: the analysis "
+                                              f"module's scores format); got {','.join(cols)[:120]}")
     if len(frame) > _SCORES_MAX_ROWS or frame.empty:
         raise InvalidSubmission("scores.csv", f"1 to {_SCORES_MAX_ROWS} rows")
     rows = []
@@ -127,6 +131,11 @@ def _scores_rows(data: bytes) -> list[dict[str, Any]]:
         if not math.isfinite(score) or abs(score) > 1e6:
             raise InvalidSubmission("scores.csv", f"row {i + 1}: score must be a finite number")
         rows.append({"dataset": entry.dataset, "algorithm": algo, "score": score})
+    keys = [(r["dataset"], r["algorithm"]) for r in rows]
+    if len(set(keys)) != len(keys):
+        dup = next(k for k in keys if keys.count(k) > 1)
+        raise InvalidSubmission("scores.csv", f"({dup[0]}, {dup[1]}) appears twice: one score per "
+                                              "dataset and algorithm")
     return rows
 
 

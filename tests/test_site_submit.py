@@ -316,18 +316,21 @@ def test_maintainer_routes_refuse_other_tokens(client, tokens):
 
 
 def test_a_claimed_scores_table_is_stored_as_claimed_only(client, tokens):
-    csv = f"dataset,algorithm,score\n{CONTINUOUS},newalgo,0.93\n{CONTINUOUS},newalgo,0.91\n".encode()
+    csv = (f"collection,dataset,algorithm,score\nDemo,{CONTINUOUS},newalgo,0.93\n"
+           f"Demo,{CONTINUOUS},otheralgo,0.91\n").encode()
     r = client.post("/api/claimed-scores", files={"scores.csv": ("scores.csv", csv, "text/csv")},
                     headers=_auth(tokens["user"]))
     assert r.status_code == 201 and r.json() == {"stored": 2, "tier": "claimed"}
     rows = client.get("/api/results?tier=claimed").json()["results"]
-    assert {r["algorithm"] for r in rows} == {"newalgo"} and all(r["tier"] == "claimed" for r in rows)
+    assert {r["algorithm"] for r in rows} == {"newalgo", "otheralgo"} and all(r["tier"] == "claimed" for r in rows)
     assert client.get("/api/results?tier=verified").json()["results"] == [] or all(
-        r["algorithm"] != "newalgo" for r in client.get("/api/results?tier=verified").json()["results"])
+        r["algorithm"] not in ("newalgo", "otheralgo") for r in client.get("/api/results?tier=verified").json()["results"])
     for bad, needle in ((b"dataset,algo\nx,y\n", "columns must be"),
                         (b"dataset,algorithm,score\nnope,a,1\n", "unknown dataset"),
                         (f"dataset,algorithm,score\n{CONTINUOUS},a,nan\n".encode(), "finite number"),
-                        (f"dataset,algorithm,score\n{CONTINUOUS},<b>,1\n".encode(), "algorithm must be")):
+                        (f"dataset,algorithm,score\n{CONTINUOUS},<b>,1\n".encode(), "algorithm must be"),
+                        (f"dataset,algorithm,score\n{CONTINUOUS},a,1\n{CONTINUOUS},a,2\n".encode(), "twice"),
+                        (f"dataset,algorithm,score,extra\n{CONTINUOUS},a,1,x\n".encode(), "columns must be")):
         r = client.post("/api/claimed-scores", files={"scores.csv": ("scores.csv", bad, "text/csv")},
                         headers=_auth(tokens["user"]))
         assert r.status_code == 422 and needle in r.json()["error"]["message"], r.text
@@ -341,3 +344,32 @@ def test_tiers_follow_where_a_score_comes_from():
     assert tier_of("p-test", verified=False) == "claimed"
     assert tier_of(RELEASE_PROTOCOL_ID, verified=True) == "verified"
     assert tier_of(None, verified=False) == "claimed"
+
+
+def test_a_maintainer_flags_a_result_and_it_stays_listed_with_the_reason(client, tokens):
+    rows = client.get("/api/results?tier=claimed").json()["results"]
+    if not rows:  # run alone: make one
+        csv = f"dataset,algorithm,score\n{CONTINUOUS},flagme,0.5\n".encode()
+        client.post("/api/claimed-scores", files={"scores.csv": ("scores.csv", csv, "text/csv")},
+                    headers=_auth(tokens["user"]))
+        rows = client.get("/api/results?tier=claimed").json()["results"]
+    rid = rows[0]["id"]
+    r = client.post(f"/api/results/{rid}/flag", json={"reason": "scores unverifiable " + SCRIPT},
+                    headers=_auth(tokens["maintainer"]))
+    assert r.status_code == 200, r.text
+    listed = {x["id"]: x for x in client.get("/api/results").json()["results"]}
+    assert listed[rid]["flags"][0]["reason"].startswith("scores unverifiable")
+    page = client.get("/results").text
+    assert "flagged: scores unverifiable &lt;script&gt;" in page and SCRIPT not in page
+    assert client.post(f"/api/results/{rid}/flag", json={"reason": ""},
+                       headers=_auth(tokens["maintainer"])).status_code == 422
+
+
+def test_a_maintainer_rerun_queues_a_new_job(client, tokens, env):
+    sid = client.post("/api/submissions", files=_parts(env["run"]), headers=_auth(tokens["user"])).json()["submission_id"]
+    before = client.get(f"/api/submissions/{sid}").json()["jobs"]
+    r = client.post(f"/api/submissions/{sid}/rerun", headers=_auth(tokens["maintainer"]))
+    assert r.status_code == 201, r.text
+    jobs = client.get(f"/api/submissions/{sid}").json()["jobs"]
+    assert len(jobs) == len(before) + 1 and jobs[-1]["state"] == "PENDING"
+    assert "re-run requested" in jobs[-1]["reason"]
