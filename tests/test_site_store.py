@@ -86,3 +86,32 @@ def test_default_url_is_under_the_home_and_bad_urls_are_typed(tmp_path, monkeypa
     with pytest.raises(StoreError) as info:
         make_engine("nosuchdialect://user:secret@host/db")
     assert "secret" not in str(info.value)
+
+
+def _open_in_child(url: str, barrier, results) -> None:  # noqa: ANN001 - multiprocessing proxies
+    barrier.wait()
+    try:
+        engine = open_store(url)
+        results.put(current_revision(engine))
+        engine.dispose()
+    except Exception as exc:  # noqa: BLE001 - reported to the parent
+        results.put(repr(exc)[:300])
+
+
+def test_processes_opening_a_fresh_sqlite_file_at_once_all_migrate(tmp_path):
+    # without the file lock they race: "table alembic_version already exists"
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    barrier, results = ctx.Barrier(4), ctx.Queue()
+    url = f"sqlite:///{tmp_path / 'fresh.db'}"
+    procs = [ctx.Process(target=_open_in_child, args=(url, barrier, results)) for _ in range(4)]
+    for p in procs:
+        p.start()
+    try:
+        assert [results.get(timeout=60) for _ in procs] == [_head()] * 4
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()

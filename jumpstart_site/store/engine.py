@@ -94,7 +94,19 @@ def _alembic_config(engine: Engine):  # noqa: ANN202 - alembic.config.Config, im
 
 @contextlib.contextmanager
 def _migration_lock(engine: Engine) -> Iterator[None]:
-    """On PostgreSQL, hold a session-level advisory lock (scoped to the database) meanwhile."""
+    """Serialize migrations of one database across processes.
+
+    PostgreSQL: a session-level advisory lock (scoped to the database). SQLite: a file lock
+    beside the database file (``<file>.migrate.lock``), so workers started at once on a fresh
+    file do not race to create the tables.
+    """
+    if engine.dialect.name == "sqlite":
+        from filelock import FileLock
+
+        db = engine.url.database
+        with FileLock(str(Path(db).expanduser()) + ".migrate.lock", timeout=120):
+            yield
+        return
     if engine.dialect.name != "postgresql":
         yield
         return
@@ -111,7 +123,8 @@ def _migration_lock(engine: Engine) -> Iterator[None]:
 def migrate(engine: Engine, revision: str = "head") -> None:
     """Apply the shipped migrations up to ``revision`` (idempotent: at head it does nothing).
 
-    Several processes may call it at once on one PostgreSQL database: they take turns.
+    Several processes may call it at once on one database (PostgreSQL or a SQLite file): they
+    take turns.
 
     Raises:
         StoreError: the database cannot be reached or a migration fails.
