@@ -4,14 +4,17 @@ A test module loads them as a plugin::
 
     pytest_plugins = ["browser"]
 
-and defines a module-scoped ``site_zoo`` fixture (the zoo folder to serve). Then:
+and defines a module-scoped ``site_zoo`` fixture (the zoo folder to serve); it may also override
+the module-scoped ``serve_args`` (extra ``jumpstart-zoo serve`` options; by default
+``--workers 0``: no evaluation worker). Then:
 
 * ``browser`` (session): Playwright's Chromium, launched from ``/usr/bin/chromium`` — the Debian
   package that ``scripts/system_packages.sh`` installs. Playwright never downloads a browser
   here; a missing Chromium fails the test with a message naming that script (never a skip).
 * ``live_site`` (module): ``jumpstart-zoo serve`` started as a real subprocess on a free port
-  over ``site_zoo`` with its own SQLite store; a :class:`LiveSite` with the base URL, zoo and
-  database paths, and the server's log. Killed at teardown.
+  over ``site_zoo`` with its own SQLite store and data folder, plus ``serve_args``; a
+  :class:`LiveSite` with the base URL, zoo, database and data paths, and the server's log (its
+  workers' output too). Stopped, with its workers, at teardown.
 * ``tab`` (function): a fresh browser context and page on the live site (a :class:`Tab`) that
   records dialogs, console errors, page errors, failed requests and HTTP errors.
 
@@ -28,7 +31,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,12 +48,13 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
 EXE = Path(sys.executable).with_name("jumpstart-zoo")
 START_TIMEOUT = 90.0  # seconds for the server to answer its first request
 VIEWPORT = {"width": 1280, "height": 800}
-#: Chromium asks every site for /favicon.ico by itself and logs its 404 as a console error; the
-#: site has none yet (see test_site_browser.py's xfail). Only that 404 is not counted as a page's.
-KNOWN_MISSING = {"/favicon.ico"}
+#: The site's icon (every page links it; Chromium may also ask for /favicon.ico). Chromium fetches
+#: it after the page's load and aborts that fetch when the page navigates away first: such an
+#: abort is not a failed request of the page's (a missing icon is still an HTTP error).
+ICON_PATHS = {"/static/favicon.svg", "/favicon.ico"}
 
 __all__ = ["CHROMIUM", "CHROMIUM_ARGS", "LiveSite", "Tab", "browser", "free_port", "live_site",
-           "screenshot", "serve", "tab"]
+           "screenshot", "serve", "serve_args", "tab"]
 
 
 def free_port() -> int:
@@ -68,6 +72,7 @@ class LiveSite:
     zoo: Path
     db: Path
     db_url: str
+    data: Path
     log: Path
     proc: subprocess.Popen
 
@@ -81,26 +86,31 @@ class LiveSite:
 
 
 @contextlib.contextmanager
-def serve(zoo: Path, folder: Path, env: dict[str, str] | None = None) -> Iterator[LiveSite]:
-    """Run ``jumpstart-zoo serve`` over ``zoo`` (store and log in ``folder``) until the block ends.
+def serve(zoo: Path, folder: Path, env: dict[str, str] | None = None,
+          args: Sequence[str] = ()) -> Iterator[LiveSite]:
+    """Run ``jumpstart-zoo serve`` over ``zoo`` (store, data and log in ``folder``) until the block ends.
 
-    The server gets a copy of this process's environment (``MINARI_DATASETS_PATH`` and the rest)
-    updated with ``env``. Waits until ``/`` answers 200; stops (then kills) it afterwards.
+    ``args`` are more options of ``serve`` (``--workers 1 --protocol demo``). The server gets a
+    copy of this process's environment (``MINARI_DATASETS_PATH`` and the rest) updated with
+    ``env``. Waits until ``/`` answers 200; stops (then kills) it afterwards: a stopped server
+    stops its workers.
     """
     if not EXE.is_file():
         pytest.fail(f"no console script {EXE}: the project is not installed in this venv")
     folder.mkdir(parents=True, exist_ok=True)
     db = folder / "site.db"
     db_url = f"sqlite:///{db}"
+    data = folder / "data"
     port = free_port()
     log = folder / "server.log"
     full_env = {**os.environ, **(env or {})}
     with open(log, "wb") as out:
         proc = subprocess.Popen([str(EXE), "serve", "--zoo", str(zoo), "--db", db_url,
-                                 "--host", "127.0.0.1", "--port", str(port)],
+                                 "--data", str(data), "--host", "127.0.0.1", "--port", str(port),
+                                 *args],
                                 stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 env=full_env, cwd=folder)
-    site = LiveSite(f"http://127.0.0.1:{port}", Path(zoo), db, db_url, log, proc)
+    site = LiveSite(f"http://127.0.0.1:{port}", Path(zoo), db, db_url, data, log, proc)
     try:
         _wait_until_up(site)
         yield site
@@ -132,13 +142,23 @@ def _wait_until_up(site: LiveSite) -> None:
 
 
 @pytest.fixture(scope="module")
-def live_site(site_zoo: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveSite]:
+def serve_args() -> list[str]:
+    """More ``jumpstart-zoo serve`` options for the module's site: override it in the module.
+
+    No evaluation worker by default (``serve`` starts one otherwise): pages need none.
+    """
+    return ["--workers", "0"]
+
+
+@pytest.fixture(scope="module")
+def live_site(site_zoo: Path, serve_args: list[str],
+              tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveSite]:
     """The site over the module's ``site_zoo``, served by a real ``jumpstart-zoo serve`` process."""
     folder = tmp_path_factory.mktemp("live_site")
     home = folder / "home"
     env = {"JUMPSTART_ZOO_HOME": str(home / "zoo_home"), "HF_HOME": str(home / "hf_home"),
            "HF_HUB_OFFLINE": "1"}
-    with serve(site_zoo, folder, env) as site:
+    with serve(site_zoo, folder, env, serve_args) as site:
         yield site
 
 
@@ -217,14 +237,19 @@ def tab(browser: Any, live_site: LiveSite) -> Iterator[Tab]:
         dialog.dismiss()
 
     page.on("dialog", on_dialog)
+
     def on_console(message: Any) -> None:
-        where = message.location.get("url", "")
-        if message.type == "error" and not (urlsplit(where).path in KNOWN_MISSING and "404" in message.text):
-            t.console_errors.append(f"{message.text} ({where})")
+        if message.type == "error":
+            t.console_errors.append(f"{message.text} ({message.location.get('url', '')})")
 
     page.on("console", on_console)
     page.on("pageerror", lambda e: t.page_errors.append(str(e)))
-    page.on("requestfailed", lambda r: t.failed_requests.append(f"{r.url}: {r.failure}"))
+
+    def on_request_failed(request: Any) -> None:
+        if not (request.failure == "net::ERR_ABORTED" and urlsplit(request.url).path in ICON_PATHS):
+            t.failed_requests.append(f"{request.url}: {request.failure}")
+
+    page.on("requestfailed", on_request_failed)
     page.on("response", lambda r: t.http_errors.append(f"{r.status} {r.url}") if r.status >= 400 else None)
     try:
         yield t

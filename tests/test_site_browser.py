@@ -237,8 +237,25 @@ def test_the_api_docs_page_renders_cleanly(tab):
     tab.assert_clean()
 
 
-@pytest.mark.xfail(reason="site bug: no /favicon.ico, so Chromium logs a 404 console error on every page; "
-                          "when this passes, empty browser.KNOWN_MISSING", strict=False)
 def test_the_site_has_a_favicon(tab):
-    tab.goto("/")
-    assert tab.page.request.get(tab.site("/favicon.ico")).ok
+    page = tab.page
+    with page.expect_response(lambda r: r.url == tab.site("/static/favicon.svg")) as fetched:
+        tab.goto("/")  # Chromium fetches the page's icon by itself once the page has loaded
+    assert fetched.value.ok and fetched.value.headers["content-type"].startswith("image/svg+xml")
+    link = page.locator("head link[rel=icon]")
+    assert link.count() == 1 and link.get_attribute("href") == "/static/favicon.svg"
+    # /favicon.ico, which browsers ask for whatever a page links, is the same icon: it decodes
+    size = page.evaluate("""src => new Promise(done => {
+        const img = new Image();
+        img.onload = () => done([img.naturalWidth, img.naturalHeight]);
+        img.onerror = () => done(null);
+        img.src = src;
+    })""", "/favicon.ico")
+    assert size is not None and min(size) > 0, size
+    hop = page.request.get(tab.site("/favicon.ico"), max_redirects=0)
+    assert hop.status == 308 and hop.headers["location"] == "/static/favicon.svg", (hop.status, hop.headers)
+    for path in ("/favicon.ico", "/static/favicon.svg"):
+        r = page.request.get(tab.site(path))
+        assert r.ok and r.headers["content-type"].startswith("image/svg+xml"), (path, r.status, r.headers)
+        assert r.body().lstrip().startswith(b"<svg"), path
+    tab.assert_clean()
