@@ -342,3 +342,33 @@ def test_the_worker_and_token_commands_refuse_bad_input_in_one_line(tmp_path):
         assert out.returncode == 2 and needle in out.stderr, (args, out.stderr)
         assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
     engine.dispose()
+
+
+def test_the_whole_path_on_postgresql(env, postgres_url, tmp_path):
+    """Site and worker on one PostgreSQL database: submitted, claimed, verified, published."""
+    import shutil
+
+    from fastapi.testclient import TestClient
+
+    import jumpstart_zoo as jz
+    from eval_harness.protocol import load_protocol
+    from jumpstart_site import create_app
+    from jumpstart_site.auth import create_token
+    from jumpstart_site.worker import Worker, WorkerConfig
+
+    zoo = tmp_path / "zoo"
+    shutil.copytree(env["zoo"], zoo)
+    run = reweighted_run(env["run"], tmp_path / "pg", 1.4)
+    app = create_app(zoo, postgres_url, bootstrap_reps=50, data_dir=tmp_path / "data", protocol="demo")
+    with TestClient(app) as client:
+        token = create_token(app.state.site.engine, "pat")
+        r = client.post("/api/submissions", files=_parts(run), headers=_auth(token))
+        assert r.status_code == 201, r.text
+        worker = Worker(WorkerConfig(zoo=zoo, db_url=postgres_url, data_dir=tmp_path / "data",
+                                     protocol=load_protocol("demo"), heartbeat_s=0.5))
+        assert worker.run_once() == r.json()["job_id"]
+        data = client.get(f"/api/submissions/{r.json()['submission_id']}").json()
+        assert data["state"] == "FINISHED" and data["tier"] == "verified", data["reason"]
+        assert jz.info(data["policy_id"], zoo=zoo).provenance["evaluation"]["normalized_score"] == \
+            pytest.approx(data["verified_score"])
+        worker.engine.dispose()
