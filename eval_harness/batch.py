@@ -51,15 +51,16 @@ def record_result(result: EvalResult, zoo: str | Path) -> None:
     record_evaluations(zoo, [result_row(result)])
 
 
-def _evaluate_one(pid: str, protocol_doc: dict[str, Any], zoo: str, mcap_dir: str | None) -> dict[str, Any]:
+def _evaluate_one(pid: str, protocol_doc: dict[str, Any], zoo: str, mcap_dir: str | None,
+                  device: str = "cpu:0") -> dict[str, Any]:
     protocol = Protocol.from_dict(protocol_doc)
     mcap = str(Path(mcap_dir) / (pid.replace("/", "__") + f".{protocol.id}.mcap")) if mcap_dir else None
-    return result_row(evaluate(pid, protocol, zoo=zoo, mcap_path=mcap, progress=False))
+    return result_row(evaluate(pid, protocol, zoo=zoo, mcap_path=mcap, progress=False, device=device))
 
 
 def batch_evaluate(zoo: str | Path, protocol: Protocol, *, filters: dict[str, Any] | None = None,
                    mcap_dir: str | Path | None = None, workers: int = 1,
-                   progress: bool = True) -> BatchReport:
+                   progress: bool = True, device: str | None = "cpu") -> BatchReport:
     """Re-evaluate every published policy matching ``filters`` under ``protocol``.
 
     Args:
@@ -69,15 +70,22 @@ def batch_evaluate(zoo: str | Path, protocol: Protocol, *, filters: dict[str, An
         mcap_dir: write one audit log per policy here.
         workers: worker processes (1 = this process).
         progress: a bar over policies.
+        device: where the policies run (``cpu``, ``cuda``, ``cuda:N``, ``auto``), checked once
+            before anything runs; every worker process uses it.
 
     Returns:
         The report; a failing policy is reported, not recorded, and the batch goes on.
+
+    Raises:
+        DeviceError: a device this machine does not have.
     """
     from rich.progress import Progress
 
     import jumpstart_zoo as jz
+    from jumpstart_zoo.devices import resolve_device
     from jumpstart_zoo.manifest.evaluations import read_evaluations, record_evaluations
 
+    device = resolve_device(device)
     zoo = str(Path(zoo))
     ids = jz.list_policies(zoo=zoo, sort="id", ascending=True, **(filters or {}))["policy_id"].tolist()
     ev = read_evaluations(zoo)
@@ -101,13 +109,15 @@ def batch_evaluate(zoo: str | Path, protocol: Protocol, *, filters: dict[str, An
         if workers <= 1:
             for pid in todo:
                 try:
-                    finish(pid, _evaluate_one(pid, doc, zoo, str(mcap_dir) if mcap_dir else None), None)
+                    finish(pid, _evaluate_one(pid, doc, zoo, str(mcap_dir) if mcap_dir else None,
+                                              device), None)
                 except Exception as exc:  # one bad policy must not stop the batch
                     finish(pid, None, exc)
         else:
             with ProcessPoolExecutor(max_workers=workers) as pool:
                 futures = {pool.submit(_evaluate_one, pid, doc, zoo,
-                                       str(mcap_dir) if mcap_dir else None): pid for pid in todo}
+                                       str(mcap_dir) if mcap_dir else None, device): pid
+                           for pid in todo}
                 for fut in as_completed(futures):
                     exc = fut.exception()
                     finish(futures[fut], None if exc else fut.result(), exc)

@@ -22,6 +22,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from jumpstart_zoo.cli import run_app
+from jumpstart_zoo.devices import DEVICE_HELP
 
 from .protocol import Protocol, list_protocols, load_protocol
 
@@ -33,6 +34,7 @@ console = Console()
 
 ZooOpt = Annotated[str | None, typer.Option("--zoo", "-z", help="Zoo folder or hf://org/name.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Machine-readable JSON on stdout.")]
+DeviceOpt = Annotated[str, typer.Option("--device", help="Where the policy runs: " + DEVICE_HELP + ".")]
 
 
 def _protocol(protocol: str | None, episodes: int | None, seed: int | None, env: str | None,
@@ -100,20 +102,24 @@ def run_cmd(
     allow_env_mismatch: Annotated[bool, typer.Option("--allow-env-mismatch")] = False,
     mcap: Annotated[Path | None, typer.Option("--mcap", help="Write the audit log here.")] = None,
     record: Annotated[bool, typer.Option("--record", help="Store the result in the zoo.")] = False,
+    device: DeviceOpt = "cpu",
     as_json: JsonOpt = False,
 ) -> None:
     """Evaluate one policy (default protocol: 100 episodes, seed 0, the dataset's env).
 
     Example: jumpstart-eval run bc/demo-invertedpendulum-expert/seed-0 --episodes 100 --mcap bc.mcap
     """
+    from jumpstart_zoo.devices import resolve_device
+
     from .batch import record_result
     from .evaluate import evaluate
 
+    device = resolve_device(device)  # refused before anything loads
     proto = _protocol(protocol, episodes, seed, env, num_envs, max_steps, stochastic, allow_env_mismatch)
     record_root = _record_root(zoo) if record else None  # refused before anything runs
     if mcap is not None:
         _check_log_path(mcap)
-    result = evaluate(policy_id, proto, zoo=zoo, mcap_path=mcap)
+    result = evaluate(policy_id, proto, zoo=zoo, mcap_path=mcap, device=device)
     if record_root is not None:
         record_result(result, record_root)
     if as_json:
@@ -179,6 +185,7 @@ def batch_cmd(
     protocol: Annotated[str | None, typer.Option("--protocol", "-p")] = None,
     mcap_dir: Annotated[Path | None, typer.Option("--mcap-dir")] = None,
     workers: Annotated[int, typer.Option("--workers")] = 1,
+    device: DeviceOpt = "cpu",
     as_json: JsonOpt = False,
 ) -> None:
     """Re-evaluate many policies under one protocol; resumable.
@@ -197,7 +204,8 @@ def batch_cmd(
                                                   "algorithm, dataset, collection, expert_source")
         filters[key] = value
     proto = load_protocol(protocol) if protocol else Protocol()
-    report = batch_evaluate(zoo, proto, filters=filters, mcap_dir=mcap_dir, workers=workers)
+    report = batch_evaluate(zoo, proto, filters=filters, mcap_dir=mcap_dir, workers=workers,
+                            device=device)
     if as_json:
         sys.stdout.write(json.dumps(report.__dict__) + "\n")
         return

@@ -165,7 +165,8 @@ def check_spaces(policy: Policy, info: EnvInfo, recipe: Any) -> None:
         env.close()
 
 
-def _resolve(policy_or_id: Policy | str, zoo: Any, dataset: str | None) -> tuple[Policy, str, dict[str, str]]:
+def _resolve(policy_or_id: Policy | str, zoo: Any, dataset: str | None,
+             device: str = "cpu:0") -> tuple[Policy, str, dict[str, str]]:
     """The policy, its dataset name and ``{file name: sha256}`` of the files loaded and verified.
 
     An id is resolved once to its manifest row; everything is then read from that concrete id
@@ -182,7 +183,7 @@ def _resolve(policy_or_id: Policy | str, zoo: Any, dataset: str | None) -> tuple
         return policy_or_id, catalog.get(dataset).dataset, dict(policy_or_id.files)
     registry = registry_for(zoo, parse_policy_id(policy_or_id).revision)
     concrete = registry.resolve(policy_or_id)["policy_id"]
-    policy = registry.load(concrete)
+    policy = registry.load(concrete, device=device)
     card = registry.info(concrete)
     registry.card(concrete)  # verifies README.md
     files = {f["name"]: f["sha256"] for f in card.files}
@@ -196,7 +197,7 @@ def _resolve(policy_or_id: Policy | str, zoo: Any, dataset: str | None) -> tuple
 def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zoo: Any = None,
              mcap_path: str | Path | None = None, dataset: str | None = None,
              references_cache: str | Path | None = None, progress: bool = True,
-             base_seed: int | None = None) -> EvalResult:
+             base_seed: int | None = None, device: str | None = "cpu") -> EvalResult:
     """Evaluate a policy under a protocol.
 
     Args:
@@ -209,8 +210,11 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
         progress: show a progress bar over episodes.
         base_seed: the base seed when the protocol's is null (default: drawn from OS entropy;
             replay passes the logged one). Ignored when the protocol has a seed.
+        device: where a policy given by id runs (``cpu``, ``cuda``, ``cuda:N``, ``auto``; see
+            :func:`jumpstart_zoo.devices.resolve_device`); an in-memory Policy stays where it is.
 
     Raises:
+        DeviceError: a device this machine does not have, before anything is loaded.
         InvalidPolicyId, PolicyNotFound, IntegrityError: bad id / artifact.
         EnvMismatchError: the recorded env cannot be rebuilt at its version.
         SpaceMismatchError: the policy does not fit the env.
@@ -218,9 +222,11 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
     import torch
 
     from jumpstart_zoo.datasets.minari_io import content_sha256, load_dataset
+    from jumpstart_zoo.devices import resolve_device
 
+    where = resolve_device(device)
     protocol = protocol or Protocol()
-    policy, dataset_name, files = _resolve(policy_or_id, zoo, dataset)
+    policy, dataset_name, files = _resolve(policy_or_id, zoo, dataset, where)
     minari_ds = load_dataset(dataset_name)
     info = env_info(dataset_name, protocol, minari_ds)
     recipe = recipe_from_config(policy.config["preprocessing"])

@@ -28,7 +28,7 @@ def _registry(policy_id: Any, zoo: str | Path | None, revision: str | None) -> R
 
 
 def load(policy_id: str, *, zoo: str | Path | None = None, revision: str | None = None,
-         device: str = "cpu:0") -> Policy:
+         device: str | None = "cpu") -> Policy:
     """Load a published policy, its files verified against the manifest's sha256.
 
     Args:
@@ -37,7 +37,8 @@ def load(policy_id: str, *, zoo: str | Path | None = None, revision: str | None 
         zoo: a local folder, ``hf://org/name``, or None for the default zoo
             (``$JUMPSTART_ZOO_HOME/zoo``).
         revision: revision of an ``hf://`` zoo (same as ``@<revision>`` in the id).
-        device: torch device.
+        device: where the policy runs: ``cpu`` (default), ``cuda``, ``cuda:N`` or ``auto``
+            (CUDA when available, else CPU). A policy trained on a GPU loads on a CPU.
 
     Returns:
         A ready :class:`~jumpstart_zoo.policy.Policy` (``act`` is batch-first numpy → numpy).
@@ -46,6 +47,7 @@ def load(policy_id: str, *, zoo: str | Path | None = None, revision: str | None 
         InvalidPolicyId: malformed id (names the wrong part and close matches).
         PolicyNotFound: no such policy in the zoo.
         IntegrityError: a file differs from its recorded sha256; nothing is loaded.
+        DeviceError: a device this machine does not have (e.g. ``cuda`` without CUDA).
     """
     return _registry(policy_id, zoo, revision).load(policy_id, device=device)
 

@@ -30,6 +30,7 @@ __all__ = [
     "InvalidOption",
     "DatasetError",
     "ZooLocked",
+    "DeviceError",
     "close_matches",
 ]
 
@@ -282,3 +283,19 @@ class SpaceMismatchError(JumpStartZooError, ValueError):
         self.expected = expected
         self.actual = actual
         super().__init__(f"{reason}: expected {expected}, got {actual}")
+
+
+class DeviceError(JumpStartZooError, ValueError):
+    """A device string is malformed, or names a device this machine does not have.
+
+    Attributes:
+        value: the device as given.
+        choices: the devices valid on this machine (``auto``, ``cpu``, and ``cuda``/``cuda:N``
+            for each visible GPU).
+    """
+
+    def __init__(self, value: object, choices: Sequence[str], reason: str = "not a device name"):
+        self.value = value
+        self.choices = list(choices)
+        super().__init__(f"device {value!r}: {reason}; valid on this machine: "
+                         + ", ".join(f"'{c}'" for c in self.choices))

@@ -17,7 +17,8 @@ weights are safetensors, everything else JSON.
 
 ``provenance.json`` (schema 1) records the dataset (name, Minari id, content sha256), the env
 specs (collection and eval, Gymnasium JSON), library versions, code commit, seed, trial number,
-search algorithm, gradient steps, epochs, wall time, ``created_at`` and, once evaluated,
+search algorithm, gradient steps, epochs, wall time, the training ``device`` (``cpu:0``,
+``cuda:0``; optional), ``created_at`` and, once evaluated,
 ``evaluation`` (protocol, per-episode returns and seeds, normalized score).
 
 The safetensors header metadata carries ``config_sha256``, the sha256 of ``config.json``'s
@@ -30,6 +31,7 @@ import datetime as _dt
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Mapping
@@ -191,6 +193,10 @@ def validate_provenance(prov: Any, where: str) -> dict[str, Any]:
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= _INT64):
             raise ArtifactError(where, f"provenance {key} must be a non-negative 64-bit integer, "
                                        f"got {_short(v)}")
+    dev = prov.get("device")
+    if dev is not None and (not isinstance(dev, str) or not _DEVICE.fullmatch(dev)):
+        raise ArtifactError(where, f"provenance device must be a device string such as 'cpu:0' or "
+                                   f"'cuda:0', got {_short(dev)}")
     if prov.get("wall_time_s") is not None and not _is_number(prov["wall_time_s"]):
         raise ArtifactError(where, f"provenance wall_time_s must be a finite number, got "
                                    f"{_short(prov['wall_time_s'])}")
@@ -236,6 +242,8 @@ MAX_JSON_BYTES = 16 * 2**20
 #: Deepest JSON nesting accepted in an artifact file (d3rlpy configs need about 8).
 MAX_JSON_DEPTH = 32
 _INT64 = 2**63 - 1
+#: A recorded training device: ``cpu``/``cuda``/``mps``/``xpu``, optionally ``:<index>``.
+_DEVICE = re.compile(r"(cpu|cuda|mps|xpu)(:\d{1,4})?")
 
 
 def parse_json(data: bytes, where: str) -> Any:

@@ -47,6 +47,7 @@ def make_provenance(
     gradient_steps: int | None = None,
     epochs: int | None = None,
     wall_time_s: float | None = None,
+    device: str | None = None,
     evaluation: dict[str, Any] | None = None,
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
@@ -64,6 +65,7 @@ def make_provenance(
         gradient_steps: gradient steps actually run.
         epochs: epochs actually run (epoch-budgeted algorithms).
         wall_time_s: training wall time in seconds.
+        device: the torch device trained on (``"cpu:0"``, ``"cuda:0"``; None: not recorded).
         evaluation: evaluation results, if evaluated.
         extra: further JSON-able facts (e.g. BCP's kept episodes).
     """
@@ -81,6 +83,7 @@ def make_provenance(
         "gradient_steps": gradient_steps,
         "epochs": epochs,
         "wall_time_s": wall_time_s,
+        "device": device,
         "created_at": utc_now(),
         "evaluation": evaluation,
     }

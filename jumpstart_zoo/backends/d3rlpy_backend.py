@@ -96,7 +96,7 @@ class D3rlpyBackend(Backend):
         for key, obj in trained.impl.modules.create_checkpointer("cpu:0").modules.items():
             if isinstance(obj, torch.nn.Module):
                 for name, t in obj.state_dict().items():
-                    tensors[f"{key}.{name}"] = t.detach()
+                    tensors[f"{key}.{name}"] = t.detach().cpu()  # a GPU run exports CPU tensors
         shape_cfg = LearnableConfigWithShape(observation_shape=trained.impl.observation_shape,
                                              action_size=trained.impl.action_size,
                                              config=trained.config)

@@ -50,7 +50,8 @@ class ChunkedBackend(Backend):
         if not isinstance(trained, ChunkedTrained) or trained.algorithm != algorithm:
             raise UnknownAlgorithm(algorithm, sorted(MODELS),
                                    reason="not a trained chunked model of algorithm")
-        tensors = {k: v.detach().clone().contiguous() for k, v in trained.module.state_dict().items()}
+        tensors = {k: v.detach().cpu().clone().contiguous()  # a GPU run exports CPU tensors
+                   for k, v in trained.module.state_dict().items()}
         bc = trained.backend_config
         return Exported(tensors=tensors, backend_config=bc, observation_shape=[int(bc["obs_dim"])],
                         action_space=action_space, inference=dict(inference or {}))
@@ -69,7 +70,7 @@ class ChunkedBackend(Backend):
         check_planned_shapes({"": planned}, tensors, "config.json")
 
     def build(self, config: dict[str, Any], tensors: dict[str, Any], *, device: str = "cpu:0") -> Any:
-        """The model in eval mode with exactly the stored tensors.
+        """The model in eval mode with exactly the stored tensors, on ``device`` (torch device).
 
         Raises:
             ArtifactError: unknown algorithm, bad sizes, or missing/unexpected tensors.
@@ -92,7 +93,7 @@ class ChunkedBackend(Backend):
             model.load_state_dict(tensors, strict=True)
         except RuntimeError as exc:
             raise ArtifactError("model.safetensors", f"tensors do not fit the model: {exc}") from None
-        return model.eval()
+        return model.to(torch.device(device)).eval()
 
     def policy(self, module: Any, config: dict[str, Any], *, policy_id: str | None = None,
                files: dict[str, str] | None = None) -> Policy:

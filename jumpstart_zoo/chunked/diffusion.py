@@ -75,7 +75,8 @@ class _StepEmbedding(nn.Module):
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         half = self.dim // 2
-        freq = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / (half - 1))
+        freq = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=t.device)
+                         / (half - 1))
         arg = t.float()[:, None] * freq[None]
         return self.mlp(torch.cat([arg.sin(), arg.cos()], dim=-1))
 
@@ -173,7 +174,7 @@ class DiffusionModel(nn.Module):
              hp: dict[str, Any], stage: str = "train") -> tuple[torch.Tensor, dict[str, float]]:
         """Masked epsilon-prediction MSE; returns ``(loss, {"mse"})``."""
         b = obs.shape[0]
-        t = torch.randint(0, self.diffusion_steps, (b,))
+        t = torch.randint(0, self.diffusion_steps, (b,), device=chunk.device)
         noise = torch.randn_like(chunk)
         ab = self.alphas_cumprod[t][:, None, None]
         noisy = ab.sqrt() * chunk + (1 - ab).sqrt() * noise
@@ -195,16 +196,19 @@ class DiffusionModel(nn.Module):
         b = obs.shape[0]
         steps = ddim_timesteps(self.diffusion_steps, self.inference_steps)
         shape = (self.chunk_size, self.act_dim)
+        # The initial noise is drawn on the CPU (the rows' generators are CPU generators), then
+        # moved: a plan's noise is the same whichever device the model runs on.
         if generators is None:
             x = torch.randn(b, *shape)
         else:
             x = torch.stack([torch.zeros(shape) if g is None else torch.randn(shape, generator=g)
                              for g in generators])
+        x = x.to(obs.device)
         for i, t in enumerate(steps):
-            eps = self(x, torch.full((b,), t, dtype=torch.long), obs)
+            eps = self(x, torch.full((b,), t, dtype=torch.long, device=obs.device), obs)
             ab = self.alphas_cumprod[t]
             prev = steps[i + 1] if i + 1 < len(steps) else -1
-            ab_prev = self.alphas_cumprod[prev] if prev >= 0 else torch.tensor(1.0)
+            ab_prev = self.alphas_cumprod[prev] if prev >= 0 else torch.tensor(1.0, device=obs.device)
             x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
             x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
         return x

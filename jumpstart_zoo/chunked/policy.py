@@ -128,7 +128,7 @@ class ChunkedPolicy(Policy):
         """
         import torch
 
-        t = torch.as_tensor(x)
+        t = torch.as_tensor(x).to(_model_device(self.model))
         with torch.no_grad():
             out = (self.model.predict(t) if generators is None
                    else self.model.predict(t, generators=generators))
@@ -171,3 +171,12 @@ class ChunkedPolicy(Policy):
             self._history[i] = hist
             self._t[i] = t + 1
         return np.clip(out, self._low, self._high)
+
+
+def _model_device(model: Any) -> Any:
+    """The torch device of a model's parameters (CPU for a model without any)."""
+    import torch
+
+    for p in model.parameters():
+        return p.device
+    return torch.device("cpu")

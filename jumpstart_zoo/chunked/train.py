@@ -1,4 +1,4 @@
-"""Training loop of the chunked policies (native torch, CPU), returning a ``TrainedRun``.
+"""Training loop of the chunked policies (native torch, CPU or CUDA), returning a ``TrainedRun``.
 
 Same contract as the d3rlpy path (:func:`jumpstart_zoo.train.d3rlpy_run.train`): study
 hyperparameters validated first (names, types, ranges), so bad input fails before any training;
@@ -36,6 +36,7 @@ import numpy as np
 
 from .. import catalog, study_config
 from ..datasets.minari_io import content_sha256
+from ..devices import resolve_device
 from ..errors import InvalidOption, UnknownAlgorithm
 from .backend import ChunkedTrained
 from .base_models import MODELS, build_model, default_hyperparameters, normalization_modes, resolve_model
@@ -86,7 +87,8 @@ def optimizer_plan(algorithm: str, net: Any, params: dict[str, Any], n_steps: in
 
 def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
                   hyperparameters: dict[str, Any] | None = None,
-                  fixed: dict[str, Any] | None = None, show_progress: bool = False) -> Any:
+                  fixed: dict[str, Any] | None = None, show_progress: bool = False,
+                  device: str | None = "cpu") -> Any:
     """Train a chunked algorithm on a continuous-action, state-observation dataset.
 
     Args:
@@ -99,6 +101,10 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
         fixed: ``batch_size`` (default the study file's, 256), ``model`` (``"study"`` (default),
             ``"lerobot"`` (alias ``"default"``), ``"small"``, or a dict of sizes) and
             ``schedule`` (``"warmup-cosine"`` (default), ``"study-chained"``, ``"constant"``).
+        device: ``cpu``, ``cuda``, ``cuda:N`` or ``auto``
+            (:func:`~jumpstart_zoo.devices.resolve_device`); batches are sampled on the CPU and
+            moved there. The exported tensors are CPU tensors; the device is recorded in
+            provenance.
 
     Returns:
         A :class:`~jumpstart_zoo.train.d3rlpy_run.TrainedRun` whose ``algo`` is a
@@ -108,6 +114,7 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
         UnknownAlgorithm: not a chunked algorithm, or a dataset it cannot handle.
         HyperparameterError: a bad hyperparameter.
         InvalidOption: an unknown fixed setting, model preset or size, or schedule.
+        DeviceError: a device this machine does not have.
         ValueError: ``n_steps`` < 1.
     """
     import torch
@@ -120,6 +127,7 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
         raise UnknownAlgorithm(algorithm, sorted(MODELS), reason="not a chunked algorithm")
     if n_steps < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    where = resolve_device(device)
     fixed = dict(fixed or {})
     unknown = sorted(set(fixed) - set(CHUNKED_FIXED))
     if unknown:
@@ -144,7 +152,7 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
           **{k: params[k] for k in spec.get("model_fields", ())}}
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    net = build_model(bc).train()
+    net = build_model(bc).to(torch.device(where)).train()
     obs_steps = int(getattr(net, "obs_steps", 1))  # VQ-BeT's GPT reads a history
     every = bool(getattr(net, "supervise_history", False))
     ema = EMA.from_config(net, choice.training.get("ema")) if spec.get("ema") else None
@@ -164,7 +172,7 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
     for stage, k, names in stages:
         for _ in range(k):
             step += 1
-            obs, chunk, mask = (torch.as_tensor(x) for x in data.sample(
+            obs, chunk, mask = (torch.as_tensor(x).to(where) for x in data.sample(
                 rng, batch, bc["chunk_size"], action_mode, obs_mode, obs_steps, every))
             loss, parts = net.loss(obs, chunk, mask, params, stage=stage)
             if not math.isfinite(float(loss.detach())):
@@ -216,7 +224,7 @@ def train_chunked(algorithm: str, dataset: str, *, n_steps: int, seed: int = 0,
                       seed=seed, gradient_steps=n_steps, wall_time_s=wall,
                       dataset_sha256=content_sha256(minari_ds), env_spec=meta.get("env_spec"),
                       eval_env_spec=meta.get("eval_env_spec"),
-                      extra=extra, fit_metrics=metrics)
+                      extra=extra, fit_metrics=metrics, device=where)
 
 
 def _codebook_state(net: Any) -> dict[str, Any]:

@@ -338,8 +338,8 @@ class VQBeTModel(nn.Module):
             if gen is None:
                 continue
             for lvl, lg in enumerate(logits):
-                probs = torch.softmax(lg[j] / self.temperature, dim=-1)
-                codes[j, lvl] = torch.multinomial(probs, 1, generator=gen)[0]
+                probs = torch.softmax(lg[j] / self.temperature, dim=-1).to(gen.device)
+                codes[j, lvl] = torch.multinomial(probs, 1, generator=gen)[0].to(codes.device)
         return codes
 
     @torch.no_grad()

@@ -20,6 +20,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from ..devices import DEVICE_HELP
 from ..errors import JumpStartZooError
 
 __all__ = ["app", "main", "run_app", "EXIT_CODES"]
@@ -63,6 +64,7 @@ ZooOpt = Annotated[str | None, typer.Option("--zoo", "-z", help="Zoo folder or h
                                              "(default: $JUMPSTART_ZOO_HOME/zoo).")]
 RevisionOpt = Annotated[str | None, typer.Option("--revision", help="Revision of an hf:// zoo.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Machine-readable JSON on stdout.")]
+DeviceOpt = Annotated[str, typer.Option("--device", help=DEVICE_HELP + ".")]
 
 #: One table from exception type to exit code; the message is the exception's own.
 EXIT_CODES: list[tuple[type[BaseException], int]] = [
@@ -318,6 +320,7 @@ def train_cmd(
     no_eval: Annotated[bool, typer.Option("--no-eval")] = False,
     zoo: Annotated[str | None, typer.Option("--zoo", "-z")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite")] = False,
+    device: DeviceOpt = "cpu",
     as_json: JsonOpt = False,
 ) -> None:
     """Train one run, evaluate it with the harness, publish it.
@@ -331,7 +334,7 @@ def train_cmd(
     pid, evaluation = train_and_publish(
         algorithm, dataset, hyperparameters=params, d3rlpy_kwargs=kwargs, steps=steps,
         epochs=epochs, seed=seed, trial=trial, protocol=protocol, evaluate=not no_eval, zoo=zoo,
-        overwrite=overwrite, show_progress=not as_json)
+        overwrite=overwrite, show_progress=not as_json, device=device)
     score = None if evaluation is None else evaluation.get("normalized_score")
     if as_json:
         sys.stdout.write(json.dumps({"policy_id": pid, "normalized_score": score}) + "\n")
@@ -360,6 +363,7 @@ def sweep_cmd(
     schedule: ScheduleOpt = None,
     protocol: Annotated[str | None, typer.Option("--protocol")] = None,
     zoo: Annotated[str | None, typer.Option("--zoo", "-z")] = None,
+    device: DeviceOpt = "cpu",
     as_json: JsonOpt = False,
 ) -> None:
     """Tune an algorithm on a dataset (Optuna TPE or random search); resumable.
@@ -372,7 +376,7 @@ def sweep_cmd(
                    executor=executor, ray_address=ray_address, ray_num_cpus=ray_cpus,
                    steps=steps, epochs=epochs,
                    d3rlpy_kwargs=_fixed(batch_size, model, schedule),
-                   protocol=protocol, zoo=zoo, progress=not as_json)
+                   protocol=protocol, zoo=zoo, progress=not as_json, device=device)
     doc = {"study": report.study_name, "completed": report.completed, "failed": report.failed,
            "recovered": report.recovered, "best": report.best}
     if as_json:
@@ -393,6 +397,7 @@ def retrain_cmd(
     epochs: Annotated[int | None, typer.Option("--epochs")] = None,
     protocol: Annotated[str | None, typer.Option("--protocol")] = None,
     zoo: Annotated[str | None, typer.Option("--zoo", "-z")] = None,
+    device: DeviceOpt = "cpu",
     as_json: JsonOpt = False,
 ) -> None:
     """Retrain the 95th-percentile trial over 5 seeds; publish seed-0..4, alias p95 and best.
@@ -402,7 +407,7 @@ def retrain_cmd(
     from ..train.baselines import retrain_p95
 
     ids = retrain_p95(algorithm, dataset, seeds=seeds, steps=steps, epochs=epochs,
-                      protocol=protocol, zoo=zoo, show_progress=not as_json)
+                      protocol=protocol, zoo=zoo, show_progress=not as_json, device=device)
     _print_published(ids, as_json)
 
 

@@ -224,17 +224,25 @@ class Registry:
 
         return self._retrying(read)
 
-    def load(self, policy_id: str | PolicyId, *, device: str = "cpu:0") -> Policy:
+    def load(self, policy_id: str | PolicyId, *, device: str | None = "cpu") -> Policy:
         """Load a policy by id, every file verified against the manifest first.
 
+        ``device`` (``cpu``, ``cuda``, ``cuda:N``, ``auto``; see
+        :func:`~jumpstart_zoo.devices.resolve_device`) is where the policy runs. Weights are
+        read from safetensors bytes as CPU tensors whatever device trained them, so a policy
+        trained on a GPU loads on a CPU-only machine; ``cpu`` never initializes CUDA.
+
         Raises:
+            DeviceError: a device this machine does not have (checked before any file is read).
             InvalidPolicyId, PolicyNotFound: bad or unknown id.
             IntegrityError: a file's bytes differ from the manifest's sha256 (or the weights
                 were written for another config); nothing is loaded.
             ArtifactError: a file is missing or malformed.
         """
         from ..backends import get_backend
+        from ..devices import resolve_device
 
+        device = resolve_device(device)
         row, folder, data = self._read_policy(policy_id, (CONFIG_FILE, MODEL_FILE))
         config = _parsed(validate_config, data, folder, CONFIG_FILE)
         _agrees(row, config, None, folder)

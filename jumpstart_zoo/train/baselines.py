@@ -54,15 +54,19 @@ def p95_trial(zoo: Any, algorithm: str, dataset: str) -> dict[str, Any]:
 
 def retrain_p95(algorithm: str, dataset: str, *, seeds: int = 5, steps: int | None = None,
                 epochs: int | None = None, protocol: str | None = None, zoo: Any = None,
-                show_progress: bool = True) -> list[str]:
+                show_progress: bool = True, device: str | None = "cpu") -> list[str]:
     """Retrain the p95 configuration over ``seeds`` seeds; publish ``seed-<k>``, set aliases.
+
+    ``device``: where each seed trains (``cpu``, ``cuda``, ``cuda:N``, ``auto``), checked first.
 
     Returns:
         The published ``seed-<k>`` ids.
     """
+    from ..devices import resolve_device
     from ..registry.publish import set_alias
     from .pipeline import train_and_publish
 
+    device = resolve_device(device)
     entry = catalog.get(dataset)
     row = p95_trial(zoo, algorithm, entry.dataset)
     study, fixed = _split(algorithm, entry.action_space, json.loads(row["hyperparameters"]))
@@ -72,7 +76,7 @@ def retrain_p95(algorithm: str, dataset: str, *, seeds: int = 5, steps: int | No
                                    d3rlpy_kwargs=fixed or None, steps=steps, epochs=epochs, seed=k,
                                    protocol=protocol, zoo=zoo,
                                    policy_id=format_policy_id(algorithm, entry.dataset, f"seed-{k}"),
-                                   overwrite=True, show_progress=show_progress)
+                                   overwrite=True, show_progress=show_progress, device=device)
         ids.append(pid)
     set_alias(zoo, ids[0], "p95")
     best = max(_trials(zoo, algorithm, entry.dataset), key=lambda r: (r["normalized_score"], -r["trial"]))

@@ -22,6 +22,7 @@ from ..backends import backend_for
 from ..backends.d3rlpy_backend import d3rlpy_config_type
 from ..datasets.convert import ConvertedDataset, to_mdp_dataset, top_percentile_episodes
 from ..datasets.minari_io import content_sha256, episode_returns, load_dataset
+from ..devices import resolve_device
 from ..preprocessing import default_recipe
 from .hyperparameters import to_d3rlpy, validate
 from .study_settings import LONGEST_EPISODE
@@ -49,6 +50,7 @@ class TrainedRun:
         inference: inference settings (DT's target return).
         extra: further provenance facts.
         fit_metrics: d3rlpy's per-epoch metrics from ``fit`` (None where it returns none).
+        device: the torch device trained on (``"cpu:0"``, ``"cuda:0"``).
     """
 
     algorithm: str
@@ -65,6 +67,7 @@ class TrainedRun:
     inference: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
     fit_metrics: list[tuple[int, dict[str, float]]] | None = None
+    device: str = "cpu:0"
 
 
 def quiet_d3rlpy() -> None:
@@ -110,6 +113,7 @@ def train(
     train_percentile: float | None = None,
     target_return: float | None = None,
     show_progress: bool = False,
+    device: str | None = "cpu",
 ) -> TrainedRun:
     """Train one d3rlpy algorithm on a catalog dataset (which must be available locally).
 
@@ -126,8 +130,11 @@ def train(
             (default 0 = all).
         target_return: DT only: the return to condition on (default: best dataset return).
         show_progress: d3rlpy's tqdm bar.
+        device: ``cpu``, ``cuda``, ``cuda:N`` or ``auto``
+            (:func:`~jumpstart_zoo.devices.resolve_device`); recorded in provenance.
 
     Raises:
+        DeviceError: a device this machine does not have (before anything is loaded).
         UnknownAlgorithm: the algorithm has no d3rlpy variant for the dataset's action space.
         HyperparameterError: a study hyperparameter is unknown, mistyped or out of range.
         ValueError: ``n_steps`` < 1, ``train_percentile`` given for another algorithm, or a
@@ -137,6 +144,7 @@ def train(
 
     if n_steps < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    where = resolve_device(device)
     entry = catalog.get(dataset)
     backend_for(algorithm)
     if train_percentile is not None and algorithm != "bcp":
@@ -181,7 +189,7 @@ def train(
     if algorithm == "dt":
         inference["target_return"] = float(returns.max() if target_return is None else target_return)
     d3rlpy.seed(seed)
-    algo = config.create(device="cpu:0")
+    algo = config.create(device=where)
     t0 = time.perf_counter()
     metrics = algo.fit(data.mdp, n_steps=n_steps, n_steps_per_epoch=n_steps,
                        show_progress=show_progress, save_interval=n_steps + 1,
@@ -192,7 +200,7 @@ def train(
                       hyperparameters=hyperparameters, seed=seed, gradient_steps=n_steps,
                       wall_time_s=wall, dataset_sha256=content_sha256(minari_ds),
                       env_spec=meta.get("env_spec"), eval_env_spec=meta.get("eval_env_spec"),
-                      inference=inference, extra=extra, fit_metrics=metrics)
+                      inference=inference, extra=extra, fit_metrics=metrics, device=where)
 
 
 def export_run(run: TrainedRun, out_dir: str | Path, *, trial: int | None = None,
@@ -212,6 +220,6 @@ def export_run(run: TrainedRun, out_dir: str | Path, *, trial: int | None = None
         run.dataset, dataset_sha256=run.dataset_sha256, env_spec=run.env_spec,
         eval_env_spec=run.eval_env_spec, seed=run.seed, trial=trial, search=search,
         study=study, gradient_steps=run.gradient_steps, epochs=epochs, wall_time_s=run.wall_time_s,
-        evaluation=evaluation,
+        device=run.device, evaluation=evaluation,
         extra=run.extra or None)
     return write_run(out_dir, exported.tensors, config, provenance)

@@ -105,11 +105,12 @@ def _finite_weights(algo: Any) -> bool:
 
 def train_run(algorithm: str, dataset: str, *, n_steps: int, seed: int,
               d3rlpy_kwargs: dict[str, Any] | None, hyperparameters: dict[str, Any] | None,
-              show_progress: bool) -> Any:
+              show_progress: bool, device: str | None = "cpu") -> Any:
     """One training run on the algorithm's backend (d3rlpy, or the native chunked policies).
 
     ``d3rlpy_kwargs`` are the run's fixed settings: d3rlpy config fields, or for chunked
-    policies ``batch_size`` and ``model``.
+    policies ``batch_size`` and ``model``. ``device``: see
+    :func:`~jumpstart_zoo.devices.resolve_device`.
     """
     from ..backends import backend_for
 
@@ -118,7 +119,7 @@ def train_run(algorithm: str, dataset: str, *, n_steps: int, seed: int,
 
         return train_chunked(algorithm, dataset, n_steps=n_steps, seed=seed,
                              hyperparameters=hyperparameters, fixed=d3rlpy_kwargs,
-                             show_progress=show_progress)
+                             show_progress=show_progress, device=device)
     from .d3rlpy_run import train
 
     if "model" in (d3rlpy_kwargs or {}):
@@ -127,7 +128,7 @@ def train_run(algorithm: str, dataset: str, *, n_steps: int, seed: int,
         raise InvalidOption("model", d3rlpy_kwargs["model"], ["act", "vqbet", "diffusion"],
                             reason=f"model size presets are for the chunked algorithms, not {algorithm}")
     return train(algorithm, dataset, n_steps=n_steps, seed=seed, d3rlpy_kwargs=d3rlpy_kwargs,
-                 hyperparameters=hyperparameters, show_progress=show_progress)
+                 hyperparameters=hyperparameters, show_progress=show_progress, device=device)
 
 
 def train_and_publish(
@@ -149,8 +150,13 @@ def train_and_publish(
     aliases: tuple[str, ...] = (),
     overwrite: bool = False,
     show_progress: bool = True,
+    device: str | None = "cpu",
 ) -> tuple[str, dict[str, Any] | None]:
     """Train one run, evaluate it (if an evaluator plugin is installed), publish it.
+
+    ``device`` (``cpu``, ``cuda``, ``cuda:N``, ``auto``) is where the run trains and is
+    evaluated; it is recorded in provenance. The published tensors are CPU tensors, so the
+    policy loads on any machine.
 
     A sweep trial passes its ``study``: it is recorded in provenance and the manifest, and the
     trial may replace only a row of that same study (a resumed sweep), never another's.
@@ -159,14 +165,17 @@ def train_and_publish(
         ``(policy id, evaluation document or None)``.
 
     Raises:
-        UnknownAlgorithm, DatasetNotFound, HyperparameterError, ValueError: before training.
+        UnknownAlgorithm, DatasetNotFound, HyperparameterError, DeviceError, ValueError:
+            before training.
         TrainingDiverged: non-finite loss or weights; nothing is published.
     """
     from ..api import publish
     from ..artifacts.files import read_run, read_tensors
     from ..backends import backend_for
+    from ..devices import resolve_device
     from .d3rlpy_run import export_run
 
+    device = resolve_device(device)
     entry = catalog.get(dataset)
     from .. import study_config
     from ..datasets.minari_io import load_dataset
@@ -179,7 +188,7 @@ def train_and_publish(
                         epochs=epochs, atari=entry.domain == "Atari")
     run = train_run(algorithm, entry.dataset, n_steps=budget.gradient_steps, seed=seed,
                     d3rlpy_kwargs=d3rlpy_kwargs, hyperparameters=hyperparameters,
-                    show_progress=show_progress)
+                    show_progress=show_progress, device=device)
     losses = [v for _, metrics in (run.fit_metrics or []) for k, v in metrics.items()
               if k.endswith("loss")]
     if any(not math.isfinite(v) for v in losses) or not _finite_weights(run.algo):
@@ -198,7 +207,7 @@ def train_and_publish(
             tensors = read_tensors((first / "model.safetensors").read_bytes(),
                                    (first / "config.json").read_bytes(), str(first))
             backend = backend_for(algorithm)
-            policy = backend.policy(backend.build(config, tensors), config)
+            policy = backend.policy(backend.build(config, tensors, device=device), config)
             evaluation = evaluator(policy, dataset=entry.dataset, protocol=protocol)
             final = export_run(run, Path(tmp) / "evaluated", trial=trial, search=search,
                                evaluation=evaluation, epochs=budget.epochs, study=study)

@@ -15,6 +15,10 @@ or diverges records its failure in the zoo's manifest and raises, so Ray marks i
 Without ``address`` a local Ray is started with ``num_cpus`` CPUs (default: all) and stopped at
 the end; with ``address`` (``ray://host:10001`` or ``auto``) the sweep runs on that cluster,
 whose workers must have this package and the datasets installed.
+
+A sweep on a CUDA device (``job["device"]`` ``cuda:N``) asks Ray for one GPU per trial
+(``{"cpu": 1, "gpu": 1}``); Ray then shows each trial only its assigned GPU, which the trial
+trains on as ``cuda:0``. On CPU each trial takes one CPU.
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ def _ray_trial(config: dict[str, Any], *, job: dict[str, Any]) -> None:
         score = run_trial(algorithm, dataset, params, number, steps=job["steps"],
                           epochs=job["epochs"], d3rlpy_kwargs=job["d3rlpy_kwargs"], seed=job["seed"],
                           search=job["search"], protocol=job["protocol"], zoo=job["zoo"],
-                          study=job.get("study"))
+                          study=job.get("study"), device=_trial_device(job))
     except Exception as exc:
         reason = f"{type(exc).__name__}: {exc}"
         record_failed_run(job["zoo"], f"{algorithm}/{dataset}/trial-{number}", hyperparameters=params,
@@ -57,6 +61,11 @@ def _ray_trial(config: dict[str, Any], *, job: dict[str, Any]) -> None:
         _set_failure(job, number, reason)
         raise
     tune.report({"score": float(score), "trial_number": number})
+
+
+def _trial_device(job: dict[str, Any]) -> str:
+    """The device a Ray trial trains on: its one Ray-assigned GPU (``cuda:0``) or the CPU."""
+    return "cuda:0" if str(job.get("device", "cpu")).startswith("cuda") else "cpu:0"
 
 
 def _set_failure(job: dict[str, Any], number: int, reason: str) -> None:
@@ -125,7 +134,8 @@ def run_ray_trials(
         results_dir = Path(paths.zoo_home()) / "ray_results"
         results_dir.mkdir(parents=True, exist_ok=True)
         tuner = tune.Tuner(
-            tune.with_resources(tune.with_parameters(_ray_trial, job=job), {"cpu": 1}),
+            tune.with_resources(tune.with_parameters(_ray_trial, job=job),
+                                {"cpu": 1, **({"gpu": 1} if _trial_device(job) != "cpu:0" else {})}),
             tune_config=tune.TuneConfig(search_alg=search, num_samples=n_trials),
             run_config=tune.RunConfig(name=re.sub(r"[^A-Za-z0-9_.-]+", "_", study_name),
                                       storage_path=str(results_dir), verbose=0,

@@ -106,7 +106,7 @@ class DefineByRun:
 def run_trial(algorithm: str, dataset: str, params: dict[str, Any], number: int, *,
               steps: int | None, epochs: int | None, d3rlpy_kwargs: dict[str, Any] | None,
               seed: int, search: str, protocol: str | None, zoo: str | Path | None,
-              study: str | None = None) -> float:
+              study: str | None = None, device: str | None = "cpu") -> float:
     """Train, evaluate and publish trial ``number`` as ``<algo>/<dataset>/trial-<number>``.
 
     Both executors run a trial through here. Returns its normalized score. ``study`` (see
@@ -120,7 +120,7 @@ def run_trial(algorithm: str, dataset: str, params: dict[str, Any], number: int,
     _, evaluation = train_and_publish(
         algorithm, dataset, hyperparameters=params, d3rlpy_kwargs=d3rlpy_kwargs, steps=steps,
         epochs=epochs, seed=seed, trial=number, search=search, study=study, protocol=protocol,
-        zoo=zoo, show_progress=False)
+        zoo=zoo, show_progress=False, device=device)
     score = None if evaluation is None else evaluation.get("normalized_score")
     if score is None:
         raise RuntimeError("the run was not evaluated (no evaluator plugin installed)")
@@ -219,6 +219,7 @@ def sweep(
     initial: list[dict[str, Any]] | None = None,
     ray_address: str | None = None,
     ray_num_cpus: int | None = None,
+    device: str | None = "cpu",
 ) -> SweepReport:
     """Run (or resume) a sweep until ``trials`` trials have finished (completed or failed).
 
@@ -239,17 +240,22 @@ def sweep(
         executor: ``"local"`` (trials in this process) or ``"ray"`` (Ray Tune + OptunaSearch).
         ray_address: Ray cluster address for ``executor="ray"``; None starts a local Ray.
         ray_num_cpus: CPUs of that local Ray (default: all).
+        device: where every trial trains (``cpu``, ``cuda``, ``cuda:N``, ``auto``; see
+            :func:`~jumpstart_zoo.devices.resolve_device`), checked before any trial runs.
         initial: configurations to evaluate first (Optuna ``enqueue_trial``, only while the
             study has no trials), e.g. a known-good default; validated before anything runs.
 
     Raises:
-        UnknownAlgorithm, DatasetNotFound, ValueError: bad input, before any trial runs.
+        UnknownAlgorithm, DatasetNotFound, DeviceError, ValueError: bad input, before any
+            trial runs.
     """
     import optuna
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
+    from ..devices import resolve_device
     from ..registry.publish import record_failed_run
 
+    device = resolve_device(device)
     entry = catalog.get(dataset)
     if search not in SEARCHES:
         raise InvalidOption("search", search, SEARCHES)
@@ -296,7 +302,7 @@ def sweep(
             job = {"algorithm": algorithm, "dataset": entry.dataset, "steps": steps,
                    "epochs": epochs, "d3rlpy_kwargs": d3rlpy_kwargs, "seed": seed,
                    "search": search, "protocol": _absolute(protocol), "zoo": _absolute(zoo),
-                   "study": key}
+                   "study": key, "device": device}
             report.completed, report.failed = run_ray_trials(
                 study_name=name, storage=rdb, sampler=sampler,
                 space=DefineByRun(algorithm, entry.action_space),
@@ -311,7 +317,8 @@ def sweep(
             try:
                 score = run_trial(algorithm, entry.dataset, params, trial.number, steps=steps,
                                   epochs=epochs, d3rlpy_kwargs=d3rlpy_kwargs, seed=seed,
-                                  search=search, protocol=protocol, zoo=zoo, study=key)
+                                  search=search, protocol=protocol, zoo=zoo, study=key,
+                                  device=device)
                 study.tell(trial, score)
                 report.completed.append(trial.number)
             except (HyperparameterError, KeyboardInterrupt):
