@@ -184,3 +184,11 @@ def test_gpu_check_skips_without_cuda_or_passes_with_it(tmp_path):
     for result in doc["results"].values():
         assert result["allclose"] and result["provenance_device"] == "cuda:0"
         assert result["gpu_steps_per_s"] > 0 and result["cpu_steps_per_s"] > 0
+
+
+def test_ray_trials_train_on_their_assigned_gpu():
+    from jumpstart_zoo.train.ray_sweep import _trial_device
+
+    # Ray shows a GPU trial only its own GPU, as cuda:0, whatever the driver's index was
+    assert _trial_device({"device": "cuda:3"}) == "cuda:0"
+    assert _trial_device({"device": "cpu:0"}) == "cpu:0" and _trial_device({}) == "cpu:0"
