@@ -9,7 +9,6 @@ and serve the app over it.
 from __future__ import annotations
 
 import datetime as dt
-import multiprocessing as mp
 
 import pytest
 from sqlalchemy import create_engine, inspect, select, text
@@ -84,30 +83,11 @@ def test_migrating_again_is_a_no_op_and_keeps_data(store, postgres_url):
         again.dispose()
 
 
-def _open_in_child(url: str, barrier, results) -> None:  # noqa: ANN001 - multiprocessing proxies
-    barrier.wait()
-    try:
-        engine = open_store(url)
-        results.put(current_revision(engine))
-        engine.dispose()
-    except Exception as exc:  # noqa: BLE001 - reported to the parent
-        results.put(repr(exc)[:300])
-
-
 def test_workers_starting_at_once_on_a_fresh_database_all_migrate(postgres_url):
     # without the advisory lock, most lose the race: duplicate key ... (alembic_version) already exists
-    ctx = mp.get_context("fork")  # cheap: the children need nothing this process has not imported
-    barrier, results = ctx.Barrier(4), ctx.Queue()
-    procs = [ctx.Process(target=_open_in_child, args=(postgres_url, barrier, results)) for _ in range(4)]
-    for p in procs:
-        p.start()
-    try:
-        assert [results.get(timeout=60) for _ in procs] == [_head()] * 4
-    finally:
-        for p in procs:
-            p.join(timeout=30)
-            if p.is_alive():
-                p.kill()
+    from test_site_store import open_at_once
+
+    assert open_at_once(postgres_url) == [_head()] * 4
 
 
 def test_the_models_match_the_migrations_on_postgresql(store):

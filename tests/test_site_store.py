@@ -98,20 +98,25 @@ def _open_in_child(url: str, barrier, results) -> None:  # noqa: ANN001 - multip
         results.put(repr(exc)[:300])
 
 
-def test_processes_opening_a_fresh_sqlite_file_at_once_all_migrate(tmp_path):
-    # without the file lock they race: "table alembic_version already exists"
+def open_at_once(url: str, n: int = 4) -> list:
+    """Open (and so migrate) the store at ``url`` from ``n`` processes released together; each
+    one's revision, or its error."""
     import multiprocessing as mp
 
-    ctx = mp.get_context("fork")
-    barrier, results = ctx.Barrier(4), ctx.Queue()
-    url = f"sqlite:///{tmp_path / 'fresh.db'}"
-    procs = [ctx.Process(target=_open_in_child, args=(url, barrier, results)) for _ in range(4)]
+    ctx = mp.get_context("fork")  # cheap: the children need nothing this process has not imported
+    barrier, results = ctx.Barrier(n), ctx.Queue()
+    procs = [ctx.Process(target=_open_in_child, args=(url, barrier, results)) for _ in range(n)]
     for p in procs:
         p.start()
     try:
-        assert [results.get(timeout=60) for _ in procs] == [_head()] * 4
+        return [results.get(timeout=60) for _ in procs]
     finally:
         for p in procs:
             p.join(timeout=30)
             if p.is_alive():
                 p.kill()
+
+
+def test_processes_opening_a_fresh_sqlite_file_at_once_all_migrate(tmp_path):
+    # without the file lock they race: "table alembic_version already exists"
+    assert open_at_once(f"sqlite:///{tmp_path / 'fresh.db'}") == [_head()] * 4
