@@ -6,8 +6,9 @@
 - ``GET /api/submissions[?state=]``, ``GET /api/submissions/{id}``: state, reason, claims, results.
 - ``POST /api/claimed-scores`` — a per-dataset scores table (the analysis module's CSV format:
   ``dataset,algorithm,score`` + optional ``collection, expert_source, ci95_halfwidth``; any
-  algorithm name, since it is for an algorithm the zoo does not have) for an algorithm whose policies are not submitted yet: stored as
-  tier ``claimed`` until its policies are submitted and verified.
+  algorithm name, since it is for an algorithm the zoo may not have): stored as tier ``claimed``,
+  never mixed into verified results (a policy of an algorithm outside the zoo's ten cannot be
+  submitted for verification yet).
 - ``POST /api/results/{id}/flag``, ``POST /api/submissions/{id}/rerun`` — maintainers only.
 - Pages: ``/submit`` (the form; CSRF double-submit), ``/submissions``, ``/submissions/{id}``
   (refreshes itself while the job is PENDING or RUNNING), ``/results`` (every stored result by

@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow.compute as pc
 
 from jumpstart_zoo.catalog import DatasetEntry
-from jumpstart_zoo.ids import PolicyId
+from jumpstart_zoo.ids import PolicyId, parse_policy_id
 from jumpstart_zoo.manifest.schema import ARTIFACT_FILES
 
 from .analyze import mcap_log, score_ci
@@ -171,7 +171,8 @@ def policy(site: Site, pid: PolicyId) -> dict[str, Any]:
     with site.sessions() as s:
         tier = policy_tier(s, info.policy_id, row.get("protocol_id"), site.protocol.id,
                            {e["protocol_id"] for e in mine})
-    submission = (int(info.policy_id.rsplit("/sub-", 1)[1]) if "/sub-" in info.policy_id else None)
+    parsed = parse_policy_id(info.policy_id)
+    submission = parsed.number if parsed.kind == "sub" else None
     return {"policy_id": info.policy_id, "requested": str(pid), "url": url,
             "tier": tier, "site_protocol": site.protocol.id, "submission_id": submission,
             "fields": {k: row.get(k) for k in POLICY_FIELDS},

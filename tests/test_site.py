@@ -30,14 +30,12 @@ def _hostile_copy(run_dir: Path, dest: Path, trial: int = 99) -> Path:
     return write_run(dest, tensors, config, provenance)
 
 
-@pytest.fixture(scope="module")
-def zoo(minari_dir, tmp_path_factory):
-    """bc and iql trials on the pendulum, bc on CartPole, one hostile trial; scores set by hand."""
+def publish_site_zoo(base: Path) -> Path:
+    """bc and iql trials on the pendulum, bc on CartPole, one hostile trial (10 policies, 9 scored,
+    scores set by hand), published to ``base/zoo``; the datasets must be available."""
     import jumpstart_zoo as jz
     from jumpstart_zoo.train.d3rlpy_run import export_run, train
 
-    base = tmp_path_factory.mktemp("site")
-    z = base / "zoo"
     runs = []
     for (algo, ds), scores in SCORES.items():
         run = train(algo, ds, n_steps=2, seed=0, d3rlpy_kwargs=dict(TINY))
@@ -49,7 +47,14 @@ def zoo(minari_dir, tmp_path_factory):
                                    evaluation=ev))
         if (algo, ds) == ("bc", CONTINUOUS):
             runs.append(_hostile_copy(runs[-1], base / "hostile"))
-    jz.publish(runs, zoo=z, verify=False)
+    jz.publish(runs, zoo=base / "zoo", verify=False)
+    return base / "zoo"
+
+
+@pytest.fixture(scope="module")
+def zoo(minari_dir, tmp_path_factory):
+    """The zoo of :func:`publish_site_zoo`, and two re-evaluations of one iql trial."""
+    z = publish_site_zoo(tmp_path_factory.mktemp("site"))
     from jumpstart_zoo.manifest.evaluations import record_evaluations
 
     for protocol, score in (("p-study", 0.55), ("p-legacy", 0.65)):

@@ -7,57 +7,23 @@ full-page screenshot under ``build/screenshots/`` (``docs/site-home.png`` is a c
 """
 
 import hashlib
-import json
 import re
 from pathlib import Path
 
 import pytest
-from conftest import CONTINUOUS, DISCRETE, TINY, artifact_folder
+from conftest import CONTINUOUS, artifact_folder
+from test_site import SCRIPT, publish_site_zoo
 
 pytest_plugins = ["browser"]  # the fixtures browser, live_site (over site_zoo below) and tab
 pytestmark = pytest.mark.browser
 
-SCRIPT = "<script>alert('x')</script>"
-SCORES = {("bc", CONTINUOUS): [0.2, 0.9, 0.5, 0.7], ("iql", CONTINUOUS): [0.4, 0.6, None],
-          ("bc", DISCRETE): [0.1, 0.3]}
 HOSTILE = f"bc/{CONTINUOUS}/trial-99"
-
-
-def _hostile_copy(run_dir: Path, dest: Path) -> Path:
-    """The run with a hyperparameter (and so a model card) whose text is a script."""
-    from safetensors.torch import load_file
-
-    from jumpstart_zoo.artifacts.files import write_run
-
-    config = json.loads((run_dir / "config.json").read_text())
-    provenance = json.loads((run_dir / "provenance.json").read_text())
-    config["hyperparameters"]["note"] = SCRIPT
-    provenance["trial"] = 99
-    provenance["evaluation"] = {"normalized_score": 0.05, "return_mean": 1.0, "return_std": 0.0,
-                                "protocol_id": "p-test", "returns": [1.0]}
-    return write_run(dest, load_file(str(run_dir / "model.safetensors")), config, provenance)
 
 
 @pytest.fixture(scope="module")
 def site_zoo(minari_dir, tmp_path_factory):
     """bc and iql on the pendulum, bc on CartPole, one hostile trial (10 policies, 9 scored)."""
-    import jumpstart_zoo as jz
-    from jumpstart_zoo.train.d3rlpy_run import export_run, train
-
-    base = tmp_path_factory.mktemp("browser_zoo")
-    runs = []
-    for (algo, ds), scores in SCORES.items():
-        run = train(algo, ds, n_steps=2, seed=0, d3rlpy_kwargs=dict(TINY))
-        for trial, score in enumerate(scores):
-            ev = None if score is None else {"normalized_score": score, "return_mean": 10 * score,
-                                             "return_std": 1.0, "protocol_id": "p-test",
-                                             "returns": [10 * score] * 2}
-            runs.append(export_run(run, base / f"{algo}-{ds}-{trial}", trial=trial, search="random",
-                                   evaluation=ev))
-        if (algo, ds) == ("bc", CONTINUOUS):
-            runs.append(_hostile_copy(runs[-1], base / "hostile"))
-    jz.publish(runs, zoo=base / "zoo", verify=False)
-    return base / "zoo"
+    return publish_site_zoo(tmp_path_factory.mktemp("browser_zoo"))
 
 
 def _cells(page, selector="main table"):

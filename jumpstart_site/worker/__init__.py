@@ -4,7 +4,7 @@ Evaluation workers: claim a queued job, verify the submission with the harness i
 child (resource limits, no network where the kernel allows), record only what was measured.
 """
 
-from .loop import Worker, WorkerConfig, submission_policy_id, wait_for
+from .loop import Worker, WorkerConfig, submission_policy_id
 from .sandbox import Limits
 
-__all__ = ["Worker", "WorkerConfig", "Limits", "submission_policy_id", "wait_for"]
+__all__ = ["Worker", "WorkerConfig", "Limits", "submission_policy_id"]

@@ -24,7 +24,6 @@ import shutil
 import socket
 import sys
 import threading
-import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,7 +45,7 @@ from ..submissions.service import JSON_MAX_BYTES, MODEL_MAX_BYTES
 from . import child
 from .sandbox import Limits, Outcome, run_sandboxed
 
-__all__ = ["WorkerConfig", "Worker", "submission_policy_id", "wait_for"]
+__all__ = ["WorkerConfig", "Worker", "submission_policy_id"]
 
 _RESULT_MAX_BYTES = 8 * 2**20
 
@@ -219,8 +218,8 @@ def _child_env() -> dict[str, str]:
     return env
 
 
-def _finite_or_none(v: Any) -> bool:
-    return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _read_result(path: Path) -> dict[str, Any]:
@@ -232,24 +231,11 @@ def _read_result(path: Path) -> dict[str, Any]:
     if not isinstance(row, dict) or not isinstance(doc.get("evaluation"), dict):
         raise JobError("the evaluation's result lacks its row or evaluation")
     for key in ("normalized_score", "return_mean", "return_std"):
-        if not _finite_or_none(row.get(key)):
+        if row.get(key) is not None and not _finite(row[key]):
             raise JobError(f"the evaluation's {key} is not a finite number")
     returns = row.get("returns")
     if not isinstance(returns, list) or len(returns) != row.get("n_episodes") or \
-            not all(_finite_or_none(r) and r is not None for r in returns):
+            not all(_finite(r) for r in returns):
         raise JobError("the evaluation's returns do not match its n_episodes")
     return doc
 
-
-def wait_for(engine: Engine, job_id: int, timeout_s: float) -> str:
-    """Poll a job until it ends (tests and the benchmark); its final state."""
-    from ..store.models import Job, JobState
-
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        with Session(engine) as s:
-            state = s.get(Job, job_id).state
-        if state in (JobState.FINISHED, JobState.FAILED):
-            return str(state)
-        time.sleep(0.2)
-    raise TimeoutError(f"job {job_id} did not end within {timeout_s} s")
