@@ -141,9 +141,7 @@ def _header_file(header: dict, data_len: int) -> bytes:
 def test_a_header_claiming_a_million_tensors_is_refused(client, env, app_and_tokens):
     header = {f"t{i}": {"dtype": "F32", "shape": [0], "data_offsets": [0, 0]} for i in range(1_000_000)}
     files = _parts(env["run"])
-    blob = _header_file(header, 0)
-    assert len(blob) < 2 * 2**20 or True  # the header alone is over the model cap or the tensor cap
-    files["model.safetensors"] = ("model.safetensors", blob, "application/octet-stream")
+    files["model.safetensors"] = ("model.safetensors", _header_file(header, 0), "application/octet-stream")
     r = client.post("/api/submissions", files=files, headers=_auth(app_and_tokens[1]["user"]))
     assert r.status_code in (413, 422), r.text
     # within the size cap: 20,000 tensors
@@ -232,7 +230,7 @@ def test_html_in_every_text_field_is_escaped_on_every_page(client, env, tokens, 
     sid = r.json()["submission_id"]
     bad = client.post("/api/submissions", files=_parts(run), data={"title": "\x00" + SCRIPT},
                       headers=_auth(tokens["user"]))
-    assert bad.status_code in (200, 422)
+    assert bad.status_code == 422 and "printable" in bad.json()["error"]["message"]
     for page in (f"/submissions/{sid}", "/submissions", "/results", "/submit"):
         text = client.get(page).text
         assert SCRIPT not in text, page
@@ -373,3 +371,44 @@ def test_a_maintainer_rerun_queues_a_new_job(client, tokens, env):
     jobs = client.get(f"/api/submissions/{sid}").json()["jobs"]
     assert len(jobs) == len(before) + 1 and jobs[-1]["state"] == "PENDING"
     assert "re-run requested" in jobs[-1]["reason"]
+
+
+def test_stored_blobs_are_checked_on_read_and_named_only_by_their_digest(tmp_path):
+    from jumpstart_site.errors import NotFound
+    from jumpstart_site.submissions.blobs import BlobStore
+    from jumpstart_zoo.errors import IntegrityError
+
+    blobs = BlobStore(tmp_path)
+    sha = blobs.put_bytes(b"weights")
+    assert blobs.read(sha, 100) == b"weights"
+    blobs.path(sha).write_bytes(b"tampered")  # changed on disk after it was stored
+    with pytest.raises(IntegrityError, match="changed on disk"):
+        blobs.read(sha, 100)
+    with pytest.raises(IntegrityError, match="over the 3 allowed"):
+        blobs.read(sha, 3)
+    for bad in ("../../etc/passwd", "A" * 64, sha[:-1]):
+        with pytest.raises(NotFound, match="64 lower-case hex"):
+            blobs.path(bad)
+
+
+def test_a_crafted_evaluation_result_is_refused_by_the_worker(tmp_path):
+    from jumpstart_site.errors import JobError
+    from jumpstart_site.worker.loop import _read_result
+
+    good = {"row": {"normalized_score": 0.5, "return_mean": 1.0, "return_std": 0.0, "n_episodes": 2,
+                    "returns": [1.0, 1.0]}, "evaluation": {}}
+    path = tmp_path / "result.json"
+    path.write_text(json.dumps(good))
+    assert _read_result(path)["row"]["n_episodes"] == 2
+    for edit, needle in (({"normalized_score": float("nan")}, "normalized_score"),
+                         ({"returns": [1.0]}, "n_episodes"), ({"returns": [1.0, None]}, "n_episodes"),
+                         ({"return_mean": "high"}, "return_mean")):
+        path.write_text(json.dumps({**good, "row": {**good["row"], **edit}}))
+        with pytest.raises(JobError, match=needle):
+            _read_result(path)
+    path.write_text(json.dumps({"row": "x"}))
+    with pytest.raises(JobError, match="lacks"):
+        _read_result(path)
+    path.write_bytes(b" " * (8 * 2**20 + 1))
+    with pytest.raises(JobError, match="over"):
+        _read_result(path)
