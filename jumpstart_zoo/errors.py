@@ -31,6 +31,7 @@ __all__ = [
     "DatasetError",
     "ZooLocked",
     "DeviceError",
+    "InvalidOutputPath",
     "close_matches",
 ]
 
@@ -110,10 +111,14 @@ class DatasetNotFound(JumpStartZooError, LookupError):
 class UnknownAlgorithm(JumpStartZooError, ValueError):
     """An algorithm name is not one of the study's algorithms, or has no backend here."""
 
-    def __init__(self, value: str, choices: Sequence[str], reason: str = "unknown algorithm"):
+    def __init__(self, value: str, choices: Sequence[str], reason: str = "unknown algorithm",
+                 *, list_all: bool = False):
         self.value = value
         self.choices = list(choices)
-        super().__init__(f"{reason} '{value}'; {_hint(value, choices)}")
+        hint = _hint(value, choices)
+        if list_all and not hint.startswith("valid choices"):
+            hint += " valid: " + ", ".join(f"'{c}'" for c in self.choices)
+        super().__init__(f"{reason} '{value}'; {hint}")
 
 
 class InvalidOption(JumpStartZooError, ValueError):
@@ -299,3 +304,22 @@ class DeviceError(JumpStartZooError, ValueError):
         self.choices = list(choices)
         super().__init__(f"device {value!r}: {reason}; valid on this machine: "
                          + ", ".join(f"'{c}'" for c in self.choices))
+
+
+class InvalidOutputPath(JumpStartZooError, ValueError):
+    """A figure (or other output) cannot be written where it was asked; nothing was written.
+
+    Attributes:
+        path: the path as given.
+        reason: what is wrong with it.
+        choices: the accepted forms (e.g. the suffixes a figure path may end with).
+    """
+
+    def __init__(self, path: object, reason: str, choices: Sequence[str] = ()):
+        self.path = path
+        self.reason = reason
+        self.choices = list(choices)
+        msg = f"cannot write to {str(path)!r}: {reason}"
+        if self.choices:
+            msg += "; valid: " + ", ".join(self.choices)
+        super().__init__(msg)

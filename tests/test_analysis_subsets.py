@@ -20,8 +20,12 @@ def test_subset_sensitivity_shape_and_trends(scores):
     out = subset_sensitivity(scores, [10, 25], samples=300, rng=np.random.default_rng(0))
     assert out["full_winner"] == "act" and out["n_datasets"] == 57
     small, large = out["sizes"]
-    assert set(small) == {"n", "mean_tau_iqm", "std_tau_iqm", "mean_tau_og", "std_tau_og",
-                          "conflicting_winner_rate"}
+    assert set(small) == {"n", "mean_tau_iqm", "std_tau_iqm", "tau_iqm_low", "tau_iqm_high",
+                          "mean_tau_og", "std_tau_og", "tau_og_low", "tau_og_high",
+                          "conflicting_winner_rate", "p_different_winner_iqm", "p_different_winner_og"}
+    assert small["tau_iqm_low"] <= small["mean_tau_iqm"] <= small["tau_iqm_high"]
+    # and two random subsets pick different winners less often as they grow
+    assert small["p_different_winner_iqm"] >= large["p_different_winner_iqm"]
     assert -1 <= small["mean_tau_iqm"] <= 1 and 0 <= small["conflicting_winner_rate"] <= 1
     # bigger subsets agree more with the full suite, and crown another winner less often
     assert large["mean_tau_iqm"] > small["mean_tau_iqm"] and large["std_tau_iqm"] < small["std_tau_iqm"]

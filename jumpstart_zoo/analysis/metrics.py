@@ -11,7 +11,7 @@ from collections.abc import Callable
 import numpy as np
 
 __all__ = ["iqm", "optimality_gap", "mean", "median", "stratified_bootstrap_ci", "kendall_tau",
-           "performance_profile"]
+           "performance_profile", "bootstrap_resamples", "performance_profile_ci"]
 
 Metric = Callable[[np.ndarray], float]
 
@@ -62,24 +62,39 @@ def stratified_bootstrap_ci(scores: np.ndarray, metric: Metric, rng: np.random.G
     Returns:
         ``(point, low, high)``.
     """
+    x = _runs_by_tasks(scores)
+    point = metric(x)
+    samples = bootstrap_resamples(x, rng, reps)
+    batched = _BATCHED.get(metric)
+    stats = batched(samples) if batched is not None else np.array([metric(r) for r in samples])
+    alpha = (1.0 - confidence) / 2
+    low, high = np.quantile(stats, [alpha, 1 - alpha])
+    return point, float(low), float(high)
+
+
+def _runs_by_tasks(scores: np.ndarray) -> np.ndarray:
     x = np.asarray(scores, dtype=np.float64)
     if x.ndim == 1:
         x = x[None, :]
     _flat(x)
+    return x
+
+
+def bootstrap_resamples(scores: np.ndarray, rng: np.random.Generator, reps: int) -> np.ndarray:
+    """Stratified bootstrap resamples, flattened: ``(reps, num_runs * num_tasks)``.
+
+    With one run per task (``(num_tasks,)`` or ``(1, num_tasks)``) the tasks are resampled; with
+    several, runs are resampled within each task (rliable's stratified bootstrap).
+    """
+    x = _runs_by_tasks(scores)
     runs, tasks = x.shape
-    point = metric(x)
     # One draw of all indices: the same stream, in the same order, as one draw per replicate.
     if runs == 1:
         samples = x[0, rng.integers(0, tasks, size=(reps, tasks))]
     else:
         idx = rng.integers(0, runs, size=(reps, runs, tasks))
         samples = np.take_along_axis(np.broadcast_to(x, (reps, runs, tasks)), idx, axis=1)
-    samples = samples.reshape(reps, -1)
-    batched = _BATCHED.get(metric)
-    stats = batched(samples) if batched is not None else np.array([metric(r) for r in samples])
-    alpha = (1.0 - confidence) / 2
-    low, high = np.quantile(stats, [alpha, 1 - alpha])
-    return point, float(low), float(high)
+    return samples.reshape(reps, -1)
 
 
 def _batched_iqm(x: np.ndarray) -> np.ndarray:
@@ -123,3 +138,27 @@ def performance_profile(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:
     """Fraction of scores above each threshold ``tau``: ``(len(taus),)``."""
     x = _flat(scores)
     return np.array([(x > t).mean() for t in np.asarray(taus, dtype=np.float64)])
+
+
+def performance_profile_ci(scores: np.ndarray, taus: np.ndarray, rng: np.random.Generator, *,
+                           reps: int = 2000, confidence: float = 0.95
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A performance profile with a percentile stratified-bootstrap band (rliable's figure).
+
+    Args:
+        scores: ``(num_runs, num_tasks)`` or ``(num_tasks,)`` normalized scores.
+        taus: ``(T,)`` thresholds, in normalized-score units.
+        rng: drives the bootstrap (same seed, same band).
+        reps: bootstrap replicates.
+        confidence: band mass.
+
+    Returns:
+        ``(profile, low, high)``, each ``(T,)``: the fraction of scores ``> tau`` and its band.
+    """
+    t = np.asarray(taus, dtype=np.float64).reshape(-1)
+    point = performance_profile(scores, t)
+    samples = bootstrap_resamples(scores, rng, reps)
+    fractions = (samples[:, :, None] > t[None, None, :]).mean(axis=1)
+    alpha = (1.0 - confidence) / 2
+    low, high = np.quantile(fractions, [alpha, 1 - alpha], axis=0)
+    return point, low, high

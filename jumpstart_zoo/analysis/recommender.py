@@ -17,6 +17,7 @@ resamples environment families (datasets of a family are not independent).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -98,14 +99,20 @@ def _fit(name: str, x: np.ndarray, y: np.ndarray, groups: np.ndarray, seed: int,
 
 
 def _cluster_ci(values: pd.DataFrame, rng: np.random.Generator, reps: int) -> dict[str, dict]:
+    """Mean of each metric with a 95% bootstrap interval that resamples environment families.
+
+    One replicate draws ``num_families`` families with replacement and averages the metric over
+    all their datasets: ``Σ sums[pick] / Σ counts[pick]`` over per-family sums and counts, the
+    same draws (one ``rng.integers`` stream, metric by metric) as a loop over replicates.
+    """
     fams = values["family"].unique()
-    by_fam = {f: values[values["family"] == f] for f in fams}
+    codes = pd.Categorical(values["family"], categories=fams).codes
+    counts = np.bincount(codes, minlength=fams.size).astype(float)
     out = {}
     for m in METRICS:
-        stats = np.empty(reps)
-        for b in range(reps):
-            pick = rng.choice(fams, size=fams.size, replace=True)
-            stats[b] = pd.concat([by_fam[f][m] for f in pick]).mean()
+        sums = np.bincount(codes, weights=values[m].to_numpy(dtype=float), minlength=fams.size)
+        pick = rng.integers(0, fams.size, size=(reps, fams.size))
+        stats = sums[pick].sum(axis=1) / counts[pick].sum(axis=1)
         lo, hi = np.quantile(stats, [0.025, 0.975])
         out[m] = {"mean": float(values[m].mean()), "low": float(lo), "high": float(hi)}
     return out
@@ -113,7 +120,8 @@ def _cluster_ci(values: pd.DataFrame, rng: np.random.Generator, reps: int) -> di
 
 def evaluate_recommenders(scores: pd.DataFrame, rng: np.random.Generator, *,
                           features: pd.DataFrame | None = None, reps: int = 1000,
-                          n_estimators: int = 100, seed: int = 0) -> dict[str, Any]:
+                          n_estimators: int = 100, seed: int = 0,
+                          progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Leave-one-environment-family-out evaluation of :data:`MODELS`.
 
     Args:
@@ -123,6 +131,8 @@ def evaluate_recommenders(scores: pd.DataFrame, rng: np.random.Generator, *,
         reps: bootstrap replicates.
         n_estimators: trees per forest.
         seed: the forests' ``random_state``.
+        progress: called ``(done, total)`` after each held-out family and each model's
+            bootstrap (``total = num_families + len(MODELS)``).
 
     Returns:
         ``{"n_datasets", "n_families", "algorithms", "models": {model: {metric: {"mean", "low",
@@ -144,7 +154,8 @@ def evaluate_recommenders(scores: pd.DataFrame, rng: np.random.Generator, *,
     rows, tuned = [], {m: [] for m in MODELS if m != "global_mean"}
     folds = []
     names = np.asarray(datasets)
-    for held in families:
+    total = len(families) + len(MODELS)
+    for k, held in enumerate(families):
         te, tr = fam == held, fam != held
         folds.append({"held_out_family": held, "train_datasets": names[tr].tolist(),
                       "test_datasets": names[te].tolist()})
@@ -159,10 +170,17 @@ def evaluate_recommenders(scores: pd.DataFrame, rng: np.random.Generator, *,
             for i, ds in enumerate(names[te]):
                 rows.append({"model": m, "dataset": ds, "family": held,
                              **ranking_metrics(p[i], y_all[te][i], algos)})
+        if progress is not None:
+            progress(k + 1, total)
     per = pd.DataFrame(rows)
+    models = {}
+    for k, m in enumerate(MODELS):
+        models[m] = _cluster_ci(per[per["model"] == m], rng, reps)
+        if progress is not None:
+            progress(len(families) + k + 1, total)
     return {"n_datasets": len(datasets), "n_families": len(families), "algorithms": algos,
-            "models": {m: _cluster_ci(per[per["model"] == m], rng, reps) for m in MODELS},
-            "tuned": tuned, "folds": folds, "per_dataset": per.to_dict(orient="records")}
+            "models": models, "tuned": tuned, "folds": folds,
+            "per_dataset": per.to_dict(orient="records")}
 
 
 @dataclass

@@ -17,10 +17,10 @@ import pandas as pd
 from .. import catalog
 from .._resources import manifests_dir
 from ..artifacts.model_card import ALGORITHM_NAMES as ALGORITHM_DISPLAY
-from ..errors import DatasetNotFound, JumpStartZooError
+from ..errors import DatasetNotFound, JumpStartZooError, UnknownAlgorithm
 
 __all__ = ["ScoresError", "REQUIRED_COLUMNS", "PAPER", "paper_scores_path", "read_scores",
-           "validate_scores", "dataset_scores", "zoo_scores"]
+           "validate_scores", "dataset_scores", "zoo_scores", "select_algorithms"]
 
 REQUIRED_COLUMNS = ("dataset", "algorithm", "score")
 
@@ -143,3 +143,25 @@ def zoo_scores(zoo: str | Path | None = None, top_fraction: float = 0.25) -> pd.
     trials = list_policies(zoo=zoo, columns=["algorithm", "dataset", "trial", "normalized_score"],
                            sort=None)
     return dataset_scores(trials[trials["trial"].notna()], top_fraction)
+
+
+def select_algorithms(scores: pd.DataFrame, names: list[str] | None) -> pd.DataFrame:
+    """The rows of ``scores`` whose algorithm is one of ``names`` (all rows when None or empty).
+
+    Names are read as :func:`validate_scores` reads them (``IQL``, ``iql``, ``VQ-BeT``).
+
+    Raises:
+        UnknownAlgorithm: a name is not an algorithm of the table; the message lists the table's.
+    """
+    if not names:
+        return scores
+    present = sorted(scores["algorithm"].unique())
+    keep = []
+    for name in names:
+        key = _algorithm_key(name)
+        if key is None or key not in present:
+            reason = ("unknown algorithm" if key is None
+                      else "no scores in this table for algorithm")
+            raise UnknownAlgorithm(str(name), present, reason=reason, list_all=True)
+        keep.append(key)
+    return scores[scores["algorithm"].isin(keep)].reset_index(drop=True)

@@ -9,6 +9,7 @@ recomputed, ``reps`` times (mean ± std).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -48,7 +49,8 @@ def _matrices(x: np.ndarray, labels: np.ndarray, groups: list[str], algos: list[
 
 
 def group_transfer(scores: pd.DataFrame, by: str, rng: np.random.Generator, *,
-                   reps: int = 1000) -> dict[str, Any]:
+                   reps: int = 1000,
+                   progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Per-group leaderboards, pairwise Kendall's τ matrices and the random-group baseline.
 
     Args:
@@ -56,6 +58,7 @@ def group_transfer(scores: pd.DataFrame, by: str, rng: np.random.Generator, *,
         by: the grouping column (``expert_source``, ``collection``, ...).
         rng: drives the random regrouping.
         reps: random regroupings for the baseline.
+        progress: called ``(done, reps)`` as the regroupings are drawn.
 
     Returns:
         ``{"by", "groups": [{"group", "n_datasets", "leaderboard": [{"algorithm", "iqm",
@@ -82,6 +85,8 @@ def group_transfer(scores: pd.DataFrame, by: str, rng: np.random.Generator, *,
         shuffled = labels[rng.permutation(labels.size)]  # same group sizes, random members
         ti, to, _, _ = _matrices(x, shuffled, groups, algos)
         base_i[r], base_o[r] = _off_diagonal_mean(ti), _off_diagonal_mean(to)
+        if progress is not None and ((r + 1) % max(1, reps // 50) == 0 or r + 1 == reps):
+            progress(r + 1, reps)
     return {
         "by": by,
         "groups": [

@@ -14,7 +14,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from .analyze import analyze_app
+from .analyze import PLOT_FORMS, analyze_app, check_plot
 
 __all__ = ["load_trials"]
 
@@ -50,17 +50,23 @@ def sensitivity_cmd(
     zoo: ZooOpt = None,
     min_trials: Annotated[int, typer.Option("--min-trials")] = 5,
     top_k: Annotated[int, typer.Option("--top-k")] = 3,
-    plot: Annotated[Path | None, typer.Option("--plot", help="Heatmap PNG (needs --algorithm).")] = None,
+    plot: Annotated[Path | None, typer.Option("--plot", help="Heatmap, needs --algorithm ("
+                                              + PLOT_FORMS + ").")] = None,
+    bars: Annotated[Path | None, typer.Option("--bars", help="Bars of each parameter's median "
+                                              "share per algorithm (all, or --algorithm) ("
+                                              + PLOT_FORMS + ").")] = None,
     algorithm: Annotated[str | None, typer.Option("--algorithm", "-a",
-                                                  help="The heatmap's algorithm.")] = None,
+                                                  help="The heatmap's (and bars') algorithm.")] = None,
 ) -> None:
     """Spearman |rho| shares of each hyperparameter per sweep, medians, top-k cumulative share.
 
-    Example: jumpstart-zoo analyze sensitivity --zoo ~/.cache/jumpstart_zoo/zoo --min-trials 10
+    Example: jumpstart-zoo analyze sensitivity --zoo ~/.cache/jumpstart_zoo/zoo --bars sensitivity
     """
     from ..analysis.sensitivity import hyperparameter_sensitivity
     from ..errors import InvalidOption
 
+    check_plot(plot)
+    check_plot(bars)
     out = hyperparameter_sensitivity(load_trials(trials, zoo), min_trials=min_trials, top_k=top_k)
     if plot is not None:
         if algorithm not in out["summary"]:
@@ -69,6 +75,10 @@ def sensitivity_cmd(
         from ..analysis.plots import plot_sensitivity
 
         plot_sensitivity(out, algorithm, plot)
+    if bars is not None:
+        from ..analysis.figures import plot_sensitivity_bars
+
+        plot_sensitivity_bars(out, bars, algorithms=[algorithm] if algorithm else None)
     sys.stdout.write(json.dumps(out, indent=1) + "\n")
 
 

@@ -45,7 +45,11 @@ def recommend_cmd(
 
     table = _scores(scores, zoo)
     if evaluate:
-        out = evaluate_recommenders(table, np.random.default_rng(seed), reps=reps, seed=seed)
+        from .progress import progress
+
+        with progress("recommend --evaluate") as report:
+            out = evaluate_recommenders(table, np.random.default_rng(seed), reps=reps, seed=seed,
+                                        progress=report)
         if not as_json:
             out.pop("per_dataset")
         sys.stdout.write(json.dumps(out, indent=1) + "\n")
