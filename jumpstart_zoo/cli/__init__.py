@@ -216,26 +216,51 @@ def import_cmd(
     skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Import good rows, report bad.")] = False,
     dt_target_return: Annotated[float | None, typer.Option("--dt-target-return")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite")] = False,
+    batch_size: Annotated[int, typer.Option("--batch-size", min=1, help="Converted rows per "
+                                            "manifest commit (memory and temp disk are "
+                                            "bounded by one batch).")] = 256,
+    resume: Annotated[bool, typer.Option("--resume/--no-resume", help="Skip rows the zoo "
+                                         "already holds from the same release row.")] = True,
     as_json: JsonOpt = False,
 ) -> None:
     """Import the JumpStart release (.d3 files + SQLite) without unpickling code.
 
+    Published a batch per manifest commit; a rerun after an interruption resumes.
+
     Example: jumpstart-zoo import-jumpstart --db all_results.db --files d3/ --zoo ./zoo
     """
-    from rich.progress import Progress
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     from ..importer.release import import_release
 
-    with Progress(console=err_console, transient=True) as prog:
-        task = prog.add_task("converting .d3 files", total=None)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=err_console,
+                  transient=True) as prog:
+        task = prog.add_task("importing .d3 files", total=None)
+
+        def committed(r: Any) -> None:
+            prog.update(task, description=f"importing .d3 files ({len(r.imported)} published "
+                                          f"in {r.commits} commits)")
+
         report = import_release(db, files, zoo, skip_bad=skip_bad, dt_target_return=dt_target_return,
-                                overwrite=overwrite,
-                                progress=lambda d, t: prog.update(task, completed=d, total=t))
+                                overwrite=overwrite, batch_size=batch_size, resume=resume,
+                                progress=lambda d, t: prog.update(task, completed=d, total=t),
+                                on_commit=committed)
     if as_json:
         sys.stdout.write(json.dumps({"imported": report.imported, "skipped": report.skipped,
+                                     "already_imported": report.already_imported,
+                                     "commits": report.commits,
                                      "ignored_tables": report.ignored_tables}) + "\n")
         return
-    console.print(f"imported {len(report.imported)} policies")
+    console.print(f"imported {len(report.imported)} policies in {report.commits} commits; "
+                  f"{len(report.already_imported)} already imported (skipped)")
     for table, rowid, why in report.skipped:
         console.print(f"[yellow]skipped[/yellow] {escape(str(table))} rowid {rowid}: {escape(why)}")
     if report.ignored_tables:

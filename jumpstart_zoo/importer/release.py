@@ -8,7 +8,7 @@ to the files folder) and one column per hyperparameter. Each row becomes
 ``<algorithm>/<dataset>/trial-<n>``, with ``n`` the row's position among that table's rows for
 that dataset in ``rowid`` order. Weights are re-saved as safetensors (through the d3rlpy
 backend's export), hyperparameters and the score go into config.json/provenance.json and the
-manifest.
+manifest (:mod:`.convert_row`).
 
 Scores: the reported return is kept as ``evaluation.reported_return`` and ``return_mean``
 (protocol id :data:`RELEASE_PROTOCOL_ID`), and the normalized score is computed from it with
@@ -25,49 +25,72 @@ Atari resize-then-gray 4×84×84 uint8), so evaluating it here feeds the inputs 
 The checkpoint's observation shape is checked against that recipe (Atari ``(4, 84, 84)``,
 every other domain a vector).
 
-Rows are validated and converted before anything is published; the publish is one atomic
-manifest commit. A row's hyperparameter columns that belong to the algorithm's study search
-space (``manifests/search_spaces.json``) are validated (type and range) by
-:func:`~jumpstart_zoo.train.hyperparameters.validate`; other columns (``target_return``, the
-release's bookkeeping) are kept as they are. With ``skip_bad=True`` bad rows (unreadable or
-hostile ``.d3`` files, hyperparameters that do not validate, unknown datasets, ...) are reported
-and the rest imported. Table names are quoted as SQL identifiers, so any name is read safely.
+An import is two passes over the SQLite file, streamed row by row (nothing holds the release):
+
+1. **Plan**, opening no ``.d3`` file: every row's dataset, trial number, id, hyperparameters
+   (those of the study's search space, ``manifests/search_spaces.json``, validated by
+   :func:`~jumpstart_zoo.train.hyperparameters.validate`; other columns such as
+   ``target_return`` kept as they are) and score are checked, every id already in the zoo is
+   classified, and the file of every row still to convert is checked to exist inside the files
+   folder. Without ``skip_bad`` a bad row stops the import here, before anything is
+   published; an id the zoo holds from anything but this release row raises ``PolicyExists``
+   here unless ``overwrite``.
+2. **Convert and publish in batches**: every ``batch_size`` converted rows are published as one
+   manifest commit (:func:`~jumpstart_zoo.registry.publish.publish_runs`) and their temporary
+   run folders deleted, so memory and temporary disk are bounded by one batch, not the release.
+   A row whose ``.d3`` file fails (unreadable, hostile, weights that do not fit) stops the import
+   without ``skip_bad``: the batches before it stay published.
+
+**Resume**: ids are deterministic, so a rerun of an interrupted (killed, failed) import skips
+every row the zoo already holds *from that same release row* without its ``.d3`` file (not
+opened, not even needed: :attr:`ImportReport.already_imported`), and duplicates nothing.
+"The same release row" is checked from the manifest (protocol :data:`RELEASE_PROTOCOL_ID`,
+``return_mean`` equal to the row's score, the same hyperparameters) and then from the policy's
+provenance, verified against the manifest's sha256 (``imported_from``: the same database file
+name, table, rowid and ``file_path``). Any other id already in the zoo raises ``PolicyExists``
+before anything is published, unless ``overwrite``.
+
+With ``skip_bad=True`` bad rows (unreadable or hostile ``.d3`` files, hyperparameters that do
+not validate, unknown datasets, ...) are reported and the rest imported. Table names are quoted
+as SQL identifiers, so any name is read safely.
 """
 
 from __future__ import annotations
 
-import math
+import json
 import re
+import shutil
 import sqlite3
 import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
-from .. import catalog, search_spaces
-from ..artifacts.files import write_run
-from ..artifacts.provenance import make_config, make_provenance
-from ..backends import backend_for
-from ..datasets.convert import action_space_doc
-from ..errors import JumpStartZooError, ReleaseImportError, UnsafePickleError
+from ..errors import JumpStartZooError, PolicyExists, ReleaseImportError, UnsafePickleError
 from ..ids import ALGORITHMS
-from ..preprocessing import STUDY_ATARI_SIZE, STUDY_ATARI_STACK, Study, study_recipe
-from ..registry.publish import prepare_run, publish_runs
-from ..train.hyperparameters import validate
+from ..registry.publish import PreparedRun, prepare_run, publish_runs
+from ..registry.registry import Registry
+from .convert_row import (
+    REFERENCES_GROUP,
+    RELEASE_PROTOCOL_ID,
+    REQUIRED_COLUMNS,
+    STUDY_EVAL_EPISODES,
+    Converter,
+    ReferencesProvider,
+    RowPlan,
+    check_file,
+    convert_row,
+    find_references_provider,
+    plan_row,
+)
 
-__all__ = ["RELEASE_PROTOCOL_ID", "REFERENCES_GROUP", "STUDY_EVAL_EPISODES", "ImportReport",
-           "table_algorithm", "quote_identifier", "find_references_provider", "import_release"]
+__all__ = ["RELEASE_PROTOCOL_ID", "REFERENCES_GROUP", "STUDY_EVAL_EPISODES", "DEFAULT_BATCH_SIZE",
+           "ImportReport", "table_algorithm", "quote_identifier", "find_references_provider",
+           "import_release"]
 
-#: Protocol id recorded for scores taken from the release (not re-evaluated here).
-RELEASE_PROTOCOL_ID = "jumpstart-release-db"
-#: Entry-point group of references providers: ``provider(dataset) -> {"r_random", "r_expert", ...}``.
-REFERENCES_GROUP = "jumpstart_zoo.references"
-#: Episodes behind each release score (the study's evaluation: the first 100 to finish).
-STUDY_EVAL_EPISODES = 100
-ReferencesProvider = Callable[[str], Mapping[str, Any]]
-_REQUIRED = ("environment", "score", "file_path")
+#: Converted rows per manifest commit.
+DEFAULT_BATCH_SIZE = 256
 _TABLE_ALIASES = {"decisiontransformer": "dt", "vqbet": "vqbet", "diffusionpolicy": "diffusion"}
 
 
@@ -76,95 +99,25 @@ class ImportReport:
     """What an import did.
 
     Attributes:
-        imported: published policy ids.
+        imported: policy ids published by this import (release order).
+        already_imported: ids skipped because the zoo already holds them from the same
+            release row (an earlier, interrupted or complete, import); their ``.d3`` files
+            were not read.
         skipped: ``(table, rowid, reason)`` of rows not imported (``skip_bad=True`` only).
         ignored_tables: tables that are not algorithm tables.
         normalized: ``{dataset: references used}`` for datasets whose rows got a normalized score.
         unnormalized: ``{dataset: why}`` for datasets whose rows keep only the raw reported
             return (``normalized_score`` null), e.g. the dataset is not available locally.
+        commits: manifest commits made (one per published batch).
     """
 
     imported: list[str] = field(default_factory=list)
+    already_imported: list[str] = field(default_factory=list)
     skipped: list[tuple[str, int, str]] = field(default_factory=list)
     ignored_tables: list[str] = field(default_factory=list)
     normalized: dict[str, str] = field(default_factory=dict)
     unnormalized: dict[str, str] = field(default_factory=dict)
-
-
-def find_references_provider(name: str | None = None) -> ReferencesProvider | None:
-    """The installed references provider (``name`` or the first of :data:`REFERENCES_GROUP`)."""
-    for ep in entry_points(group=REFERENCES_GROUP):
-        if name is None or ep.name == name:
-            return ep.load()
-    return None
-
-
-def _references(provider: ReferencesProvider | str, dataset: str,
-                cache: dict[str, dict[str, Any] | str]) -> dict[str, Any] | str:
-    """A dataset's references (``r_random``, ``r_expert``, ...) or why there are none; cached.
-
-    ``provider`` is the references provider, or the reason there is none.
-
-    Any failure of the provider (not local: FileNotFoundError; an env that cannot be rebuilt)
-    becomes the reason: the raw return is imported regardless, unnormalized.
-    """
-    if dataset in cache:
-        return cache[dataset]
-    out: dict[str, Any] | str
-    if isinstance(provider, str):
-        out = provider
-    else:
-        try:
-            got = dict(provider(dataset))
-            lo, hi = got.get("r_random"), got.get("r_expert")
-            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                       for v in (lo, hi)):
-                out = f"the references provider returned r_random={lo!r}, r_expert={hi!r}"
-            elif hi == lo:
-                out = f"degenerate references: r_random = r_expert = {lo!r}"
-            else:
-                out = got
-        except Exception as exc:  # not local, env not rebuildable, ...: keep the raw return
-            reason = str(exc) if isinstance(exc, JumpStartZooError) else f"{type(exc).__name__}: {exc}"
-            out = f"references unavailable: {reason}"
-    cache[dataset] = out
-    return out
-
-
-def _evaluation(reported: float, refs: dict[str, Any] | str, source: str) -> dict[str, Any]:
-    """The provenance ``evaluation`` block of an imported row.
-
-    ``reported_return``/``return_mean``: the release's raw ``score`` (undiscounted return, mean
-    of the study's 100 episodes); ``normalized_score`` from ``refs`` or None (then
-    ``normalized_score_missing`` says why).
-    """
-    ev: dict[str, Any] = {"protocol_id": RELEASE_PROTOCOL_ID, "reported_return": reported,
-                          "return_mean": reported, "n_episodes": STUDY_EVAL_EPISODES,
-                          "source": source, "normalized_score": None}
-    if isinstance(refs, str):
-        ev["normalized_score_missing"] = refs
-        return ev
-    lo, hi = float(refs["r_random"]), float(refs["r_expert"])
-    ev.update(normalized_score=(reported - lo) / (hi - lo), r_random=lo, r_expert=hi,
-              references={k: refs[k] for k in ("protocol_id", "dataset_sha256", "env_id",
-                                                 "max_episode_steps", "method") if k in refs})
-    return ev
-
-
-def _check_observation_shape(recipe: Study, shape: tuple[int, ...]) -> None:
-    """Refuse a checkpoint whose input shape cannot come out of the study recipe of its domain.
-
-    Raises:
-        ReleaseImportError: names the shape and the one the recipe produces.
-    """
-    if recipe.domain == "Atari":
-        want = (STUDY_ATARI_STACK, STUDY_ATARI_SIZE, STUDY_ATARI_SIZE)
-        if tuple(shape) != want:
-            raise ReleaseImportError(f"observation shape {tuple(shape)} does not fit the study's "
-                                     f"Atari frames {want}")
-    elif len(shape) != 1:
-        raise ReleaseImportError(f"observation shape {tuple(shape)} does not fit the study's "
-                                 f"{recipe.domain} observations (a vector)")
+    commits: int = 0
 
 
 def table_algorithm(table: str) -> str | None:
@@ -174,70 +127,43 @@ def table_algorithm(table: str) -> str | None:
     return key if key in ALGORITHMS else None
 
 
-def _action_space(entry: catalog.DatasetEntry, algo: Any, cache: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """The action-space document of a dataset's env (Box bounds need the real env)."""
-    if entry.action_space == "discrete":
-        return {"type": "discrete", "n": int(algo.impl.action_size)}
-    if entry.env_id not in cache:
-        import gymnasium as gym
-
-        from ..env_packages import register_env_packages
-
-        register_env_packages()
-        try:
-            env = gym.make(entry.env_id)
-        except Exception as exc:
-            raise ReleaseImportError(f"cannot build env {entry.env_id} of {entry.dataset} to "
-                                     f"read its action bounds: {exc}") from None
-        cache[entry.env_id] = action_space_doc(env.action_space)
-        env.close()
-    return cache[entry.env_id]
-
-
 def quote_identifier(name: str) -> str:
     """``name`` as an SQLite identifier: in double quotes, inner double quotes doubled."""
     return '"' + name.replace('"', '""') + '"'
 
 
-def _hyperparameters(row: sqlite3.Row, algorithm: str, action_kind: str) -> dict[str, Any]:
-    """The row's hyperparameter columns; those of the study's search space validated.
+class _Release:
+    """The release's SQLite file, open read-only: its algorithm tables, rows streamed."""
 
-    Raises:
-        HyperparameterError: a search-space value of the wrong type or out of range.
-        UnknownAlgorithm: the study has no search space for this algorithm and action kind.
-        ReleaseImportError: a column holds a BLOB (not a JSON value).
-    """
-    raw = {k: row[k] for k in row.keys() if k not in (*_REQUIRED, "rowid") and row[k] is not None}
-    for k, v in raw.items():
-        if not isinstance(v, (int, float, str)):
-            raise ReleaseImportError(f"column {k!r} holds a {type(v).__name__}, not a number "
-                                     "or text")
-    space = {p["name"] for p in search_spaces.params(algorithm, action_kind)}
-    clean = validate(algorithm, action_kind, {k: v for k, v in raw.items() if k in space})
-    return {k: clean.get(k, v) for k, v in raw.items()}
-
-
-def _read_tables(db: Path) -> tuple[list[tuple[str, str, sqlite3.Row]], list[str]]:
-    """``(rows as (table, algorithm, row), ignored tables)`` of the release, rowid order.
-
-    Raises:
-        ReleaseImportError: not an SQLite file, a table without a required column, two tables
-            of one algorithm, or a table SQLite cannot read.
-    """
-    work: list[tuple[str, str, sqlite3.Row]] = []
-    ignored: list[str] = []
-    owner: dict[str, str] = {}
-    try:
-        con = sqlite3.connect(db.resolve().as_uri() + "?mode=ro", uri=True)
-    except sqlite3.Error as exc:
-        raise ReleaseImportError(f"{db} cannot be opened as an SQLite database: {exc}") from None
-    try:
-        con.row_factory = sqlite3.Row
+    def __init__(self, db: Path):
+        self.db = db
         try:
-            tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")]
+            self.con = sqlite3.connect(db.resolve().as_uri() + "?mode=ro", uri=True)
+        except sqlite3.Error as exc:
+            raise ReleaseImportError(f"{db} cannot be opened as an SQLite database: {exc}") from None
+        self.con.row_factory = sqlite3.Row
+        try:
+            self.tables, self.ignored = self._tables()
+        except BaseException:
+            self.con.close()
+            raise
+
+    def _tables(self) -> tuple[list[tuple[str, str]], list[str]]:
+        """``([(table, algorithm)], ignored tables)``, checked.
+
+        Raises:
+            ReleaseImportError: not an SQLite file, a table without a required column, two
+                tables of one algorithm, or a table SQLite cannot read.
+        """
+        try:
+            names = [r[0] for r in self.con.execute(
+                "SELECT name FROM sqlite_master WHERE type='table'")]
         except sqlite3.DatabaseError as exc:
-            raise ReleaseImportError(f"{db} is not an SQLite database: {exc}") from None
-        for table in sorted(tables):
+            raise ReleaseImportError(f"{self.db} is not an SQLite database: {exc}") from None
+        tables: list[tuple[str, str]] = []
+        ignored: list[str] = []
+        owner: dict[str, str] = {}
+        for table in sorted(names):
             algorithm = table_algorithm(table)
             if algorithm is None:
                 ignored.append(table)
@@ -247,19 +173,129 @@ def _read_tables(db: Path) -> tuple[list[tuple[str, str, sqlite3.Row]], list[str
                                          f"algorithm {algorithm}; a release has one table each")
             owner[algorithm] = table
             try:
-                cols = [r[0] for r in con.execute("SELECT name FROM pragma_table_info(?)", (table,))]
-                missing = [c for c in _REQUIRED if c not in cols]
-                if missing:
-                    raise ReleaseImportError(
-                        f"table {table} lacks column(s) {missing}; a release table has "
-                        f"{list(_REQUIRED)} plus one column per hyperparameter")
-                query = f"SELECT rowid, * FROM {quote_identifier(table)} ORDER BY rowid"
-                work += [(table, algorithm, row) for row in con.execute(query)]
+                cols = [r[0] for r in self.con.execute(
+                    "SELECT name FROM pragma_table_info(?)", (table,))]
             except sqlite3.Error as exc:
-                raise ReleaseImportError(f"table {table!r} of {db} cannot be read: {exc}") from None
-    finally:
-        con.close()
-    return work, ignored
+                raise ReleaseImportError(f"table {table!r} of {self.db} cannot be read: "
+                                         f"{exc}") from None
+            missing = [c for c in REQUIRED_COLUMNS if c not in cols]
+            if missing:
+                raise ReleaseImportError(
+                    f"table {table} lacks column(s) {missing}; a release table has "
+                    f"{list(REQUIRED_COLUMNS)} plus one column per hyperparameter")
+            tables.append((table, algorithm))
+        return tables, ignored
+
+    def rows(self) -> Iterator[tuple[str, str, sqlite3.Row]]:
+        """``(table, algorithm, row)`` of every algorithm table, ``rowid`` order, streamed.
+
+        Raises:
+            ReleaseImportError: SQLite fails to read a table (a corrupt page, ...).
+        """
+        for table, algorithm in self.tables:
+            query = f"SELECT rowid, * FROM {quote_identifier(table)} ORDER BY rowid"
+            try:
+                cursor = self.con.execute(query)
+                while True:
+                    row = cursor.fetchone()
+                    if row is None:
+                        break
+                    yield table, algorithm, row
+            except sqlite3.Error as exc:
+                raise ReleaseImportError(f"table {table!r} of {self.db} cannot be read: "
+                                         f"{exc}") from None
+
+    def close(self) -> None:
+        self.con.close()
+
+
+def _row_error(exc: Exception, table: str, rowid: Any) -> Exception:
+    """The error a bad row raises without ``skip_bad``.
+
+    Hostile pickles as they are, the rest as a ReleaseImportError naming the table and rowid.
+    """
+    if isinstance(exc, UnsafePickleError):
+        return exc
+    return ReleaseImportError(f"table {table}, rowid {rowid}: {_reason(exc)}")
+
+
+def _reason(exc: Exception) -> str:
+    return str(exc) if isinstance(exc, JumpStartZooError) else f"{type(exc).__name__}: {exc}"
+
+
+class _Zoo:
+    """The target zoo's ids, read once, and whether one came from a given release row."""
+
+    def __init__(self, zoo: str | Path | None, db_name: str):
+        self.registry = Registry(zoo)
+        self.db_name = db_name
+        table = self.registry.manifest()
+        cols = table.select(["policy_id", "status", "protocol_id", "return_mean",
+                             "hyperparameters"]).to_pydict()
+        self.rows: dict[str, tuple[Any, ...]] = {
+            pid: (status, proto, ret, hps) for pid, status, proto, ret, hps in zip(
+                cols["policy_id"], cols["status"], cols["protocol_id"], cols["return_mean"],
+                cols["hyperparameters"], strict=True)}
+
+    def from_row(self, plan: RowPlan) -> bool:
+        """Whether the zoo's ``plan.policy_id`` was imported from this very release row.
+
+        First from the manifest (published, protocol, score, hyperparameters), then from the
+        policy's provenance, read and verified against the manifest's sha256: its
+        ``imported_from`` must name the same database file, table, rowid and ``file_path``.
+
+        Raises:
+            IntegrityError, ArtifactError: the zoo's copy of that policy is damaged.
+        """
+        status, proto, ret, hps = self.rows[plan.policy_id]
+        if status != "published" or proto != RELEASE_PROTOCOL_ID or ret != plan.score:
+            return False
+        try:
+            if json.loads(hps) != json.loads(json.dumps(plan.hyperparameters)):
+                return False
+        except (TypeError, ValueError):
+            return False
+        extra = self.registry.info(plan.policy_id).provenance.get("extra") or {}
+        src = extra.get("imported_from") if isinstance(extra, dict) else None
+        want = {"db": self.db_name, "table": plan.table, "rowid": plan.rowid,
+                "file_path": plan.file_path}
+        return isinstance(src, dict) and {k: src.get(k) for k in want} == want
+
+
+def _plan(release: _Release, files: Path, zoo: _Zoo, *, skip_bad: bool, overwrite: bool,
+          resume: bool) -> tuple[int, set[str]]:
+    """Pass 1: ``(rows in the release, ids already imported from their own row)``.
+
+    Raises:
+        ReleaseImportError, UnsafePickleError: a bad row (without ``skip_bad``).
+        PolicyExists: an id the zoo holds from something else (without ``overwrite``).
+    """
+    counter: dict[tuple[str, str], int] = {}
+    done: set[str] = set()
+    n = 0
+    for table, algorithm, row in release.rows():
+        n += 1
+        try:
+            plan = plan_row(table, algorithm, row, files, counter)
+        except Exception as exc:  # a hostile row must not take the others down
+            if skip_bad:
+                continue
+            raise _row_error(exc, table, row["rowid"]) from exc
+        if plan.policy_id in zoo.rows:
+            if resume and zoo.from_row(plan):
+                done.add(plan.policy_id)
+                continue
+            if not overwrite:
+                raise PolicyExists(plan.policy_id, zoo.registry.url,
+                                   f"the zoo's row was not imported from {release.db.name}, "
+                                   f"table {table}, rowid {plan.rowid}: pass overwrite=True "
+                                   "(CLI: --overwrite) to replace it")
+        try:
+            check_file(plan, files)
+        except Exception as exc:
+            if not skip_bad:
+                raise _row_error(exc, table, row["rowid"]) from exc
+    return n, done
 
 
 def import_release(
@@ -272,20 +308,29 @@ def import_release(
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
     normalize: bool = True,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    resume: bool = True,
+    on_commit: Callable[[ImportReport], None] | None = None,
 ) -> ImportReport:
-    """Convert every row of the release into a published policy.
+    """Convert every row of the release into a published policy, a batch per manifest commit.
 
     Args:
         db_path: the release's SQLite file.
         files_dir: folder the ``file_path`` column is relative to.
         zoo: target local zoo.
-        skip_bad: import good rows and report bad ones (default: any bad row aborts, nothing
-            is published).
+        skip_bad: import good rows and report bad ones (default: a bad row aborts; one found
+            before any ``.d3`` file is read aborts before anything is published).
         dt_target_return: target return for DT rows without a ``target_return`` column.
-        overwrite: replace already-published ids.
-        progress: called as ``progress(done, total)`` after each row.
+        overwrite: replace already-published ids that did not come from their release row.
+        progress: called as ``progress(done, total)`` after each row (after its batch's commit
+            when it completed one).
         normalize: compute normalized scores from the references provider (False: raw
             returns only, every dataset listed in ``unnormalized``).
+        batch_size: converted rows per manifest commit (≥ 1); at most this many run folders
+            are held in the temporary folder at once.
+        resume: skip rows the zoo already holds from the same release row (False: convert
+            them again; their ids then need ``overwrite``).
+        on_commit: called with the report so far after each batch's commit.
 
     Raises:
         ReleaseImportError: not an SQLite release, a table lacks a required column, two tables
@@ -293,85 +338,33 @@ def import_release(
             converting it (a hyperparameter that does not validate, a non-finite score, an
             unreadable ``.d3`` file, ...) becomes this error, naming the table and rowid.
         UnsafePickleError: a ``.d3`` file references code (without ``skip_bad``).
+        PolicyExists: an id the zoo holds from something else than its release row
+            (without ``overwrite``); raised before anything is published.
     """
-    from .safe_d3 import load_d3_algo
-
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ReleaseImportError(f"batch_size must be a whole number ≥ 1, not {batch_size!r}")
     db = Path(db_path)
     files = Path(files_dir).resolve()
     if not db.is_file():
         raise ReleaseImportError(f"{db} does not exist")
-    report = ImportReport()
-    work, report.ignored_tables = _read_tables(db)
-
-    trial_counter: dict[tuple[str, str], int] = {}
-    env_cache: dict[str, dict[str, Any]] = {}
-    refs_cache: dict[str, dict[str, Any] | str] = {}
-    provider: ReferencesProvider | str = "not normalized (normalize=False)"
-    if normalize:
-        provider = find_references_provider() or (
-            f"no references provider installed (entry point group {REFERENCES_GROUP})")
-    prepared = []
-    used: set[str] = set()
-    with tempfile.TemporaryDirectory(prefix="jumpstart-import-") as tmp:
-        for done, (table, algorithm, row) in enumerate(work, 1):
-            try:
-                entry = catalog.get(str(row["environment"]))
-                key = (table, entry.dataset)
-                trial = trial_counter.get(key, 0)
-                trial_counter[key] = trial + 1
-                hps = _hyperparameters(row, algorithm, entry.action_space)
-                score = row["score"]
-                if isinstance(score, bool) or not isinstance(score, (int, float)) \
-                        or not math.isfinite(score):
-                    raise ReleaseImportError(f"score {score!r} is not a finite number")
-                d3 = (files / str(row["file_path"])).resolve()
-                if not d3.is_relative_to(files):
-                    raise ReleaseImportError(f"file_path {row['file_path']!r} leaves {files}")
-                if not d3.is_file():
-                    raise ReleaseImportError(f"file {d3} does not exist")
-                algo, version = load_d3_algo(d3)
-                inference = {}
-                if algorithm == "dt":
-                    target = hps.get("target_return", dt_target_return)
-                    if target is None:
-                        raise ReleaseImportError("a DT row needs a target_return column or "
-                                                 "--dt-target-return")
-                    inference["target_return"] = float(target)
-                backend = backend_for(algorithm)
-                exported = backend.export(algo, algorithm=algorithm,
-                                          action_space=_action_space(entry, algo, env_cache),
-                                          inference=inference)
-                recipe = study_recipe(entry.domain)
-                _check_observation_shape(recipe, tuple(exported.observation_shape))
-                refs = _references(provider, entry.dataset, refs_cache)
-                provenance = make_provenance(
-                    entry.dataset, dataset_sha256=None, env_spec=None, eval_env_spec=None,
-                    seed=None, trial=trial,
-                    evaluation=_evaluation(float(score), refs,
-                                           f"{db.name}:{table}:rowid={row['rowid']}"),
-                    extra={"imported_from": {"db": db.name, "table": table, "rowid": row["rowid"],
-                                             "file_path": str(row["file_path"]),
-                                             "d3rlpy_version": version}})
-                config = make_config(algorithm, backend.name, exported, hps,
-                                     preprocessing=recipe.to_config())
-                run_dir = write_run(Path(tmp) / f"{len(prepared)}", exported.tensors, config,
-                                    provenance)
-                prepared.append(prepare_run(run_dir, verify=False))
-                used.add(entry.dataset)
-            except Exception as exc:  # a hostile row must not take the others down
-                reason = str(exc) if isinstance(exc, JumpStartZooError) \
-                    else f"{type(exc).__name__}: {exc}"
-                if not skip_bad:
-                    if isinstance(exc, UnsafePickleError):
-                        raise
-                    raise ReleaseImportError(f"table {table}, rowid {row['rowid']}: "
-                                             f"{reason}") from exc
-                report.skipped.append((table, int(row["rowid"]), reason))
-            if progress:
-                progress(done, len(work))
-        report.imported = publish_runs(prepared, zoo, overwrite=overwrite)
+    release = _Release(db)
+    try:
+        report = ImportReport(ignored_tables=list(release.ignored))
+        target = _Zoo(zoo, db.name)
+        total, done_ids = _plan(release, files, target, skip_bad=skip_bad, overwrite=overwrite,
+                                resume=resume)
+        provider: ReferencesProvider | str = "not normalized (normalize=False)"
+        if normalize:
+            provider = find_references_provider() or (
+                f"no references provider installed (entry point group {REFERENCES_GROUP})")
+        conv = Converter(db_name=db.name, provider=provider, dt_target_return=dt_target_return)
+        used = _convert_and_publish(release, files, zoo, conv, done_ids, report, total,
+                                    skip_bad=skip_bad, overwrite=overwrite, batch_size=batch_size,
+                                    progress=progress, on_commit=on_commit)
+    finally:
+        release.close()
     for dataset in sorted(used):
-        refs = refs_cache[dataset]
+        refs = conv.refs(dataset)
         if isinstance(refs, str):
             report.unnormalized[dataset] = refs
         else:
@@ -379,3 +372,50 @@ def import_release(
                                           f"r_expert={refs['r_expert']:.6g} (protocol "
                                           f"{refs.get('protocol_id', '?')})")
     return report
+
+
+def _convert_and_publish(release: _Release, files: Path, zoo: str | Path | None, conv: Converter,
+                         done_ids: set[str], report: ImportReport, total: int, *, skip_bad: bool,
+                         overwrite: bool, batch_size: int,
+                         progress: Callable[[int, int], None] | None,
+                         on_commit: Callable[[ImportReport], None] | None) -> set[str]:
+    """Pass 2: convert the rows not yet imported, publishing every ``batch_size``.
+
+    Returns the datasets of the converted rows.
+    """
+    counter: dict[tuple[str, str], int] = {}
+    used: set[str] = set()
+    batch: list[PreparedRun] = []
+
+    def flush() -> None:
+        try:
+            report.imported += publish_runs(batch, zoo, overwrite=overwrite)
+            report.commits += 1
+        finally:
+            for run in batch:
+                shutil.rmtree(run.source, ignore_errors=True)
+            batch.clear()
+        if on_commit:
+            on_commit(report)
+
+    with tempfile.TemporaryDirectory(prefix="jumpstart-import-") as tmp:
+        for done, (table, algorithm, row) in enumerate(release.rows(), 1):
+            try:
+                plan = plan_row(table, algorithm, row, files, counter)
+                if plan.policy_id in done_ids:
+                    report.already_imported.append(plan.policy_id)
+                else:
+                    run_dir = convert_row(plan, conv, files, Path(tmp) / str(done))
+                    batch.append(prepare_run(run_dir, verify=False))
+                    used.add(plan.entry.dataset)
+            except Exception as exc:  # a hostile row must not take the others down
+                if not skip_bad:
+                    raise _row_error(exc, table, row["rowid"]) from exc
+                report.skipped.append((table, int(row["rowid"]), _reason(exc)))
+            if len(batch) >= batch_size:
+                flush()
+            if progress:
+                progress(done, total)
+        if batch:
+            flush()
+    return used
