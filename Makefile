@@ -18,15 +18,16 @@ DEMO_ID := bc/demo-invertedpendulum-expert/p95
 DEMO_HOME = $${JUMPSTART_ZOO_HOME:-$$HOME/.cache/jumpstart_zoo}
 DEMO_LOG = $(DEMO_HOME)/audit/demo-bc-p95.mcap
 
-demo: $(STAMP)
+demo: $(STAMP) system
 	$(BIN)/jumpstart-zoo demo
 	$(BIN)/jumpstart-zoo analyze leaderboard --zoo $(DEMO_HOME)/zoo --by action_space --plot $(DEMO_HOME)/leaderboard.png
 	$(BIN)/jumpstart-zoo baseline $(DEMO_ID)
-	$(BIN)/jumpstart-eval run $(DEMO_ID) --episodes 20 --mcap $(DEMO_LOG) --record
+	$(BIN)/jumpstart-eval run $(DEMO_ID) --episodes 20 --mcap $(DEMO_LOG) --record \
+	  --video $(DEMO_HOME)/zoo/videos/$(DEMO_ID) --video-episodes 1
 	$(BIN)/jumpstart-eval audit $(DEMO_LOG) --replay
 	$(BIN)/jumpstart-eval run bc/demo-pointmaze-umaze/best --record
 
-# Debian packages the tests need (PostgreSQL, Chromium), installed only when missing.
+# Debian packages the tests and the demo need (PostgreSQL, Chromium, OSMesa), installed only when missing.
 system:
 	bash scripts/system_packages.sh
 

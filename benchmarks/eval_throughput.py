@@ -3,7 +3,8 @@
 (a) raw env stepping with random actions, one env — the limit;
 (b) the sequential per-step ``predict`` loop of d3rlpy's evaluator / the study's code;
 (c) our runner (``eval_harness.runner.run_episodes``, batched ``act`` over ``num_envs``),
-    without and with the MCAP audit log.
+    without and with the MCAP audit log: the default log (``/steps`` chunks + the per-step
+    Foxglove channels) and the ``--mcap-lite`` log (``/steps`` chunks only).
 
 All three are timed from the first reset to the last step; building the envs is not timed
 (PointMaze compiles its maze XML: about 0.1 s per env).
@@ -127,11 +128,12 @@ def _sequential(env_id: str, algo, episodes: int) -> tuple[float, int]:
     return time.perf_counter() - t0, steps
 
 
-def _ours(env_id: str, policy, episodes: int, num_envs: int, mcap: Path | None) -> tuple[float, int]:
+def _ours(env_id: str, policy, episodes: int, num_envs: int, mcap: Path | None,
+          lite: bool = False) -> tuple[float, int]:
     from eval_harness.mcap_log import McapLogger
     from eval_harness.runner import run_episodes
 
-    sink = McapLogger(mcap, {"policy_id": policy.policy_id}, {}) if mcap else None
+    sink = McapLogger(mcap, {"policy_id": policy.policy_id}, {}, lite=lite) if mcap else None
     stats = run_episodes(lambda b, r: policy.act(b, rewards=r), policy.reset, lambda: _make(env_id),
                          _recipe(env_id), episodes=episodes, seed=0, num_envs=num_envs, sink=sink)
     t0 = time.perf_counter()
@@ -172,7 +174,14 @@ def main() -> None:
                 w0, s0 = median(lambda: _ours(env_id, policy, args.episodes, n, None))
                 w1, s1 = median(lambda: _ours(env_id, policy, args.episodes, n,
                                               Path(tmp) / f"{env_id}-{n}.mcap"))
-                assert s0 == s1 == steps, (s0, s1, steps)
+                w2, s2 = median(lambda: _ours(env_id, policy, args.episodes, n,
+                                              Path(tmp) / f"{env_id}-{n}-lite.mcap", lite=True))
+                assert s0 == s1 == s2 == steps, (s0, s1, s2, steps)
+                row[f"ours_{n}_mcap_lite_steps_per_s"] = s2 / w2
+                row[f"mcap_lite_{n}_overhead"] = w2 / w0 - 1
+                for kind in ("", "-lite"):
+                    row[f"mcap{kind}_{n}_bytes_per_step"] = (
+                        (Path(tmp) / f"{env_id}-{n}{kind}.mcap").stat().st_size / steps)
                 row[f"ours_{n}_steps_per_s"] = s0 / w0
                 row[f"ours_{n}_mcap_steps_per_s"] = s1 / w1
                 row[f"ours_{n}_vs_raw"] = (s0 / w0) / row["raw_steps_per_s"]

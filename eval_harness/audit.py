@@ -380,7 +380,7 @@ def _replay(log: LoggedRun, zoo: Any, path: str, allow_long: bool = False) -> li
             # an empty references cache: the references are recomputed, never read back
             result = evaluate(pid, protocol, zoo=zoo, mcap_path=Path(tmp) / "replay.mcap",
                               references_cache=Path(tmp) / "references.json", progress=False,
-                              base_seed=log.result.get("base_seed"))
+                              base_seed=log.result.get("base_seed"), mcap_lite=True)
         except IntegrityError as exc:
             return problems + [f"file {Path(exc.path).name} was modified since publication: {exc}"]
         again = read_log(str(result.mcap_path))

@@ -103,11 +103,19 @@ def run_cmd(
     mcap: Annotated[Path | None, typer.Option("--mcap", help="Write the audit log here.")] = None,
     record: Annotated[bool, typer.Option("--record", help="Store the result in the zoo.")] = False,
     device: DeviceOpt = "cpu",
+    video: Annotated[Path | None, typer.Option("--video", help="Render the first episodes of "
+                     "this run to OUT_DIR/episode-<k>.mp4 (and to the log's /camera).")] = None,
+    video_episodes: Annotated[int | None, typer.Option("--video-episodes", help="How many "
+                              "episodes --video records (default 3, at most --episodes).")] = None,
+    mcap_lite: Annotated[bool, typer.Option("--mcap-lite", help="Only the audit channels in the "
+                         "log (no per-step Foxglove channels, no frames).")] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Evaluate one policy (default protocol: 100 episodes, seed 0, the dataset's env).
 
     Example: jumpstart-eval run bc/demo-invertedpendulum-expert/seed-0 --episodes 100 --mcap bc.mcap
+
+    Example: jumpstart-eval run ID --video videos/ --video-episodes 3 --mcap run.mcap
     """
     from jumpstart_zoo.devices import resolve_device
 
@@ -119,7 +127,19 @@ def run_cmd(
     record_root = _record_root(zoo) if record else None  # refused before anything runs
     if mcap is not None:
         _check_log_path(mcap)
-    result = evaluate(policy_id, proto, zoo=zoo, mcap_path=mcap, device=device)
+    if video is not None:
+        from .video import DEFAULT_VIDEO_EPISODES, check_video_request, configure_gl
+
+        video_episodes = (min(DEFAULT_VIDEO_EPISODES, proto.episodes) if video_episodes is None
+                          else video_episodes)
+        check_video_request(video, video_episodes, proto.episodes)  # refused before anything runs
+        configure_gl()  # MUJOCO_GL before MuJoCo's renderer is first made
+    elif video_episodes is not None:
+        from .errors import VideoError
+
+        raise VideoError("--video-episodes", video_episodes, "to be given with --video OUT_DIR")
+    result = evaluate(policy_id, proto, zoo=zoo, mcap_path=mcap, device=device, video_dir=video,
+                      video_episodes=video_episodes, mcap_lite=mcap_lite)
     if record_root is not None:
         record_result(result, record_root)
     if as_json:
@@ -143,6 +163,8 @@ def run_cmd(
                   f"({result.steps_per_s:.0f} steps/s)")
     if mcap:
         console.print(f"  audit log: {escape(str(mcap))}")
+    for path in result.videos:
+        console.print(f"  video: {escape(path)}")
 
 
 @app.command("audit")

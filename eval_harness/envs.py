@@ -256,8 +256,11 @@ def _registered_id(stored: dict[str, Any], entry: catalog.DatasetEntry,
     return others[-1], entries
 
 
-def make_env_fn(info: EnvInfo) -> Callable[[], Any]:
+def make_env_fn(info: EnvInfo, render_mode: str | None = None) -> Callable[[], Any]:
     """A zero-argument factory building the env of :attr:`EnvInfo.spec_json`.
+
+    ``render_mode="rgb_array"`` builds it able to render frames (video); rendering reads the
+    simulator's state and never changes it.
 
     The document is checked again and built from the local registry
     (:func:`~eval_harness.spec_allowlist.build_env`), so no string in it can choose code.
@@ -267,6 +270,6 @@ def make_env_fn(info: EnvInfo) -> Callable[[], Any]:
 
     def make() -> Any:
         register_env_packages()
-        return build_env(doc, domain)
+        return build_env(doc, domain, render_mode)
 
     return make

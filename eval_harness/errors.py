@@ -6,7 +6,8 @@ from typing import Any
 
 from jumpstart_zoo.errors import JumpStartZooError
 
-__all__ = ["ProtocolError", "EnvMismatchError", "UnsafeEnvSpecError", "AuditError", "McapFormatError"]
+__all__ = ["ProtocolError", "EnvMismatchError", "UnsafeEnvSpecError", "AuditError", "McapFormatError",
+           "VideoError"]
 
 
 class ProtocolError(JumpStartZooError, ValueError):
@@ -64,3 +65,21 @@ class AuditError(JumpStartZooError, ValueError):
         self.problems = problems
         shown = "; ".join(problems[:5]) + (f"; ... {len(problems) - 5} more" if len(problems) > 5 else "")
         super().__init__(f"audit of {path} failed: {shown}")
+
+
+class VideoError(JumpStartZooError, ValueError):
+    """A ``--video`` request that cannot be met (bad option value, output folder, GL back-end).
+
+    Attributes:
+        option: the option or setting at fault (``--video-episodes``, ``--video``, ``MUJOCO_GL``).
+        value: the value given.
+        expected: what is valid there.
+    """
+
+    def __init__(self, option: str, value: Any, expected: str):
+        self.option = option
+        self.value = value
+        self.expected = expected
+        shown = repr(value) if not isinstance(value, str) else f"'{value}'"
+        shown = shown if len(shown) <= 120 else shown[:117] + "..."
+        super().__init__(f"{option} {shown} is invalid; expected {expected}")

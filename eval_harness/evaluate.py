@@ -71,6 +71,7 @@ class EvalResult:
             complete (not counted).
         base_seed: the base seed used (the protocol's, or the one drawn for ``seed: null``).
         spec_fills: spec fields the collection recipe filled (:attr:`EnvInfo.spec_fills`).
+        videos: the MP4s recorded (``video_dir``), by episode; not part of the audited claim.
     """
 
     policy_id: str | None
@@ -102,6 +103,7 @@ class EvalResult:
     discarded_episodes: list[int] = field(default_factory=list)
     base_seed: int = 0
     spec_fills: list[dict[str, Any]] = field(default_factory=list)
+    videos: list[str] = field(default_factory=list)
 
     @property
     def protocol_id(self) -> str:
@@ -197,7 +199,9 @@ def _resolve(policy_or_id: Policy | str, zoo: Any, dataset: str | None,
 def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zoo: Any = None,
              mcap_path: str | Path | None = None, dataset: str | None = None,
              references_cache: str | Path | None = None, progress: bool = True,
-             base_seed: int | None = None, device: str | None = "cpu") -> EvalResult:
+             base_seed: int | None = None, device: str | None = "cpu",
+             video_dir: str | Path | None = None, video_episodes: int | None = None,
+             mcap_lite: bool = False) -> EvalResult:
     """Evaluate a policy under a protocol.
 
     Args:
@@ -212,8 +216,15 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
             replay passes the logged one). Ignored when the protocol has a seed.
         device: where a policy given by id runs (``cpu``, ``cuda``, ``cuda:N``, ``auto``; see
             :func:`jumpstart_zoo.devices.resolve_device`); an in-memory Policy stays where it is.
+        video_dir: render episodes ``0..video_episodes-1`` of this very run to
+            ``<video_dir>/episode-<k>.mp4`` (:mod:`eval_harness.video`; the returns are the
+            same as without), and their frames to the log's ``/camera``.
+        video_episodes: how many (default ``min(3, episodes)``).
+        mcap_lite: the log holds only ``/steps`` and ``/episode`` (no Foxglove channels).
 
     Raises:
+        VideoError: ``video_episodes`` outside ``[1, episodes]``, ``video_dir`` a file, or no
+            offscreen OpenGL for MuJoCo; before anything is loaded.
         DeviceError: a device this machine does not have, before anything is loaded.
         InvalidPolicyId, PolicyNotFound, IntegrityError: bad id / artifact.
         EnvMismatchError: the recorded env cannot be rebuilt at its version.
@@ -226,6 +237,13 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
 
     where = resolve_device(device)
     protocol = protocol or Protocol()
+    if video_dir is not None:
+        from .video import DEFAULT_VIDEO_EPISODES, check_video_request, configure_gl
+
+        if video_episodes is None:
+            video_episodes = min(DEFAULT_VIDEO_EPISODES, protocol.episodes)
+        video_dir = check_video_request(video_dir, video_episodes, protocol.episodes)
+        configure_gl()  # before the first MuJoCo renderer is made
     policy, dataset_name, files = _resolve(policy_or_id, zoo, dataset, where)
     minari_ds = load_dataset(dataset_name)
     info = env_info(dataset_name, protocol, minari_ds)
@@ -246,7 +264,17 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
             "requirement_mismatches": json.dumps(info.requirement_mismatches, sort_keys=True),
             "host": f"{socket.gethostname()} ({platform.platform()})",
             "created_at": dt.datetime.now(dt.UTC).isoformat()}
-    logger = McapLogger(mcap_path, meta, files) if mcap_path else None
+    step_s, fps = (_clock(info) if video_dir is not None or (mcap_path and not mcap_lite)
+                   else (0.02, 30.0))
+    logger = McapLogger(mcap_path, meta, files, lite=mcap_lite, dt_s=step_s,
+                        time_limit=info.max_episode_steps,
+                        camera=video_dir is not None) if mcap_path else None
+    recorder = None
+    if video_dir is not None:
+        from .video import Recorder
+
+        recorder = Recorder(video_dir, int(video_episodes or 0), seed, fps,
+                            on_frame=logger.frame if logger else None)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     torch.manual_seed(seed)
@@ -256,7 +284,8 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
             return policy.act(batch, rewards=rewards, deterministic=protocol.deterministic,
                               episode_seeds=seeds)
 
-        stats = _run_with_progress(act, policy, info, recipe, protocol, seed, logger, progress)
+        stats = _run_with_progress(act, policy, info, recipe, protocol, seed, logger, progress,
+                                   recorder)
         returns = [e.episode_return for e in stats.episodes]
         mean = float(np.mean(returns))
         minari, minari_env = minari_score(info, protocol, minari_ds, mean,
@@ -278,9 +307,18 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
             base_seed=seed, spec_fills=info.spec_fills)
         if logger:
             logger.finish({k: json.dumps(v) for k, v in result.evaluation_doc().items()})
+        if recorder is not None:
+            try:
+                result.videos = [str(v) for v in recorder.commit(policy.policy_id, protocol.id)]
+            except BaseException:
+                if mcap_path:
+                    Path(mcap_path).unlink(missing_ok=True)
+                raise
     except BaseException:
         if logger:
             logger.abort()
+        if recorder is not None:
+            recorder.abort()
         raise
     finally:
         torch.set_num_threads(threads)
@@ -306,12 +344,28 @@ def _base_seed(protocol: Protocol, given: int | None) -> int:
     return given
 
 
+def _clock(info: EnvInfo) -> tuple[float, float]:
+    """``(dt, fps)`` of the env (:func:`~eval_harness.video.env_clock`), from one env built here."""
+    from .video import env_clock
+
+    env = make_env_fn(info)()
+    try:
+        return env_clock(env)
+    finally:
+        env.close()
+
+
 def _run_with_progress(act: Any, policy: Policy, info: EnvInfo, recipe: Any, protocol: Protocol,
-                       seed: int, logger: McapLogger | None, progress: bool) -> Any:
-    """The protocol's episodes (:func:`~eval_harness.runner.run_episodes`), with a bar."""
+                       seed: int, logger: McapLogger | None, progress: bool,
+                       recorder: Any = None) -> Any:
+    """The protocol's episodes (:func:`~eval_harness.runner.run_episodes`), with a bar.
+
+    With a :class:`~eval_harness.video.Recorder`, its envs render the recorded episodes.
+    """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    make = make_env_fn(info)
+    make = (make_env_fn(info) if recorder is None
+            else recorder.wrap(make_env_fn(info, render_mode="rgb_array")))
     common = {"episodes": protocol.episodes, "seed": seed, "num_envs": protocol.envs_for(policy.algorithm),
               "sink": logger, "row_seeds": True, "selection": protocol.episode_selection}
     if not progress:

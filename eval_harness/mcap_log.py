@@ -11,7 +11,10 @@ Channels (JSON-encoded messages with a JSON Schema each):
   env returned (JSON round-trips it exactly). Chunking keeps logging cheap (one JSON message per
   256 steps);
 - ``/episode``: one message per episode boundary ``{env, episode, seed, return, length,
-  terminated}``.
+  terminated}``;
+- unless the log is *lite*, per-step channels Foxglove plots (``/episode/reward``,
+  ``/episode/action``, ``/episode/observation``, ``/episode/log``, and with video ``/camera``
+  frames) on a synthetic per-step timeline: :mod:`eval_harness.foxglove_channels`.
 
 Metadata records (string → string maps; JSON documents as strings):
 
@@ -164,10 +167,19 @@ def decode_array(doc: Any, what: str = "array") -> np.ndarray:
 
 
 class McapLogger:
-    """Writes one evaluation to an MCAP file (use as a context manager)."""
+    """Writes one evaluation to an MCAP file.
 
-    def __init__(self, path: str | Path, metadata: dict[str, str], artifacts: dict[str, str]):
+    ``path`` is written as ``<path>.incomplete`` and renamed by :meth:`finish`; ``lite`` writes
+    only ``/steps`` and ``/episode``; ``dt_s`` (env seconds per step) and ``time_limit`` (steps)
+    set the Foxglove channels' synthetic time; ``camera`` opens ``/camera`` for :meth:`frame`.
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, str], artifacts: dict[str, str], *,
+                 lite: bool = False, dt_s: float = 0.02, time_limit: int | None = None,
+                 camera: bool = False):
         from mcap.writer import CompressionType, Writer
+
+        from .foxglove_channels import FoxgloveChannels, episode_span_ns
 
         self.path = Path(path)
         self._tmp = self.path.with_name(self.path.name + ".incomplete")
@@ -189,6 +201,9 @@ class McapLogger:
                                             json.dumps(_EPISODE_SCHEMA).encode())
         self._step = self._w.register_channel("/steps", "json", step_schema)
         self._episode = self._w.register_channel("/episode", "json", ep_schema)
+        self._fox = None if lite else FoxgloveChannels(
+            self._w, t0_ns=self._now(), dt_s=dt_s, span_ns=episode_span_ns(dt_s, time_limit),
+            camera=camera)
         self._w.add_metadata("evaluation", metadata)
         self._w.add_metadata("artifacts", artifacts)
         self._seq = 0
@@ -224,6 +239,9 @@ class McapLogger:
                                                          terminated, truncated, strict=True))
         self._obs.append(observations)
         self._actions.append(actions)
+        if self._fox is not None:
+            self._fox.steps(env_indices=env_indices, episodes=episodes, ts=ts,
+                            observations=observations, actions=actions, rewards=rewards)
         if len(self._steps) >= CHUNK:
             self._flush()
 
@@ -234,6 +252,14 @@ class McapLogger:
         self._write(self._episode, {"env": env_index, "episode": episode, "seed": seed,
                                     "return": episode_return, "length": length,
                                     "terminated": terminated})
+        if self._fox is not None:
+            self._fox.episode_end(episode=episode, episode_return=episode_return, length=length,
+                                  terminated=terminated)
+
+    def frame(self, episode: int, index: int, rgb: np.ndarray) -> None:
+        """Frame ``index`` of ``episode`` (``(H, W, 3)`` uint8 RGB) on ``/camera``, if open."""
+        if self._fox is not None and self._fox.camera:
+            self._fox.frame(episode, index, rgb)
 
     def finish(self, result: dict[str, str]) -> Path:
         """Write the claimed result, close the file and move it into place."""
@@ -260,8 +286,10 @@ class LoggedRun:
     """
 
     def __init__(self, metadata: dict[str, dict[str, str]], steps: dict[int, list[dict[str, Any]]],
-                 episodes: dict[int, dict[str, Any]], result: dict[str, Any] | None = None):
+                 episodes: dict[int, dict[str, Any]], result: dict[str, Any] | None = None,
+                 frames: int = 0):
         self.metadata = metadata
+        self.frames = frames  #: ``/camera`` images in the log (each parsed and checked)
         self.steps = steps
         self.episodes = episodes
         self._result = result
@@ -508,7 +536,9 @@ def read_log(path: str | Path) -> LoggedRun:
     import struct
 
     from mcap.exceptions import McapError
-    from mcap.records import Channel, Message, Metadata
+    from mcap.records import Channel, Message, Metadata, Schema
+
+    from .foxglove_channels import TOPICS, check_channel, check_message
 
     p = Path(path)
     if not p.is_file():
@@ -526,13 +556,20 @@ def read_log(path: str | Path) -> LoggedRun:
         steps: dict[int, list[dict[str, Any]]] = {}
         episodes: dict[int, dict[str, Any]] = {}
         topics: dict[int, str] = {}
+        schemas: dict[int, Schema] = {}
+        frames = 0
         try:
             for record in _records(f, p):
                 if isinstance(record, Metadata):
                     if record.name in metadata:
                         raise McapFormatError(f"{p} holds two '{record.name}' metadata records")
                     metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Schema):
+                    schemas[record.id] = record
                 elif isinstance(record, Channel):
+                    if record.topic in TOPICS:
+                        check_channel(str(p), record.topic, record.message_encoding,
+                                      schemas.get(record.schema_id))
                     topics[record.id] = record.topic
                 elif isinstance(record, Message):
                     topic = topics.get(record.channel_id)
@@ -540,6 +577,9 @@ def read_log(path: str | Path) -> LoggedRun:
                         raise McapFormatError(f"{p}: message {record.sequence} is on channel "
                                               f"{record.channel_id}, which no record declares")
                     where = f"{p}: {topic} message {record.sequence}"
+                    if topic in TOPICS:  # a view of /steps: bounded, not decoded (but frames)
+                        frames = check_message(topic, record.data, where, frames, MAX_MESSAGE_BYTES)
+                        continue
                     doc = _message_doc(record, where)
                     if topic == "/steps":
                         _read_chunk(doc, where, steps)
@@ -558,4 +598,4 @@ def read_log(path: str | Path) -> LoggedRun:
     result = _check_metadata(p, metadata)
     for ep in steps.values():
         ep.sort(key=lambda d: d["t"])
-    return LoggedRun(metadata, steps, episodes, result)
+    return LoggedRun(metadata, steps, episodes, result, frames)

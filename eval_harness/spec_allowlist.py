@@ -242,8 +242,11 @@ def sanitize_spec(stored: Any, env_id: str, domain: str, *, source: str = "the d
             "vector_entry_point": local.vector_entry_point}
 
 
-def build_env(doc: dict[str, Any], domain: str) -> Any:
+def build_env(doc: dict[str, Any], domain: str, render_mode: str | None = None) -> Any:
     """Make the env of a sanitized spec document (re-checked here), wrappers from :data:`WRAPPERS`.
+
+    ``render_mode`` (``"rgb_array"`` for video, else None) is passed to ``gym.make``; it is the
+    harness's choice, never the dataset's (the stored spec's own ``render_mode`` is not used).
 
     Raises:
         UnsafeEnvSpecError: the document does not pass :func:`sanitize_spec`.
@@ -251,7 +254,10 @@ def build_env(doc: dict[str, Any], domain: str) -> Any:
     import gymnasium as gym
 
     clean = sanitize_spec(doc, doc.get("id", ""), domain, source="the env spec to build")
-    env = gym.make(clean["id"], max_episode_steps=clean["max_episode_steps"], **clean["kwargs"])
+    kwargs = dict(clean["kwargs"])
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
+    env = gym.make(clean["id"], max_episode_steps=clean["max_episode_steps"], **kwargs)
     for wrapper in clean["additional_wrappers"]:
         env = WRAPPERS[wrapper["name"]][2]()(env, **wrapper["kwargs"])
     return env

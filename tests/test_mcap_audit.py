@@ -84,7 +84,9 @@ def test_log_holds_every_step_and_the_metadata(logged):
         topics = {c.topic for c in summary.channels.values()}
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         n_steps = sum(len(json.loads(m.data)["steps"]) for _, _, m in reader.iter_messages(topics=["/steps"]))
-    assert topics == {"/steps", "/episode"}
+    # the audit's channels, and the per-step Foxglove ones (tests/test_foxglove_mcap.py)
+    assert topics == {"/steps", "/episode", "/episode/reward", "/episode/action",
+                      "/episode/observation", "/episode/log"}
     assert n_steps == sum(result.lengths)
     assert meta["evaluation"]["policy_id"] == PID
     assert json.loads(meta["evaluation"]["protocol"])["id"] == result.protocol_id
@@ -484,8 +486,10 @@ def test_a_decompression_bomb_is_refused_before_it_is_inflated(logged, tmp_path)
     bomb = tmp_path / "bomb.mcap"
     pad = b" " * (MAX_CHUNK_BYTES + (8 << 20))
 
+    episodes = iter(range(1 << 30))  # i counts every channel's messages; pad 3 boundaries
+
     def padded(topic, i, data):
-        return pad + data if topic == "/episode" and i < 3 else data
+        return pad + data if topic == "/episode" and next(episodes) < 3 else data
 
     _raw_rewrite(path, bomb, data=padded)
     assert bomb.stat().st_size < 1 << 20

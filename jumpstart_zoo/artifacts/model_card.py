@@ -61,8 +61,13 @@ def front_matter(policy_id: str, config: dict[str, Any], provenance: dict[str, A
     return meta
 
 
-def render_card(policy_id: str, config: dict[str, Any], provenance: dict[str, Any]) -> str:
-    """The full README.md text of a published policy."""
+def render_card(policy_id: str, config: dict[str, Any], provenance: dict[str, Any],
+                video: str | None = None) -> str:
+    """The full README.md text of a published policy.
+
+    ``video``: a link to a rollout video of the policy (e.g.
+    :func:`jumpstart_zoo.paths.video_link`), shown under the evaluation when given.
+    """
     entry = catalog.get(provenance["dataset"]["name"])
     ev = provenance.get("evaluation")
     evaluation = None
@@ -90,4 +95,5 @@ def render_card(policy_id: str, config: dict[str, Any], provenance: dict[str, An
         code_commit=provenance.get("code_commit"),
         hyperparameters=config["hyperparameters"],
         libraries=provenance.get("libraries", {}),
+        video=video,
     )

@@ -162,10 +162,14 @@ def info_cmd(policy_id: Annotated[str, typer.Argument(help="e.g. iql/antmaze-lar
     Example: jumpstart-zoo info iql/antmaze-large-play/best --json
     """
     from ..api import info
+    from ..paths import policy_videos
 
     card = info(policy_id, zoo=zoo, revision=revision)
+    videos = list(dict.fromkeys(v for pid in (card.policy_id, card.requested.split("@")[0])
+                                for v in policy_videos(card.zoo, pid)))
     if as_json:
-        sys.stdout.write(json.dumps(card.to_dict(), indent=1, default=str) + "\n")
+        doc = {**card.to_dict(), "videos": [str(v) for v in videos]}
+        sys.stdout.write(json.dumps(doc, indent=1, default=str) + "\n")
         return
     row = card.row
     console.print(f"[bold]{_text(card.policy_id)}[/bold]  ({_text(card.zoo)})")
@@ -184,6 +188,8 @@ def info_cmd(policy_id: Annotated[str, typer.Argument(help="e.g. iql/antmaze-lar
     for f in card.files:
         files.add_row(_text(f["name"]), _text(f["sha256"][:16]) + "…", str(f["size"]))
     console.print(files)
+    for v in videos:
+        console.print(f"  video: {_text(str(v))}")
 
 
 @app.command("publish")
