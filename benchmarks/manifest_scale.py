@@ -1,17 +1,23 @@
 """Manifest at the study's scale: 162,864 rows (10 algorithms x 114 datasets, realistic
-hyperparameter columns). Measures, as medians of repeated runs in one process:
+hyperparameter columns), the Delta manifest beside the one-file design it replaced, in one run.
+Medians of repeated runs in one process:
 
-- open: a fresh Registry reading the Parquet manifest (cold parse and the validation of every
-  row, each time);
+- open: a fresh Registry reading the Delta manifest (bounded parse and validation of every row;
+  the one-file design: the same for its Parquet file);
 - query: ``list_policies(algorithm="iql", collection="AntMaze", sort="score", top=10)``;
 - info: ``info(<id>)`` (resolve + read and verify config.json and provenance.json);
 - load: ``load(<id>)`` of a policy whose files are on local disk (d3rlpy already imported);
-- publish: one more policy into the full zoo (manifest re-read and rewritten under the lock).
+- publish: one more policy into the full zoo with ``jz.publish`` (validation, rebuild, staging,
+  one Delta commit); the one-file design's manifest step: the file re-read, validated and
+  rewritten under the lock, as its publish did;
+- concurrent: N publisher processes (8 by default) publishing M policies each at once; reports
+  publishes/s and checks no row is lost or duplicated.
 
 One row is a real published IQL policy (the probe of info/load, which read, verify and rebuild
 its files; the registry also checks the files agree with the row); the others are synthetic.
 
-Usage: python benchmarks/manifest_scale.py [--rows 162864] [--repeats 7]
+Usage: python benchmarks/manifest_scale.py [--rows 162864] [--repeats 7] [--publishers 8]
+       [--per-publisher 10]
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute  # noqa: F401  (pa.compute)
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -106,31 +114,96 @@ def seed_zoo(tmp: Path) -> tuple[Path, str, dict, Any]:
     return zoo, real_id, jz.info(real_id, zoo=zoo).row, run
 
 
+def fill_zoo(zoo: Path, table: Any) -> Any:
+    """Commit synthetic manifest rows into a zoo in one Delta commit, then compact to one file.
+
+    Returns the zoo's :class:`~jumpstart_zoo.manifest.delta.ManifestLog`.
+    """
+    from jumpstart_zoo.manifest import delta
+    from jumpstart_zoo.manifest.store import zoo_lock
+
+    log = delta.log_for(zoo)
+    with zoo_lock(zoo):
+        log.append(table)
+        log.compact()
+    return log
+
+
+_PUBLISHER = r"""
+import sys, time, os
+import jumpstart_zoo as jz
+from jumpstart_zoo.manifest.delta import log_for
+zoo, run, k, n, go = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+from jumpstart_zoo.registry.publish import prepare_run
+log_for(zoo).rows_for([], set())  # open the manifest before the start (as a long-lived worker)
+prepare_run(run)  # and import the backend publish rebuilds the policy with
+print("ready", flush=True)
+while not os.path.exists(go):
+    time.sleep(0.005)
+for i in range(n):
+    jz.publish(run, zoo=zoo, policy_id=f"iql/demo-invertedpendulum-expert/seed-{50000 + k * n + i}")
+"""
+
+
+def _concurrent(zoo: Path, run: Path, publishers: int, per: int) -> dict[str, Any]:
+    """``publishers`` processes publishing ``per`` policies each at once into the full zoo."""
+    import subprocess
+    import sys
+
+    import jumpstart_zoo as jz
+
+    go = zoo.parent / "go"
+    before = jz.Registry(zoo).manifest().num_rows
+    procs = [subprocess.Popen([sys.executable, "-c", _PUBLISHER, str(zoo), str(run), str(k),
+                               str(per), str(go)], stdout=subprocess.PIPE, text=True)
+             for k in range(publishers)]
+    for p in procs:
+        assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+    t0 = time.perf_counter()
+    go.touch()
+    for p in procs:
+        p.wait(timeout=3600)
+        assert p.returncode == 0
+    wall = time.perf_counter() - t0
+    ids = jz.Registry(zoo).manifest().column("policy_id").to_pylist()
+    mine = [i for i in ids if i.startswith("iql/demo-invertedpendulum-expert/seed-5")]
+    return {"publishers": publishers, "publishes": publishers * per, "wall_s": round(wall, 2),
+            "publishes_per_s": round(publishers * per / wall, 1),
+            "rows_added": len(ids) - before, "distinct_new_ids": len(set(mine)),
+            "lost_or_duplicated": publishers * per - len(set(mine)) + (len(mine) - len(set(mine)))}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rows", type=int, default=162_864)
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--publishers", type=int, default=8)
+    parser.add_argument("--per-publisher", type=int, default=10)
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
         import jumpstart_zoo as jz
+        from jumpstart_zoo.manifest import delta
         from jumpstart_zoo.manifest.schema import rows_to_table
-        from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, write_manifest_atomic
+        from jumpstart_zoo.manifest.store import read_manifest, write_manifest_atomic, zoo_lock
 
         zoo, real_id, template, run = seed_zoo(Path(tmp))
         from jumpstart_zoo.train.d3rlpy_run import export_run
 
         t0 = time.perf_counter()
         rows = _synthetic_rows(template, args.rows - 1, np.random.default_rng(0))
-        rows.append(template)  # the real policy: info/load read, verify and rebuild its files
         table = rows_to_table(rows)
         build_s = time.perf_counter() - t0
-        path = zoo / MANIFEST_RELPATH
-        write_manifest_atomic(table, path)
-        size_mb = path.stat().st_size / 1e6
+        log = fill_zoo(zoo, table)
+        size_mb = sum(p.stat().st_size for p in (zoo / delta.DELTA_RELPATH).glob("*.parquet")
+                      if p.name in log._refresh().paths) / 1e6
         probe = real_id
 
-        open_ms = _median_ms(lambda: jz.Registry(zoo).manifest(), args.repeats)
+        def fresh_open():
+            delta._LOGS.clear()
+            return jz.Registry(zoo).manifest()
+
+        open_ms = _median_ms(fresh_open, args.repeats)
         reg = jz.Registry(zoo)
         reg.manifest()
         query_ms = _median_ms(lambda: reg.list(algorithm="iql", collection="AntMaze", sort="score",
@@ -140,18 +213,41 @@ def main() -> None:
         reg.load(probe)  # first load imports d3rlpy/torch; "cached" = warm process, files local
         load_ms = _median_ms(lambda: reg.load(probe), args.repeats)
         api_load_ms = _median_ms(lambda: jz.load(probe, zoo=zoo), args.repeats)
-        # one more publish into the full zoo: the manifest is re-read and rewritten in full
-        runs = [export_run(run, Path(tmp) / f"pub{i}", trial=10_000 + i) for i in range(3)]
+        runs = [export_run(run, Path(tmp) / f"pub{i}", trial=10_000 + i) for i in range(args.repeats)]
         it = iter(runs)
-        publish_ms = _median_ms(lambda: jz.publish(next(it), zoo=zoo), 3)
+        publish_ms = _median_ms(lambda: jz.publish(next(it), zoo=zoo), args.repeats)
+        after_publish_open_ms = _median_ms(lambda: reg.manifest(), 1)  # re-read after commits
+
+        # the one-file design, same rows: open, and the manifest step of one publish
+        old = Path(tmp) / "one-file"
+        (old / "manifests").mkdir(parents=True)
+        old_path = old / "manifests" / "policies.parquet"
+        write_manifest_atomic(reg.manifest(), old_path)
+        old_open_ms = _median_ms(lambda: read_manifest(old_path), args.repeats)
+        one = reg.manifest().slice(0, 1)
+
+        def old_publish_step():
+            with zoo_lock(old):
+                current = read_manifest(old_path)
+                keep = pa.compute.not_equal(current.column("policy_id"), one.column("policy_id")[0])
+                write_manifest_atomic(pa.concat_tables([current.filter(keep), one]), old_path)
+
+        old_publish_ms = _median_ms(old_publish_step, 3)
+
+        concurrent = _concurrent(zoo, runs[0], args.publishers, args.per_publisher)
 
     result = {
-        "rows": table.num_rows, "columns": table.num_columns, "manifest_mb": round(size_mb, 1),
+        "rows": reg.manifest().num_rows, "columns": table.num_columns, "manifest_mb": round(size_mb, 1),
         "build_s": round(build_s, 1), "open_ms": round(open_ms, 1), "query_ms": round(query_ms, 2),
         "info_ms": round(info_ms, 2), "load_ms": round(load_ms, 2),
         "api_load_ms": round(api_load_ms, 2), "publish_one_ms": round(publish_ms, 1),
+        "reopen_after_publishes_ms": round(after_publish_open_ms, 1),
+        "one_file_open_ms": round(old_open_ms, 1),
+        "one_file_publish_manifest_step_ms": round(old_publish_ms, 1),
+        "concurrent": concurrent,
         "query_top1": top["policy_id"].iloc[0],
-        "goals": {"open_ms": 1000, "query_ms": 50, "load_ms": 100},
+        "goals": {"open_ms": 1000, "query_ms": 50, "load_ms": 100, "publish_one_ms": 50,
+                  "concurrent_publishes_per_s": 50},
         "measured_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }
     print(json.dumps(result, indent=1))

@@ -75,12 +75,9 @@ def main() -> None:
 
         from jumpstart_site import create_app
         from jumpstart_zoo.manifest.schema import rows_to_table
-        from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, write_manifest_atomic
 
         rows = scale._synthetic_rows(template, args.rows - 1, np.random.default_rng(0))
-        rows.append(template)
-        table = rows_to_table(rows)
-        write_manifest_atomic(table, zoo / MANIFEST_RELPATH)
+        scale.fill_zoo(zoo, rows_to_table(rows))  # beside the real policy seed_zoo published
 
         client = TestClient(create_app(zoo, f"sqlite:///{Path(tmp) / 'site.db'}"))
         first_ms = _ms(lambda: client.get("/api/search").raise_for_status())
@@ -108,7 +105,7 @@ def main() -> None:
         client.close()
 
     result = {
-        "rows": table.num_rows, "queries": len(QUERIES), "repeats": args.repeats,
+        "rows": len(rows) + 1, "queries": len(QUERIES), "repeats": args.repeats,
         "first_search_ms": round(first_ms, 1),
         "search_api": _stats(api), "search_page": _stats(page),
         "home_first_ms": round(home_first, 1), "home_cached_ms": round(home_cached, 2),

@@ -132,4 +132,5 @@ def leaderboard_svg(board: pd.DataFrame) -> bytes:
     if board.empty:
         raise ValueError("an empty leaderboard has nothing to draw")
     with _PLOT_LOCK, tempfile.TemporaryDirectory(prefix="jumpstart-site-") as tmp:
-        return plot_leaderboard(board, Path(tmp) / "leaderboard.svg").read_bytes()
+        _, svg = plot_leaderboard(board, Path(tmp) / "leaderboard.svg")  # (PNG, SVG) written
+        return svg.read_bytes()

@@ -93,8 +93,8 @@ class ZooSummary:
                 from jumpstart_zoo.analysis.plots import plot_leaderboard
 
                 with tempfile.TemporaryDirectory(prefix="jumpstart-site-") as tmp:
-                    path = plot_leaderboard(board, Path(tmp) / "leaderboard.svg")
-                    self._plots[group] = path.read_bytes()
+                    _, svg = plot_leaderboard(board, Path(tmp) / "leaderboard.svg")
+                    self._plots[group] = svg.read_bytes()
             return self._plots[group]
 
     def dataset_scores_of(self, dataset: str) -> dict[str, dict[str, Any]]:

@@ -36,7 +36,8 @@ def load(policy_id: str, *, zoo: str | Path | None = None, revision: str | None 
             ``"iql/antmaze-large-play/trial-42"``; aliases (``best``, ``p95``) resolve.
         zoo: a local folder, ``hf://org/name``, or None for the default zoo
             (``$JUMPSTART_ZOO_HOME/zoo``).
-        revision: revision of an ``hf://`` zoo (same as ``@<revision>`` in the id).
+        revision: revision of an ``hf://`` zoo (branch, tag, commit), or of a local zoo (a
+            table version of its Delta manifest); same as ``@<revision>`` in the id.
         device: where the policy runs: ``cpu`` (default), ``cuda``, ``cuda:N`` or ``auto``
             (CUDA when available, else CPU). A policy trained on a GPU loads on a CPU.
 
@@ -66,7 +67,8 @@ def list_policies(*, zoo: str | Path | None = None, revision: str | None = None,
     ``score``, ``return``, ``created``, ``id``, ``trial``, ``seed`` or any manifest column
     (nulls last). ``columns=None`` gives the default columns; pass a list for others (e.g.
     ``hp.iql.expectile``). ``protocol`` (an id) takes the scores from that protocol's recorded
-    re-evaluations (``jumpstart-eval batch``).
+    re-evaluations (``jumpstart-eval batch``). ``revision`` shows the zoo as it was: a
+    branch, tag or commit of an ``hf://`` zoo, a table version of a local zoo's manifest.
     """
     reg = registry_for(zoo, revision)
     return reg.list(algorithm=algorithm, dataset=dataset, collection=collection,

@@ -7,7 +7,8 @@ A policy id is ``<algorithm>/<dataset>/<selector>[@<revision>]``, lower-case:
 - ``selector`` is ``trial-<n>`` (a trial of a sweep), ``seed-<k>`` (a seed of a fixed
   configuration), ``sub-<n>`` (submission ``n`` to a site, published once the site's harness
   run verified it) or an alias (:data:`ALIASES`) that the manifest resolves;
-- ``revision`` (optional) is a revision of a Hugging Face zoo (branch, tag or commit).
+- ``revision`` (optional) is a revision of a Hugging Face zoo (branch, tag or commit) or a table
+  version of a local zoo's Delta manifest (``0``, ``1``, ...).
 
 Examples: ``iql/antmaze-large-play/trial-42``, ``cql/hopper-expert/seed-3``,
 ``bc/atari-pong/best@v1.0``.

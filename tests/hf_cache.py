@@ -15,6 +15,10 @@ from pathlib import Path
 
 
 def mirror_zoo(zoo: Path, cache: Path, repo_id: str, commit: str, refs: list[str]) -> Path:
+    from jumpstart_zoo.manifest.delta import is_delta_zoo, log_for
+
+    if is_delta_zoo(zoo):  # what a maintainer runs before uploading: `jumpstart-zoo compact`
+        log_for(zoo).compact()
     org, name = repo_id.split("/")
     repo = cache / f"models--{org}--{name}"
     (repo / "blobs").mkdir(parents=True, exist_ok=True)

@@ -23,9 +23,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import CONTINUOUS, DISCRETE, artifact_folder, tree_snapshot
+from manifest_forge import forge, to_legacy, zoo_rows
 
 import jumpstart_zoo as jz
-from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, read_manifest, write_manifest_atomic
 
 BIN = Path(sys.executable).parent
 PID = f"iql/{CONTINUOUS}/seed-0"
@@ -74,13 +74,13 @@ def _header(header_bytes: bytes):
 
 
 def _manifest_column(ctx: Ctx, column: str, fn) -> None:
-    table = read_manifest(ctx.zoo / MANIFEST_RELPATH)
+    table = zoo_rows(ctx.zoo)
     field = table.schema.field(column)
     i = table.column("policy_id").to_pylist().index(PID)
     values = table.column(column).to_pylist()
     values = fn(values, i)
     table = table.set_column(table.column_names.index(column), field, pa.array(values, field.type))
-    write_manifest_atomic(table, ctx.zoo / MANIFEST_RELPATH)
+    forge(ctx.zoo, table)
 
 
 def _set(value):
@@ -114,7 +114,7 @@ def _then_run(craft):
 
 
 def _schema_version_one(ctx: Ctx) -> None:
-    path = ctx.zoo / MANIFEST_RELPATH
+    path = to_legacy(ctx.zoo)  # the one-file manifest (and hf:// snapshot) reader
     table = pq.read_table(path)
     meta = dict(table.schema.metadata)
     meta[b"jumpstart_zoo.schema_version"] = b"one"
@@ -122,19 +122,19 @@ def _schema_version_one(ctx: Ctx) -> None:
 
 
 def _truncate_manifest(ctx: Ctx) -> None:
-    path = ctx.zoo / MANIFEST_RELPATH
+    path = to_legacy(ctx.zoo)  # the one-file manifest (and hf:// snapshot) reader
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
 
 
 def _manifest_symlink(ctx: Ctx) -> None:
-    path = ctx.zoo / MANIFEST_RELPATH
+    path = to_legacy(ctx.zoo)  # the one-file manifest (and hf:// snapshot) reader
     path.unlink()
     path.symlink_to("/dev/zero")
 
 
 def _duplicate_ids(ctx: Ctx) -> None:
-    table = read_manifest(ctx.zoo / MANIFEST_RELPATH)
-    write_manifest_atomic(pa.concat_tables([table, table]), ctx.zoo / MANIFEST_RELPATH)
+    table = zoo_rows(ctx.zoo)
+    forge(ctx.zoo, pa.concat_tables([table, table]))
 
 
 def _dev_zero_model(ctx: Ctx) -> None:
@@ -240,7 +240,7 @@ CASES = [
     Case("unicode id", "jumpstart-zoo", lambda c: ["info", "iql/démo-ünïcode/trial-1", "--zoo", str(c.zoo)]),
     Case("leading-zero trial", "jumpstart-zoo", lambda c: ["info", f"iql/{CONTINUOUS}/trial-01", "--zoo", str(c.zoo)]),
     Case("revision on a local zoo", "jumpstart-zoo", lambda c: ["info", f"{PID}@v1", "--zoo", str(c.zoo)]),
-    Case("zoo is a file", "jumpstart-zoo", lambda c: ["list", "--zoo", str(c.zoo / MANIFEST_RELPATH)]),
+    Case("zoo is a file", "jumpstart-zoo", lambda c: ["list", "--zoo", str(c.zoo / "manifests" / "policies.delta" / "_delta_log" / "00000000000000000000.json")]),
     Case("malformed hf zoo", "jumpstart-zoo", lambda c: ["list", "--zoo", "hf://only-one-part"]),
     Case("eval unknown flag", "jumpstart-eval", lambda c: ["run", "--bogus"]),
     Case("eval zero episodes", "jumpstart-eval", lambda c: ["run", PID, "--zoo", str(c.zoo), "--episodes", "0"]),

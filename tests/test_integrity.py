@@ -50,16 +50,16 @@ def test_tampered_provenance_and_card_refused_by_info_and_card(zoo):
 def test_weights_swapped_with_consistent_manifest_still_caught(zoo, run_dirs):
     """Replace config.json and fix the manifest hash: the safetensors header still disagrees."""
     import pyarrow as pa
+    from manifest_forge import forge, zoo_rows
 
     from jumpstart_zoo.artifacts.layout import artifact_path
     from jumpstart_zoo.hashing import sha256_file
-    from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, read_manifest, write_manifest_atomic
 
     cfg_path = _folder(zoo) / "config.json"
     cfg = json.loads(cfg_path.read_text())
     cfg["hyperparameters"]["forged"] = True
     cfg_path.write_text(json.dumps(cfg))
-    t = read_manifest(zoo / MANIFEST_RELPATH)
+    t = zoo_rows(zoo)
     i = t.column_names.index("config_sha256")
     t = t.set_column(i, "config_sha256", pa.array([sha256_file(cfg_path)] * t.num_rows))
     j = t.column_names.index("config_size")
@@ -70,7 +70,7 @@ def test_weights_swapped_with_consistent_manifest_still_caught(zoo, run_dirs):
     (zoo / row["artifact_path"]).rename(zoo / new_path)
     k = t.column_names.index("artifact_path")
     t = t.set_column(k, "artifact_path", pa.array([new_path]))
-    write_manifest_atomic(t, zoo / MANIFEST_RELPATH)
+    forge(zoo, t)
     with pytest.raises(IntegrityError, match="header records config sha256"):
         jz.load(PID, zoo=zoo)
 

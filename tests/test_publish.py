@@ -11,7 +11,6 @@ from conftest import CONTINUOUS, DISCRETE, artifact_folder, reweighted_run, run_
 
 import jumpstart_zoo as jz
 from jumpstart_zoo.errors import ArtifactError, InvalidPolicyId, ManifestError, PolicyExists
-from jumpstart_zoo.manifest.store import MANIFEST_RELPATH
 
 IQL = ("iql", CONTINUOUS)
 
@@ -121,7 +120,7 @@ def test_failure_during_commit_rolls_back(zoo, run_dirs, tmp_path, monkeypatch):
     def crash(*a, **k):
         raise OSError("simulated crash while writing the manifest")
 
-    monkeypatch.setattr(pub, "write_manifest_atomic", crash)
+    monkeypatch.setattr(pub.ManifestLog, "append", crash)
     with pytest.raises(OSError, match="simulated"):
         jz.publish([run_dirs[("cql", CONTINUOUS)], run_dirs[IQL]], zoo=zoo, overwrite=True)
     assert tree_snapshot(zoo) == before
@@ -130,18 +129,19 @@ def test_failure_during_commit_rolls_back(zoo, run_dirs, tmp_path, monkeypatch):
 
 
 def test_killed_publisher_leaves_manifest_and_published_artifacts_intact(zoo, run_dirs):
-    manifest = (zoo / MANIFEST_RELPATH).read_bytes()
+    manifest = tree_snapshot(zoo / "manifests")
     published = {k: v for k, v in tree_snapshot(zoo).items() if not k.startswith(".staging")}
     code = f"""
 import os, signal
 import jumpstart_zoo as jz
 import jumpstart_zoo.registry.publish as pub
-pub.write_manifest_atomic = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)
+import deltalake
+deltalake.write_deltalake = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)
 jz.publish([{str(run_dirs[("cql", CONTINUOUS)])!r}], zoo={str(zoo)!r})
 """
     proc = run_python(code)
     assert proc.returncode == -9
-    assert (zoo / MANIFEST_RELPATH).read_bytes() == manifest
+    assert tree_snapshot(zoo / "manifests") == manifest
     now = tree_snapshot(zoo)
     for k, v in published.items():
         assert now[k] == v

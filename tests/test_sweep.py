@@ -184,19 +184,19 @@ def test_a_second_study_never_takes_over_published_trial_ids(minari_dir, tmp_pat
 def test_a_zoo_from_before_the_study_column_is_resumed_by_its_default_study(minari_dir, tmp_path, quick_protocol):
     """Older zoos have no ``study``: the default-named sweep of the same search adopts its rows."""
     import pyarrow as pa
+    from manifest_forge import forge, zoo_rows
 
     from jumpstart_zoo.errors import PolicyExists
-    from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, read_manifest, write_manifest_atomic
 
     storage = f"sqlite:///{tmp_path / 's.db'}"
     zoo = tmp_path / "zoo"
     kw = dict(storage=storage, steps=2, d3rlpy_kwargs={"batch_size": 8}, protocol=quick_protocol,
               zoo=zoo, progress=False)
     sweep("bc", CONTINUOUS, trials=1, search="random", **kw)
-    table = read_manifest(zoo / MANIFEST_RELPATH)
+    table = zoo_rows(zoo)
     field = table.schema.field("study")
     table = table.set_column(table.column_names.index("study"), field, pa.nulls(table.num_rows, pa.string()))
-    write_manifest_atomic(table, zoo / MANIFEST_RELPATH)  # as an older version wrote it
+    forge(zoo, table)  # as an older version wrote it
     again = sweep("bc", CONTINUOUS, trials=2, search="random", **kw)
     assert again.completed == [1]
     with pytest.raises(PolicyExists, match="a run with no recorded study"):

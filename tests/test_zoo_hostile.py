@@ -13,11 +13,12 @@ import numpy as np
 import pyarrow as pa
 import pytest
 from conftest import CONTINUOUS, DISCRETE, ROOT, artifact_folder, reweighted_run, run_python, tree_snapshot
+from manifest_forge import forge, to_legacy, zoo_rows
 
 import jumpstart_zoo as jz
 from jumpstart_zoo.errors import ArtifactError, IntegrityError, ManifestError, PolicyExists
 from jumpstart_zoo.hashing import sha256_file
-from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, read_manifest, write_manifest_atomic
+from jumpstart_zoo.manifest.store import MANIFEST_RELPATH, write_manifest_atomic
 
 PID = f"iql/{CONTINUOUS}/seed-0"
 
@@ -31,11 +32,11 @@ def zoo(run_dirs, tmp_path):
 
 def _rewrite(zoo, column, fn):
     """Write the zoo's manifest back with ``column`` replaced by ``fn(old values)`` (a forger's edit)."""
-    table = read_manifest(zoo / MANIFEST_RELPATH)
+    table = zoo_rows(zoo)
     field = table.schema.field(column)
     values = fn(table.column(column).to_pylist())
     table = table.set_column(table.column_names.index(column), field, pa.array(values, field.type))
-    write_manifest_atomic(table, zoo / MANIFEST_RELPATH)
+    forge(zoo, table)
 
 
 def _first(v):
@@ -43,7 +44,7 @@ def _first(v):
 
 
 def _iql_index(zoo):
-    return read_manifest(zoo / MANIFEST_RELPATH).column("policy_id").to_pylist().index(PID)
+    return zoo_rows(zoo).column("policy_id").to_pylist().index(PID)
 
 
 def _calls(zoo):
@@ -125,7 +126,7 @@ def test_grown_file_is_refused_by_size_before_hashing(zoo):
 def test_malformed_schema_version_is_one_typed_error(zoo):
     import pyarrow.parquet as pq
 
-    path = zoo / MANIFEST_RELPATH
+    path = to_legacy(zoo)  # the one-file manifest (and hf:// snapshot) reader
     table = pq.read_table(path)
     meta = dict(table.schema.metadata)
     meta[b"jumpstart_zoo.schema_version"] = b"one"
@@ -236,7 +237,7 @@ def test_sigkill_at_every_step_of_an_overwrite_keeps_a_loadable_policy(zoo, run_
     from jumpstart_zoo.registry.publish import collect_garbage
 
     collect_garbage(zoo)
-    listed = {r for r in read_manifest(zoo / MANIFEST_RELPATH).column("artifact_path").to_pylist()}
+    listed = {r for r in zoo_rows(zoo).column("artifact_path").to_pylist()}
     on_disk = {str(p.relative_to(zoo)) for p in (zoo / "policies").glob("*/*/*/*")}
     assert on_disk == listed and not (zoo / ".staging").exists()
 
@@ -244,7 +245,6 @@ def test_sigkill_at_every_step_of_an_overwrite_keeps_a_loadable_policy(zoo, run_
 _READER = r"""
 import json, sys, time
 import jumpstart_zoo as jz
-from jumpstart_zoo.manifest.store import read_manifest
 zoo, pid, stop, mode = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4]
 import os
 n, errors = 0, []
@@ -254,7 +254,7 @@ while not os.path.exists(stop) or n < target:
         if mode == "info":
             jz.info(pid, zoo=zoo)
         else:
-            read_manifest(zoo + "/manifests/policies.parquet")
+            jz.Registry(zoo).manifest()  # a fresh reader of the Delta manifest each time
     except Exception as e:
         errors.append(f"{type(e).__name__}: {e}"[:300])
     n += 1
@@ -304,14 +304,14 @@ def test_manifest_replaced_in_a_loop_is_never_read_torn(zoo, tmp_path):
     """Readers in other processes, a writer replacing the manifest in a loop: 0 torn reads."""
     import time
 
-    table = read_manifest(zoo / MANIFEST_RELPATH)
+    table = zoo_rows(zoo)
     other = table.slice(0, 1)
     stop = tmp_path / "stop"
     stop.touch()  # readers stop by count (600 each), not by signal
     procs = _readers(zoo, "manifest", stop, k=2)
     deadline, writes = time.time() + 300, 0
     while time.time() < deadline and any(p.poll() is None for p in procs):
-        write_manifest_atomic(other if writes % 2 else table, zoo / MANIFEST_RELPATH)
+        forge(zoo, other if writes % 2 else table)
         writes += 1
     total, errors = _collect_readers(procs)
     print(f"manifest reads: {total} during {writes} replacements, errors: {len(errors)}")
@@ -331,7 +331,7 @@ def _forge(zoo, pid, name, data, size=None):
 
     from jumpstart_zoo.artifacts.layout import artifact_path
 
-    table = read_manifest(zoo / MANIFEST_RELPATH)
+    table = zoo_rows(zoo)
     i = table.column("policy_id").to_pylist().index(pid)
     row = {k: table.column(k)[i].as_py() for k in table.column_names}
     old = zoo / row["artifact_path"]
@@ -350,7 +350,7 @@ def _forge(zoo, pid, name, data, size=None):
         values = table.column(column).to_pylist()
         values[i] = row[column] if column != "artifact_path" else new
         table = table.set_column(table.column_names.index(column), field, pa.array(values, field.type))
-    write_manifest_atomic(table, zoo / MANIFEST_RELPATH)
+    forge(zoo, table)
     return zoo / new
 
 
@@ -414,7 +414,7 @@ def test_sparse_giant_file_is_refused_by_its_listed_size(zoo):
 
 
 def test_manifest_dictionary_bomb_is_refused_before_it_expands(zoo):
-    table = read_manifest(zoo / MANIFEST_RELPATH)
+    table = zoo_rows(zoo)
     big = "A" * (5 << 20)
     rows = [{**{k: table.column(k)[0].as_py() for k in table.column_names},
              "policy_id": f"bc/{DISCRETE}/seed-{i + 1}", "algorithm": "bc", "dataset": DISCRETE,
@@ -422,6 +422,7 @@ def test_manifest_dictionary_bomb_is_refused_before_it_expands(zoo):
             for i in range(100)]
     import pyarrow.parquet as pq
 
+    to_legacy(zoo)  # the one-file reader; a Delta data file goes through the same bounded parse
     pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), zoo / MANIFEST_RELPATH,
                    compression="zstd", use_dictionary=True)
     assert (zoo / MANIFEST_RELPATH).stat().st_size < 200_000  # 100 × 5 MiB inside
@@ -431,6 +432,8 @@ def test_manifest_dictionary_bomb_is_refused_before_it_expands(zoo):
 
 @pytest.mark.parametrize("what", ["manifest", "config"])
 def test_fifo_planted_as_a_file_does_not_hang(zoo, what):
+    if what == "manifest":
+        to_legacy(zoo)
     target = zoo / MANIFEST_RELPATH if what == "manifest" else artifact_folder(zoo, PID) / "config.json"
     target.unlink()
     os.mkfifo(target)
@@ -442,14 +445,13 @@ def test_fifo_planted_as_a_file_does_not_hang(zoo, what):
 
 
 def test_out_of_range_timestamp_and_nulls_are_row_errors(zoo):
-    import pyarrow.parquet as pq
 
-    table = read_manifest(zoo / MANIFEST_RELPATH)
+    table = zoo_rows(zoo)
     col = table.column("created_at").cast(pa.int64()).to_pylist()
     col[0] = 2**62
     bad = table.set_column(table.column_names.index("created_at"), table.schema.field("created_at"),
                            pa.array(col, pa.int64()).cast(pa.timestamp("us", tz="UTC")))
-    write_manifest_atomic(bad, zoo / MANIFEST_RELPATH)
+    forge(zoo, bad)
     with pytest.raises(ManifestError, match="created_at"):
         jz.list_policies(zoo=zoo)
     loose = pa.schema([f.with_nullable(True) for f in table.schema], metadata=table.schema.metadata)
@@ -457,7 +459,7 @@ def test_out_of_range_timestamp_and_nulls_are_row_errors(zoo):
     values[0] = None
     nulled = pa.Table.from_arrays([pa.array(values) if n == "backend" else table.column(n)
                                    for n in table.column_names], schema=loose)
-    pq.write_table(nulled, zoo / MANIFEST_RELPATH)
+    forge(zoo, nulled)
     with pytest.raises(ManifestError, match="backend = None is null"):
         jz.list_policies(zoo=zoo)
 

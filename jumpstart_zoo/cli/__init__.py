@@ -62,7 +62,9 @@ def _add_plugin_commands() -> None:
 
 ZooOpt = Annotated[str | None, typer.Option("--zoo", "-z", help="Zoo folder or hf://org/name "
                                              "(default: $JUMPSTART_ZOO_HOME/zoo).")]
-RevisionOpt = Annotated[str | None, typer.Option("--revision", help="Revision of an hf:// zoo.")]
+RevisionOpt = Annotated[str | None, typer.Option("--revision", help="Revision: of an hf:// zoo a "
+                                                 "branch, tag or commit; of a local zoo a table "
+                                                 "version of its manifest (0, 1, ...).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Machine-readable JSON on stdout.")]
 DeviceOpt = Annotated[str, typer.Option("--device", help=DEVICE_HELP + ".")]
 
@@ -212,6 +214,60 @@ def publish_cmd(
     ids = publish(run_dirs, zoo=zoo, policy_id=policy_id, aliases=alias or (), overwrite=overwrite,
                   verify=not no_verify)
     _print_published(ids, as_json)
+
+
+@app.command("compact")
+def compact_cmd(
+    zoo: Annotated[str | None, typer.Option("--zoo", "-z", help="Local zoo folder.")] = None,
+    vacuum_hours: Annotated[float | None, typer.Option("--vacuum-hours", help="Also delete data "
+                                                       "files no version newer than this many "
+                                                       "hours needs (older revisions stop being "
+                                                       "readable).")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Rewrite a local zoo's manifest as one file and refresh manifests/policies.parquet.
+
+    Example: jumpstart-zoo compact --zoo ./zoo
+    """
+    from ..manifest.delta import log_for
+    from ..manifest.migrate import writable_log
+    from ..manifest.store import zoo_lock
+    from ..paths import default_zoo
+
+    root = Path(zoo) if zoo else default_zoo()
+    if writable_log(root) is None:
+        raise JumpStartZooError(f"zoo {root} has no Delta manifest to compact")
+    with zoo_lock(root):
+        report = log_for(root).compact(vacuum_hours=vacuum_hours)
+    if as_json:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    console.print(f"compacted {report['rows']} rows ({report['files_before']} files) into "
+                  f"version {report['version']}; {report['vacuumed']} files vacuumed", markup=False)
+
+
+@app.command("migrate")
+def migrate_cmd(
+    zoo: Annotated[str | None, typer.Option("--zoo", "-z", help="Local zoo folder.")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Build the Delta manifest of a zoo written in the one-file format (once; idempotent).
+
+    Example: jumpstart-zoo migrate --zoo ./zoo
+    """
+    from ..manifest.migrate import migrate
+    from ..paths import default_zoo
+
+    report = migrate(Path(zoo) if zoo else default_zoo())
+    if as_json:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    if report["migrated"]:
+        console.print(f"migrated {report['rows']} rows to the Delta manifest (version "
+                      f"{report['version']})", markup=False)
+    else:
+        console.print(f"already a Delta manifest ({report['rows']} rows, version "
+                      f"{report['version']})", markup=False)
 
 
 @app.command("import-jumpstart")

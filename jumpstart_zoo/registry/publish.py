@@ -6,11 +6,14 @@
    file's sha256 and size are computed. The folder's final name is content-addressed
    (``policies/<id>/<digest of the four hashes>``, :mod:`jumpstart_zoo.artifacts.layout`), so
    a folder, once published, never changes.
-3. Under the zoo lock (``<zoo>/.zoo.lock``): the manifest is re-read, conflicts are checked, the
-   staged folders are renamed to their new names — beside, never over, the folders the current
-   manifest references — and the manifest is replaced in one ``os.replace``: the only commit
-   point. A crash anywhere before it leaves the old manifest and every old byte in place; a
-   failure undoes the renames.
+3. Under the zoo lock (``<zoo>/.zoo.lock``): the manifest is brought up to date (only the Delta
+   commits made since this process last looked are read), conflicts are checked, the staged
+   folders are renamed to their new names — beside, never over, the folders the current
+   manifest references — and the new rows are appended as one Delta commit
+   (:mod:`jumpstart_zoo.manifest.delta`): the only commit point, whose cost does not grow with
+   the zoo. A crash anywhere before it leaves the old manifest and every old byte in place; a
+   failure undoes the renames. Every :data:`~jumpstart_zoo.manifest.delta.COMPACT_EVERY` data
+   files the publish also compacts the table and refreshes ``manifests/policies.parquet``.
 4. After the commit, still under the lock, folders of the published ids that the manifest no
    longer references (replaced versions, leftovers of crashed publishers) are collected.
    A reader that was reading a replaced version meanwhile re-reads the new manifest.
@@ -42,15 +45,10 @@ from ..artifacts.model_card import render_card
 from ..errors import ArtifactError, InvalidPolicyId, PolicyExists, ZooNotFound
 from ..hashing import sha256_file
 from ..ids import PolicyId, format_policy_id, parse_policy_id
+from ..manifest.delta import ManifestLog, log_for
+from ..manifest.migrate import writable_log
 from ..manifest.schema import ARTIFACT_FILES, rows_to_table, version_column
-from ..manifest.store import (
-    LOCK_NAME,
-    LOCK_TIMEOUT_S,
-    MANIFEST_RELPATH,
-    read_manifest,
-    write_manifest_atomic,
-    zoo_lock,
-)
+from ..manifest.store import LOCK_NAME, LOCK_TIMEOUT_S, zoo_lock
 from ..versions import TRACKED_PACKAGES
 from .roots import LocalRoot, ZooRoot, open_root
 
@@ -294,9 +292,10 @@ def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None =
         raise InvalidPolicyId(dupes[0], "id", "the same id is published twice in one call")
     if not runs:
         return []
-    manifest_path = root.path / MANIFEST_RELPATH
-    if manifest_path.exists():
-        refused = _refused(read_manifest(manifest_path), runs, overwrite, replace_own_trials)
+    log = writable_log(root.path)
+    pairs = {(r.policy_id.algorithm, r.policy_id.dataset) for r in runs if r.aliases}
+    if log is not None:
+        refused = _refused(log.rows_for(ids, pairs), runs, overwrite, replace_own_trials)
         if refused:
             raise PolicyExists(refused[0], root.url, refused[1])
 
@@ -310,12 +309,15 @@ def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None =
         new_rows = rows_to_table([row for _, _, row in staged])  # validates before the lock
         with zoo_lock(root.path):
             _collect_stale_staging(staging)
-            table = read_manifest(manifest_path)
+            log = writable_log(root.path) or log_for(root.path)
+            table = log.rows_for(ids, pairs)
             refused = _refused(table, runs, overwrite, replace_own_trials)
             if refused:
                 raise PolicyExists(refused[0], root.url, refused[1])
-            written = _commit(root.path, table, new_rows, staged, staging, manifest_path)
-            _collect(root.path, written, ids)
+            _commit(root.path, table, new_rows, staged, staging, log)
+            _collect(root.path, new_rows, ids)
+            if log.needs_compaction():
+                log.compact()
     finally:
         for _, folder, _ in staged:
             shutil.rmtree(folder, ignore_errors=True)
@@ -325,13 +327,12 @@ def publish_runs(runs: Sequence[PreparedRun], zoo: str | Path | ZooRoot | None =
 
 def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
             staged: Sequence[tuple[PreparedRun, Path, dict[str, Any]]],
-            staging: Path, manifest_path: Path) -> pa.Table:
-    """Under the lock: move staged folders to their new names, then replace the manifest.
+            staging: Path, log: ManifestLog) -> None:
+    """Under the lock: move staged folders to their new names, then append the rows.
 
-    Returns the manifest table written.
-
-    No folder the current manifest references is moved, renamed or written: a new version has
-    a new name. Until the manifest's ``os.replace``, readers see the old zoo whole.
+    ``table`` holds the current rows of the published ids and of the alias holders of their
+    algorithm/dataset pairs. No folder the current manifest references is moved, renamed or
+    written: a new version has a new name. Until the Delta commit, readers see the old zoo whole.
     """
     referenced = set(table.column("artifact_path").to_pylist())
     moved: list[Path] = []     # new folders this commit placed (removed again on failure)
@@ -352,9 +353,11 @@ def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
             moved.append(final)
         keep = pc.invert(pc.is_in(table.column("policy_id"),
                                   value_set=pa.array([r["policy_id"] for _, _, r in staged])))
-        old = _move_aliases(table.filter(keep), [r for r, _, _ in staged])
-        written = pa.concat_tables([old, new_rows])
-        write_manifest_atomic(written, manifest_path)
+        others = table.filter(keep)
+        moved_off = _move_aliases(others, [r for r, _, _ in staged])
+        changed = pc.invert(pc.equal(pc.list_value_length(others.column("aliases")),
+                                     pc.list_value_length(moved_off.column("aliases"))))
+        log.append(pa.concat_tables([moved_off.filter(pc.fill_null(changed, False)), new_rows]))
     except BaseException:
         for final in reversed(moved):
             _remove(final)
@@ -362,7 +365,6 @@ def _commit(zoo: Path, table: pa.Table, new_rows: pa.Table,
             with contextlib.suppress(OSError):
                 parent.rmdir()
         raise
-    return written
 
 
 def _remove(path: Path) -> None:
@@ -415,7 +417,8 @@ def collect_garbage(zoo: str | Path | ZooRoot | None = None) -> int:
     with zoo_lock(root.path):
         _collect_stale_staging(root.path / STAGING_DIR)
         _remove_staging(root.path / STAGING_DIR)
-        table = read_manifest(root.path / MANIFEST_RELPATH)
+        log = writable_log(root.path)
+        table = log.read()[0] if log is not None else rows_to_table([])
         ids = ["/".join(p.relative_to(policies).parts) for p in policies.glob("*/*/*")
                if p.is_dir() and not p.is_symlink()]
         _collect(root.path, table, ids)
@@ -450,10 +453,9 @@ def record_failed_run(zoo: str | Path | ZooRoot | None, policy_id: str, *,
     }
     new = rows_to_table([row])
     root.path.mkdir(parents=True, exist_ok=True)
-    manifest_path = root.path / MANIFEST_RELPATH
     with zoo_lock(root.path):
-        table = read_manifest(manifest_path)
-        same = table.filter(pc.equal(table.column("policy_id"), pid.base))
+        log = writable_log(root.path) or log_for(root.path)
+        same = log.rows_for([pid.base], set())
         if same.num_rows:
             status, owner = same.column("status")[0].as_py(), same.column("study")[0].as_py()
             if status == "published":
@@ -461,8 +463,7 @@ def record_failed_run(zoo: str | Path | ZooRoot | None, policy_id: str, *,
                                                       "published policy")
             if owner != study:
                 raise PolicyExists(pid.base, root.url, f"it was recorded by study {owner!r}")
-        keep = pc.invert(pc.equal(table.column("policy_id"), pid.base))
-        write_manifest_atomic(pa.concat_tables([table.filter(keep), new]), manifest_path)
+        log.append(new)
 
 
 def set_alias(zoo: str | Path | ZooRoot | None, policy_id: str, alias: str) -> None:
@@ -478,22 +479,28 @@ def set_alias(zoo: str | Path | ZooRoot | None, policy_id: str, alias: str) -> N
     pid = parse_policy_id(policy_id)
     if parse_policy_id(format_policy_id(pid.algorithm, pid.dataset, alias)).kind != "alias":
         raise InvalidPolicyId(alias, "selector", f"'{alias}' is not an alias")
-    manifest_path = root.path / MANIFEST_RELPATH
     with zoo_lock(root.path):
-        table = read_manifest(manifest_path)
+        log = writable_log(root.path)
+        if log is None:
+            raise PolicyNotFound(pid.base, root.url)
+        table = log.rows_for([pid.base], {(pid.algorithm, pid.dataset)})
         ids = table.column("policy_id").to_pylist()
         if pid.base not in ids:
             raise PolicyNotFound(pid.base, root.url)
         algos = table.column("algorithm").to_pylist()
         dsets = table.column("dataset").to_pylist()
         aliases = table.column("aliases").to_pylist()
-        new = []
+        new, changed = [], []
         for i, al in enumerate(aliases):
-            al = [a for a in (al or []) if not (a == alias and algos[i] == pid.algorithm
-                                               and dsets[i] == pid.dataset)]
+            old = list(al or [])
+            al = [a for a in old if not (a == alias and algos[i] == pid.algorithm
+                                         and dsets[i] == pid.dataset)]
             if ids[i] == pid.base:
                 al.append(alias)
             new.append(al)
+            changed.append(al != old)
         idx = table.column_names.index("aliases")
         table = table.set_column(idx, "aliases", pa.array(new, type=pa.list_(pa.string())))
-        write_manifest_atomic(table, manifest_path)
+        table = table.filter(pa.array(changed, pa.bool_()))
+        if table.num_rows:
+            log.append(table)

@@ -26,7 +26,6 @@ from ..hashing import sha256_bytes
 from ..ids import PolicyId, parse_policy_id
 from ..manifest.query import LIST_COLUMNS, filter_table, to_frame
 from ..manifest.schema import ARTIFACT_FILES
-from ..manifest.store import read_manifest_keyed
 from ..manifest.validate import check_row_path
 from .roots import LocalRoot, ZooRoot, open_root
 
@@ -78,13 +77,14 @@ class Registry:
     Args:
         zoo: None (the default local zoo under ``JUMPSTART_ZOO_HOME``), a folder, or
             ``hf://org/name``.
-        revision: revision of an ``hf://`` zoo (branch, tag or commit).
+        revision: revision of an ``hf://`` zoo (branch, tag or commit), or of a local zoo (a
+            table version of its manifest: the zoo as it was after that commit).
     """
 
     def __init__(self, zoo: str | Path | ZooRoot | None = None, revision: str | None = None):
         self.root = open_root(zoo, revision)
         self._table: pa.Table | None = None
-        self._key: tuple[int, int, int, int] | None = None
+        self._key: Any = None
         self._lock = threading.Lock()
 
     @property
@@ -95,12 +95,13 @@ class Registry:
     def manifest(self) -> pa.Table:
         """The manifest table, every row validated (cached; re-read when the file is replaced).
 
-        The cache key is the identity (device, inode, mtime, size) of the file the table was
-        read from, taken from the open handle, so a replaced manifest is always noticed.
+        The cache key is the Delta table version (a local zoo), or the identity (device, inode,
+        mtime, size) of the Parquet file the table was read from, taken from the open handle, so
+        a new commit or a replaced file is always noticed.
         """
         with self._lock:
             if self._table is None or self.root.stat_key() != self._key:
-                self._table, self._key = read_manifest_keyed(self.root.manifest_path())
+                self._table, self._key = self.root.read_manifest()
             return self._table
 
     def _retrying(self, fn: Callable[[], _T]) -> _T:

@@ -1,8 +1,12 @@
 """Zoo roots: a local folder, or a Hugging Face repo read through ``huggingface_hub``.
 
-A zoo root holds ``manifests/policies.parquet`` and one content-addressed folder per published
-version of a policy, ``policies/<algorithm>/<dataset>/<selector>/<digest>/``
-(:mod:`jumpstart_zoo.artifacts.layout`). A Hugging Face zoo is a model repo with that
+A zoo root holds its manifest and one content-addressed folder per published version of a
+policy, ``policies/<algorithm>/<dataset>/<selector>/<digest>/``
+(:mod:`jumpstart_zoo.artifacts.layout`). A local zoo's manifest is the Delta table
+``manifests/policies.delta`` (:mod:`jumpstart_zoo.manifest.delta`; its table versions are the
+zoo's revisions), or, for a zoo of an earlier version not yet migrated, the one file
+``manifests/policies.parquet``. An ``hf://`` zoo is read from that Parquet file, the snapshot
+``jumpstart-zoo compact`` writes. A Hugging Face zoo is a model repo with that
 layout; files come through ``hf_hub_download`` / ``snapshot_download`` with the requested
 ``revision``, so the HF cache (``HF_HOME`` / ``HF_HUB_CACHE``) and ``HF_HUB_OFFLINE=1`` are
 honoured exactly as huggingface_hub implements them.
@@ -14,9 +18,13 @@ import os
 import re
 from abc import ABC, abstractmethod
 from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
 
 from ..errors import RevisionNotFound, ZooNotFound
-from ..manifest.store import MANIFEST_RELPATH
+from ..manifest.delta import is_delta_zoo, log_for
+from ..manifest.store import MANIFEST_RELPATH, read_manifest_keyed
 from ..paths import default_zoo
 from .safe_read import read_listed_file
 
@@ -45,8 +53,11 @@ class ZooRoot(ABC):
     def read_file(self, artifact_path: str, name: str, size: int) -> bytes:
         """The bytes of one listed artifact file, read within the checks of :mod:`.safe_read`."""
 
-    def stat_key(self) -> tuple[int, int, int, int] | None:
-        """A cheap fingerprint of the manifest (device, inode, mtime_ns, size); None: no file."""
+    def stat_key(self) -> Any:
+        """A cheap fingerprint of the manifest: equal keys, same manifest (None: none yet).
+
+        For a Parquet manifest the file's (device, inode, mtime_ns, size).
+        """
         path = self.manifest_path()
         try:
             st = os.stat(path)
@@ -54,23 +65,50 @@ class ZooRoot(ABC):
             return None
         return (st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size)
 
+    def read_manifest(self) -> tuple[pa.Table, Any]:
+        """The manifest, every row validated, and its :meth:`stat_key`."""
+        return read_manifest_keyed(self.manifest_path())
+
 
 class LocalRoot(ZooRoot):
     """A zoo in a local folder (created on first publish)."""
 
     writable = True
 
-    def __init__(self, path: str | Path, revision: str | None = None):
+    def __init__(self, path: str | Path, revision: str | int | None = None):
         self.path = Path(path).expanduser().resolve()
         self.url = str(self.path)
+        self.version: int | None = None
         if revision is not None:
-            raise RevisionNotFound(revision, self.url, "a local zoo has no revisions; use an "
-                                                       "hf:// zoo or drop the '@revision'")
-        self.revision = None
+            text = str(revision)
+            if not text.isdigit() or len(text) > 18:
+                raise RevisionNotFound(text[:60], self.url, "a local zoo's revisions are its "
+                                       "manifest's table versions: 0, 1, 2, ...")
+            self.version = int(text)
+        self.revision = None if self.version is None else str(self.version)
 
     def manifest_path(self) -> Path:
-        """``<root>/manifests/policies.parquet`` (it may not exist yet)."""
+        """``<root>/manifests/policies.parquet``: the snapshot, or a not yet migrated manifest."""
         return self.path / MANIFEST_RELPATH
+
+    def stat_key(self) -> Any:
+        """``("delta", version)`` for a Delta manifest, else the Parquet file's fingerprint."""
+        if is_delta_zoo(self.path):
+            if self.version is not None:
+                return ("delta", self.version)
+            return ("delta", log_for(self.path).latest_version())
+        if self.version is not None:
+            raise RevisionNotFound(str(self.version), self.url, "this zoo has no Delta manifest "
+                                   "(nothing published yet, or run `jumpstart-zoo migrate`)")
+        return super().stat_key()
+
+    def read_manifest(self) -> tuple[pa.Table, Any]:
+        """The manifest at this root's revision (latest by default) and its key."""
+        if is_delta_zoo(self.path):
+            table, version = log_for(self.path).read(self.version)
+            return table, ("delta", version)
+        self.stat_key()  # a revision asked of a zoo without a Delta manifest
+        return super().read_manifest()
 
     def fetch(self, artifact_path: str) -> Path:
         """``<root>/<artifact_path>``."""
