@@ -206,13 +206,25 @@ def batch_cmd(
                        "(algorithm, dataset, collection, expert_source); repeatable.")] = None,
     protocol: Annotated[str | None, typer.Option("--protocol", "-p")] = None,
     mcap_dir: Annotated[Path | None, typer.Option("--mcap-dir")] = None,
-    workers: Annotated[int, typer.Option("--workers")] = 1,
+    workers: Annotated[int, typer.Option("--workers", help="Local executor: processes.")] = 1,
     device: DeviceOpt = "cpu",
+    executor: Annotated[str, typer.Option("--executor", help="local | ray (one Ray task per "
+                                          "policy; results recorded here)")] = "local",
+    ray_address: Annotated[str | None, typer.Option("--ray-address", help="auto | host:port | "
+                           "ray://host:port (default: start a local Ray)")] = None,
+    ray_cpus: Annotated[int | None, typer.Option("--ray-cpus", help="CPUs of the local Ray")] = None,
+    cpus_per_task: Annotated[float, typer.Option("--cpus-per-task")] = 1.0,
+    gpus_per_task: Annotated[float, typer.Option("--gpus-per-task", help="> 0: each task "
+                             "evaluates on the GPU Ray assigns it")] = 0.0,
+    max_retries: Annotated[int, typer.Option("--max-retries", help="Reruns of a Ray task whose "
+                           "worker or node died")] = 3,
     as_json: JsonOpt = False,
 ) -> None:
     """Re-evaluate many policies under one protocol; resumable.
 
     Example: jumpstart-eval batch --zoo ./zoo --filter algorithm=iql --protocol jumpstart-study
+
+    On a Ray cluster: jumpstart-eval batch --zoo ./zoo --executor ray --ray-address auto
     """
     from jumpstart_zoo.errors import InvalidPolicyId
 
@@ -227,7 +239,9 @@ def batch_cmd(
         filters[key] = value
     proto = load_protocol(protocol) if protocol else Protocol()
     report = batch_evaluate(zoo, proto, filters=filters, mcap_dir=mcap_dir, workers=workers,
-                            device=device)
+                            device=device, executor=executor, ray_address=ray_address,
+                            ray_num_cpus=ray_cpus, cpus_per_task=cpus_per_task,
+                            gpus_per_task=gpus_per_task, max_retries=max_retries)
     if as_json:
         sys.stdout.write(json.dumps(report.__dict__) + "\n")
         return

@@ -26,7 +26,8 @@ from typing import Any
 from .. import catalog, search_spaces
 from ..errors import JumpStartZooError
 
-__all__ = ["TrainingDiverged", "Budget", "budget_for", "find_evaluator", "train_and_publish",
+__all__ = ["TrainingDiverged", "Budget", "budget_for", "find_evaluator", "train_and_export",
+           "train_and_publish",
            "EVALUATOR_GROUP"]
 
 EVALUATOR_GROUP = "jumpstart_zoo.evaluators"
@@ -131,6 +132,82 @@ def train_run(algorithm: str, dataset: str, *, n_steps: int, seed: int,
                  hyperparameters=hyperparameters, show_progress=show_progress, device=device)
 
 
+def train_and_export(
+    algorithm: str,
+    dataset: str,
+    out_dir: str | Path,
+    *,
+    hyperparameters: dict[str, Any] | None = None,
+    d3rlpy_kwargs: dict[str, Any] | None = None,
+    steps: int | None = None,
+    epochs: int | None = None,
+    seed: int = 0,
+    trial: int | None = None,
+    search: str | None = None,
+    study: str | None = None,
+    protocol: str | None = None,
+    evaluate: bool = True,
+    show_progress: bool = True,
+    device: str | None = "cpu",
+) -> tuple[Path, dict[str, Any] | None]:
+    """Train one run and evaluate it (if an evaluator plugin is installed) into ``out_dir``.
+
+    The run directory (model.safetensors, config.json, provenance.json, the evaluation in
+    provenance) is what :func:`train_and_publish` publishes; nothing is written anywhere else
+    (a Ray sweep trial ships these files to its driver, which publishes them).
+
+    Returns:
+        ``(the run directory, evaluation document or None)``.
+
+    Raises:
+        As :func:`train_and_publish`; ArtifactError: ``out_dir`` exists and is not empty.
+    """
+    from ..artifacts.files import read_run, read_tensors
+    from ..backends import backend_for
+    from ..devices import resolve_device
+    from .d3rlpy_run import export_run
+
+    device = resolve_device(device)
+    entry = catalog.get(dataset)
+    from .. import study_config
+    from ..datasets.minari_io import load_dataset
+
+    default_batch = (study_config.load(algorithm)["batch_size"]
+                     if algorithm in study_config.algorithms() else 256)
+    batch_size = int((d3rlpy_kwargs or {}).get("batch_size", default_batch))
+    transitions = int(load_dataset(entry.dataset).total_steps)
+    budget = budget_for(algorithm, entry.action_space, transitions, batch_size, steps=steps,
+                        epochs=epochs, atari=entry.domain == "Atari")
+    run = train_run(algorithm, entry.dataset, n_steps=budget.gradient_steps, seed=seed,
+                    d3rlpy_kwargs=d3rlpy_kwargs, hyperparameters=hyperparameters,
+                    show_progress=show_progress, device=device)
+    losses = [v for _, metrics in (run.fit_metrics or []) for k, v in metrics.items()
+              if k.endswith("loss")]
+    if any(not math.isfinite(v) for v in losses) or not _finite_weights(run.algo):
+        raise TrainingDiverged(f"{algorithm} on {entry.dataset} (trial {trial}) diverged: "
+                               "non-finite loss or weights")
+    run.extra["budget"] = {"gradient_steps": budget.gradient_steps, "epochs": budget.epochs,
+                           "steps_per_epoch": budget.steps_per_epoch}
+    evaluation = None
+    evaluator = find_evaluator() if evaluate else None
+    if evaluator is None:
+        return export_run(run, out_dir, trial=trial, search=search, epochs=budget.epochs,
+                          study=study), None
+    with tempfile.TemporaryDirectory(prefix="jumpstart-run-") as tmp:
+        first = export_run(run, Path(tmp) / "unevaluated", trial=trial, search=search, study=study)
+        # Evaluate the policy rebuilt from the written artifact, not the in-memory algo:
+        # the score then belongs to exactly the weights that get published.
+        config, _ = read_run(first)
+        tensors = read_tensors((first / "model.safetensors").read_bytes(),
+                               (first / "config.json").read_bytes(), str(first))
+        backend = backend_for(algorithm)
+        policy = backend.policy(backend.build(config, tensors, device=device), config)
+        evaluation = evaluator(policy, dataset=entry.dataset, protocol=protocol)
+    final = export_run(run, out_dir, trial=trial, search=search, evaluation=evaluation,
+                       epochs=budget.epochs, study=study)
+    return final, evaluation
+
+
 def train_and_publish(
     algorithm: str,
     dataset: str,
@@ -170,50 +247,13 @@ def train_and_publish(
         TrainingDiverged: non-finite loss or weights; nothing is published.
     """
     from ..api import publish
-    from ..artifacts.files import read_run, read_tensors
-    from ..backends import backend_for
-    from ..devices import resolve_device
-    from .d3rlpy_run import export_run
 
-    device = resolve_device(device)
-    entry = catalog.get(dataset)
-    from .. import study_config
-    from ..datasets.minari_io import load_dataset
-
-    default_batch = (study_config.load(algorithm)["batch_size"]
-                     if algorithm in study_config.algorithms() else 256)
-    batch_size = int((d3rlpy_kwargs or {}).get("batch_size", default_batch))
-    transitions = int(load_dataset(entry.dataset).total_steps)
-    budget = budget_for(algorithm, entry.action_space, transitions, batch_size, steps=steps,
-                        epochs=epochs, atari=entry.domain == "Atari")
-    run = train_run(algorithm, entry.dataset, n_steps=budget.gradient_steps, seed=seed,
-                    d3rlpy_kwargs=d3rlpy_kwargs, hyperparameters=hyperparameters,
-                    show_progress=show_progress, device=device)
-    losses = [v for _, metrics in (run.fit_metrics or []) for k, v in metrics.items()
-              if k.endswith("loss")]
-    if any(not math.isfinite(v) for v in losses) or not _finite_weights(run.algo):
-        raise TrainingDiverged(f"{algorithm} on {entry.dataset} (trial {trial}) diverged: "
-                               "non-finite loss or weights")
-    run.extra["budget"] = {"gradient_steps": budget.gradient_steps, "epochs": budget.epochs,
-                           "steps_per_epoch": budget.steps_per_epoch}
-    evaluation = None
     with tempfile.TemporaryDirectory(prefix="jumpstart-run-") as tmp:
-        first = export_run(run, Path(tmp) / "unevaluated", trial=trial, search=search, study=study)
-        evaluator = find_evaluator() if evaluate else None
-        if evaluator is not None:
-            # Evaluate the policy rebuilt from the written artifact, not the in-memory algo:
-            # the score then belongs to exactly the weights that get published.
-            config, _ = read_run(first)
-            tensors = read_tensors((first / "model.safetensors").read_bytes(),
-                                   (first / "config.json").read_bytes(), str(first))
-            backend = backend_for(algorithm)
-            policy = backend.policy(backend.build(config, tensors, device=device), config)
-            evaluation = evaluator(policy, dataset=entry.dataset, protocol=protocol)
-            final = export_run(run, Path(tmp) / "evaluated", trial=trial, search=search,
-                               evaluation=evaluation, epochs=budget.epochs, study=study)
-        else:
-            final = export_run(run, Path(tmp) / "final", trial=trial, search=search,
-                               epochs=budget.epochs, study=study)
+        final, evaluation = train_and_export(
+            algorithm, dataset, Path(tmp) / "final", hyperparameters=hyperparameters,
+            d3rlpy_kwargs=d3rlpy_kwargs, steps=steps, epochs=epochs, seed=seed, trial=trial,
+            search=search, study=study, protocol=protocol, evaluate=evaluate,
+            show_progress=show_progress, device=device)
         [pid] = publish(final, zoo=zoo, policy_id=policy_id, aliases=aliases, overwrite=overwrite,
                         replace_own_trials=study is not None)
     return pid, evaluation

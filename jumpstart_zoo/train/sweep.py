@@ -43,6 +43,7 @@ class SweepReport:
         failed: ``(trial number, reason)`` of trials that failed in this call.
         recovered: trial numbers left RUNNING by an earlier, killed call and settled now.
         best: ``(policy id, normalized score)`` of the best trial so far, if any.
+        nodes: Ray executor: ``{trial number: Ray node id}`` of the run each trial ended with.
     """
 
     study_name: str
@@ -50,6 +51,7 @@ class SweepReport:
     failed: list[tuple[int, str]] = field(default_factory=list)
     recovered: list[int] = field(default_factory=list)
     best: tuple[str, float] | None = None
+    nodes: dict[int, str] = field(default_factory=dict)
 
 
 def default_storage() -> str:
@@ -238,7 +240,8 @@ def sweep(
         zoo: where trials are published (default zoo).
         progress: show the sweep's progress bar.
         executor: ``"local"`` (trials in this process) or ``"ray"`` (Ray Tune + OptunaSearch).
-        ray_address: Ray cluster address for ``executor="ray"``; None starts a local Ray.
+        ray_address: Ray cluster address for ``executor="ray"`` (``auto`` or the head's
+            ``<host>:<port>``); None starts a local Ray.
         ray_num_cpus: CPUs of that local Ray (default: all).
         device: where every trial trains (``cpu``, ``cuda``, ``cuda:N``, ``auto``; see
             :func:`~jumpstart_zoo.devices.resolve_device`), checked before any trial runs.
@@ -248,6 +251,8 @@ def sweep(
     Raises:
         UnknownAlgorithm, DatasetNotFound, DeviceError, ValueError: bad input, before any
             trial runs.
+        InvalidOption: an unknown search or executor, or a malformed or unreachable Ray
+            address (:func:`jumpstart_zoo.ray_cluster.check_address`).
     """
     import optuna
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
@@ -263,6 +268,10 @@ def sweep(
         raise InvalidOption("executor", executor, EXECUTORS)
     if ray_address is not None and executor != "ray":
         raise InvalidOption("executor", executor, ["ray"], reason="a Ray address needs executor 'ray'")
+    if ray_address is not None:
+        from ..ray_cluster import check_address
+
+        ray_address = check_address(ray_address)  # malformed or unreachable: before anything runs
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     search_spaces.params(algorithm, entry.action_space)  # UnknownAlgorithm before anything
@@ -307,7 +316,7 @@ def sweep(
                 study_name=name, storage=rdb, sampler=sampler,
                 space=DefineByRun(algorithm, entry.action_space),
                 n_trials=trials - n_finished(), job=job, address=ray_address,
-                num_cpus=ray_num_cpus, progress=on_trial)
+                num_cpus=ray_num_cpus, progress=on_trial, nodes=report.nodes)
         while executor == "local" and n_finished() < trials:
             trial = study.ask()
             # Chunking values past their bound are clamped at training (clamp_chunking), as the
