@@ -11,7 +11,8 @@ data, ``--episodes`` episodes of 1000 steps, ``--num-envs`` envs, torch at one t
 from the first reset to the closed files: (a) no log, (b) ``--mcap-lite`` log, (c) the default
 log (with the Foxglove channels), (d) the default log + ``--video`` of ``--video-episodes``
 episodes (frames in the MP4s and on ``/camera``), (e) ``--video`` without a log. Median of
-``--repeats`` runs each; every variant must give the same returns as (a) (asserted).
+``--repeats`` runs each, the variants interleaved; every variant must give the same returns as
+(a) (asserted).
 
 Usage: python benchmarks/video_cost.py [--frames 300] [--episodes 100] [--video-episodes 3]
 """
@@ -150,10 +151,15 @@ def main() -> None:
         from eval_throughput import _policy
 
         _, policy = _policy("InvertedPendulum-v5")
+        variants = ("none", "lite", "default", "video", "video-nolog")
+        results: dict[str, list] = {v: [] for v in variants}
+        for _ in range(args.repeats):  # interleaved, so a change in the machine's load hits all
+            for variant in variants:
+                results[variant].append(_evaluation(policy, variant, args.episodes, args.num_envs,
+                                                    args.video_episodes, tmp_path))
         rows, baseline = {}, None
-        for variant in ("none", "lite", "default", "video", "video-nolog"):
-            runs = [_evaluation(policy, variant, args.episodes, args.num_envs,
-                                args.video_episodes, tmp_path) for _ in range(args.repeats)]
+        for variant in variants:
+            runs = results[variant]
             wall = statistics.median(w for w, _, _ in runs)
             returns = runs[0][1]
             if baseline is None:
