@@ -83,7 +83,8 @@ def info(policy_id: str, *, zoo: str | Path | None = None, revision: str | None 
 
 def publish(run_dirs: str | Path | Sequence[str | Path], *, zoo: str | Path | None = None,
             policy_id: str | None = None, aliases: Sequence[str] = (), overwrite: bool = False,
-            verify: bool = True, replace_own_trials: bool = False) -> list[str]:
+            verify: bool = True, replace_own_trials: bool = False, with_video: bool = False,
+            preview: str | Path | None = None, protocol: str | None = None) -> list[str]:
     """Publish run directories into a local zoo, atomically (all or nothing).
 
     Args:
@@ -95,6 +96,10 @@ def publish(run_dirs: str | Path | Sequence[str | Path], *, zoo: str | Path | No
         verify: rebuild each policy through its backend before publishing.
         replace_own_trials: a run whose provenance names a sweep ``study`` may replace a row
             of that same study without ``overwrite`` (never another study's).
+        with_video: render a few seconds of each policy's first protocol episode (the
+            evaluation harness's renderer) and publish it as the optional ``preview.mp4``.
+        preview: an MP4 file to publish as ``preview.mp4`` (one run only).
+        protocol: the protocol the preview's episode comes from (default: the study's).
 
     Returns:
         The published ids.
@@ -109,5 +114,24 @@ def publish(run_dirs: str | Path | Sequence[str | Path], *, zoo: str | Path | No
         from .errors import InvalidPolicyId
 
         raise InvalidPolicyId(policy_id, "id", "an explicit policy_id needs exactly one run dir")
-    prepared = [prepare_run(d, policy_id=policy_id, aliases=aliases, verify=verify) for d in dirs]
-    return publish_runs(prepared, zoo, overwrite=overwrite, replace_own_trials=replace_own_trials)
+    if preview is not None and (len(dirs) != 1 or with_video):
+        from .errors import InvalidOption
+
+        raise InvalidOption("preview", str(preview), ["one run dir, without with_video"])
+    if not with_video:
+        prepared = [prepare_run(d, policy_id=policy_id, aliases=aliases, verify=verify,
+                                preview=preview) for d in dirs]
+        return publish_runs(prepared, zoo, overwrite=overwrite,
+                            replace_own_trials=replace_own_trials)
+    import tempfile
+
+    from .registry.previews import render_run_preview
+
+    with tempfile.TemporaryDirectory(prefix="jumpstart-previews-") as tmp:
+        prepared = []
+        for i, d in enumerate(dirs):
+            clip = render_run_preview(d, Path(tmp) / f"{i}.mp4", protocol=protocol)
+            prepared.append(prepare_run(d, policy_id=policy_id, aliases=aliases, verify=verify,
+                                        preview=clip))
+        return publish_runs(prepared, zoo, overwrite=overwrite,
+                            replace_own_trials=replace_own_trials)

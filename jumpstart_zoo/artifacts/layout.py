@@ -2,7 +2,8 @@
 
 A policy's folder is ``policies/<algorithm>/<dataset>/<selector>/<digest>``, the digest the
 first 32 hex characters of the sha256 over its four files' sha256 (model, config, provenance,
-card, in that order). The path is therefore a function of the manifest row alone: a reader checks
+card, in that order; then the optional ``preview.mp4``'s when the folder has one). The path is
+therefore a function of the manifest row alone: a reader checks
 a row's ``artifact_path`` against it before touching the disk, and a publish that changes a
 byte writes a new folder instead of rewriting the old one — the manifest commit is the only
 moment the id changes meaning. Zoos written before this layout have ``.../<selector>`` folders;
@@ -23,8 +24,14 @@ _FILES_ORDER = ("model", "config", "provenance", "card")
 
 
 def artifact_digest(hashes: Mapping[str, str]) -> str:
-    """Folder digest of a policy from ``{"model": sha256, "config": ..., "provenance": ..., "card": ...}``."""
+    """Folder digest of a policy from ``{"model": sha256, "config": ..., "provenance": ..., "card": ...}``.
+
+    A ``"preview"`` hash (the optional rollout preview) joins the digest when it is set, so
+    folders without one keep the digest they always had.
+    """
     text = "\n".join(f"{short}={hashes[short]}" for short in _FILES_ORDER)
+    if hashes.get("preview"):
+        text += f"\npreview={hashes['preview']}"
     return hashlib.sha256(text.encode("ascii")).hexdigest()[:DIGEST_CHARS]
 
 

@@ -192,6 +192,9 @@ def info_cmd(policy_id: Annotated[str, typer.Argument(help="e.g. iql/antmaze-lar
     console.print(files)
     for v in videos:
         console.print(f"  video: {_text(str(v))}")
+    for f in card.files:
+        if f["name"] == "preview.mp4":
+            console.print(f"  preview: {_text(f['path'])}")
 
 
 @app.command("publish")
@@ -203,16 +206,23 @@ def publish_cmd(
     alias: Annotated[list[str] | None, typer.Option("--alias", help="best / p95; repeatable.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite")] = False,
     no_verify: Annotated[bool, typer.Option("--no-verify", help="Skip rebuilding the policy.")] = False,
+    with_video: Annotated[bool, typer.Option("--with-video", help="Render a few seconds of the "
+                                             "protocol's first episode and publish it as the "
+                                             "artifact's preview.mp4.")] = False,
+    preview: Annotated[Path | None, typer.Option("--preview", help="An MP4 to publish as the "
+                                                 "artifact's preview.mp4 (one run).")] = None,
+    protocol: Annotated[str | None, typer.Option("--protocol", help="Protocol of the preview's "
+                                                 "episode (default: the study's).")] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Publish run directories into a zoo, atomically.
 
-    Example: jumpstart-zoo publish runs/iql-3 --zoo ./zoo --alias best
+    Example: jumpstart-zoo publish runs/iql-3 --zoo ./zoo --alias best --with-video
     """
     from ..api import publish
 
     ids = publish(run_dirs, zoo=zoo, policy_id=policy_id, aliases=alias or (), overwrite=overwrite,
-                  verify=not no_verify)
+                  verify=not no_verify, with_video=with_video, preview=preview, protocol=protocol)
     _print_published(ids, as_json)
 
 
@@ -485,6 +495,8 @@ def retrain_cmd(
     protocol: Annotated[str | None, typer.Option("--protocol")] = None,
     zoo: Annotated[str | None, typer.Option("--zoo", "-z")] = None,
     device: DeviceOpt = "cpu",
+    with_video: Annotated[bool, typer.Option("--with-video", help="Attach a short preview.mp4 "
+                                             "of each seed's first protocol episode.")] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Retrain the 95th-percentile trial over 5 seeds; publish seed-0..4, alias p95 and best.
@@ -494,7 +506,8 @@ def retrain_cmd(
     from ..train.baselines import retrain_p95
 
     ids = retrain_p95(algorithm, dataset, seeds=seeds, steps=steps, epochs=epochs,
-                      protocol=protocol, zoo=zoo, show_progress=not as_json, device=device)
+                      protocol=protocol, zoo=zoo, show_progress=not as_json, device=device,
+                      with_video=with_video)
     _print_published(ids, as_json)
 
 

@@ -374,7 +374,8 @@ class ManifestLog:
             state = self._refresh()
             target = state.version + 1
             stamped = stamp(rows, target)
-            write_deltalake(self._dt, stamped, mode="append")
+            # merge: a table written before a nullable column was added takes it on
+            write_deltalake(self._dt, stamped, mode="append", schema_mode="merge")
             got = int(self._dt.version())
             if got != target:
                 raise ManifestError(f"{self.path}: commit landed at version {got}, expected "
@@ -437,7 +438,8 @@ class ManifestLog:
             state = self._refresh()
             before = len(state.paths)
             revisions = _revisions_of([self._files[n] for n in state.paths])
-            write_deltalake(self._dt, stamp(table, revisions), mode="overwrite")
+            write_deltalake(self._dt, stamp(table, revisions), mode="overwrite",
+                            schema_mode="overwrite")
             version = int(self._dt.version())
             snapshot = table.replace_schema_metadata({
                 SCHEMA_VERSION_KEY: str(SCHEMA_VERSION).encode(),

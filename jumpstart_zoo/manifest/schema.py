@@ -16,6 +16,7 @@ Schema version 1. Columns:
 - evaluation: ``normalized_score``, ``return_mean``, ``return_std``, ``n_episodes``,
   ``protocol_id``;
 - files: ``artifact_path`` (folder, relative to the zoo root: ``policies/<policy id>/<digest>``,
+  ``preview_sha256``/``preview_size`` of the optional rollout preview ``preview.mp4`` (null: none),
   the digest a hash of the four file hashes, so a folder's content never changes) and ``<file>_sha256``,
   ``<file>_size`` (bytes) for ``model``, ``config``, ``provenance``, ``card``;
 - versions: ``v.<package>`` for the libraries recorded in provenance, ``code_commit``;
@@ -40,6 +41,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "SCHEMA_VERSION_KEY",
     "ARTIFACT_FILES",
+    "OPTIONAL_FILES",
     "schema",
     "hp_column",
     "version_column",
@@ -58,6 +60,9 @@ ARTIFACT_FILES: dict[str, str] = {
     "provenance": "provenance.json",
     "card": "README.md",
 }
+
+#: Optional files of a published policy: manifest short name -> file name.
+OPTIONAL_FILES: dict[str, str] = {"preview": "preview.mp4"}
 
 _ARROW_TYPES = {"float": pa.float64(), "int": pa.int64(), "string": pa.string()}
 
@@ -106,6 +111,9 @@ def schema() -> pa.Schema:
         pa.field("artifact_path", pa.string()),
     ]
     for short in ARTIFACT_FILES:
+        fields.append(pa.field(f"{short}_sha256", pa.string()))
+        fields.append(pa.field(f"{short}_size", pa.int64()))
+    for short in OPTIONAL_FILES:
         fields.append(pa.field(f"{short}_sha256", pa.string()))
         fields.append(pa.field(f"{short}_size", pa.int64()))
     for package in TRACKED_PACKAGES:

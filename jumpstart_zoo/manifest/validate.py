@@ -32,7 +32,7 @@ from .. import catalog
 from ..artifacts.layout import DIGEST_CHARS, POLICIES_DIR, canonical_paths
 from ..errors import ManifestError
 from ..ids import ALGORITHMS, ALIASES
-from .schema import ARTIFACT_FILES
+from .schema import ARTIFACT_FILES, OPTIONAL_FILES
 
 __all__ = ["STATUSES", "validate_table", "check_row_path"]
 
@@ -121,6 +121,18 @@ def validate_table(table: pa.Table, source: str) -> pa.Table:
         size = table.column(f"{short}_size")
         _fail(table, pc.and_(published, pc.invert(pc.fill_null(pc.greater_equal(size, 0), False))),
               f"{short}_size", source, "is not a non-negative byte count")
+    for short in OPTIONAL_FILES:
+        sha, size = table.column(f"{short}_sha256"), table.column(f"{short}_size")
+        listed = pc.is_valid(sha)
+        _fail(table, pc.and_(listed, pc.invert(pc.fill_null(pc.match_substring_regex(sha, _SHA_RE),
+                                                            False))),
+              f"{short}_sha256", source, "is not a sha256 (64 lower-case hex characters)")
+        _fail(table, pc.and_(listed, pc.invert(pc.fill_null(pc.greater_equal(size, 0), False))),
+              f"{short}_size", source, "is not a non-negative byte count")
+        _fail(table, pc.and_(pc.invert(listed), pc.is_valid(size)), f"{short}_size", source,
+              f"is set without {short}_sha256")
+        _fail(table, pc.and_(listed, pc.invert(published)), f"{short}_sha256", source,
+              "is set on a failed row, which has no files")
     legacy = pc.binary_join_element_wise(pa.scalar(POLICIES_DIR), pid, "/")
     stem = pc.utf8_slice_codeunits(path, 0, -(DIGEST_CHARS + 1))
     addressed = pc.and_(pc.equal(stem, legacy), pc.match_substring_regex(path, _DIGEST_RE))
@@ -140,6 +152,9 @@ def check_row_path(row: Mapping[str, Any], source: str) -> str:
             legacy ``policies/<id>``).
     """
     hashes = {short: row.get(f"{short}_sha256") or "" for short in ARTIFACT_FILES}
+    for short in OPTIONAL_FILES:
+        if row.get(f"{short}_sha256"):
+            hashes[short] = row[f"{short}_sha256"]
     path = row.get("artifact_path")
     if path not in canonical_paths(str(row.get("policy_id")), hashes):
         raise ManifestError(f"{source}: row {_shown(row.get('policy_id'))}: artifact_path "

@@ -47,7 +47,7 @@ from ..hashing import sha256_file
 from ..ids import PolicyId, format_policy_id, parse_policy_id
 from ..manifest.delta import ManifestLog, log_for
 from ..manifest.migrate import writable_log
-from ..manifest.schema import ARTIFACT_FILES, rows_to_table, version_column
+from ..manifest.schema import ARTIFACT_FILES, OPTIONAL_FILES, rows_to_table, version_column
 from ..manifest.store import LOCK_NAME, LOCK_TIMEOUT_S, zoo_lock
 from ..versions import TRACKED_PACKAGES
 from .roots import LocalRoot, ZooRoot, open_root
@@ -68,6 +68,7 @@ class PreparedRun:
         config: config.json.
         provenance: provenance.json.
         aliases: aliases this row will carry (moved off other rows of its algorithm/dataset).
+        preview: a short rollout preview (MP4) to publish beside the four files, or None.
     """
 
     source: Path
@@ -75,6 +76,7 @@ class PreparedRun:
     config: dict[str, Any]
     provenance: dict[str, Any]
     aliases: list[str]
+    preview: Path | None = None
 
 
 def _writable_root(zoo: str | Path | ZooRoot | None) -> LocalRoot:
@@ -95,8 +97,41 @@ def _default_selector(provenance: Mapping[str, Any]) -> str:
                                            "pass an explicit policy id")
 
 
+#: Largest rollout preview published with a policy (bytes).
+MAX_PREVIEW_BYTES = 32 * 1024**2
+
+
+def check_preview(path: str | Path) -> Path:
+    """A preview file fit to publish: a regular MP4 file (``ftyp`` box), not too large.
+
+    At most :data:`MAX_PREVIEW_BYTES`.
+
+    Raises:
+        ArtifactError: missing, a symlink or not a regular file, too large, or not MP4.
+    """
+    import stat as _stat
+
+    path = Path(path)
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        raise ArtifactError(str(path), "the preview file does not exist") from None
+    if not _stat.S_ISREG(st.st_mode):
+        raise ArtifactError(str(path), "a preview must be a regular file (not a symlink, FIFO "
+                                       "or folder)")
+    if st.st_size > MAX_PREVIEW_BYTES:
+        raise ArtifactError(str(path), f"the preview is {st.st_size} bytes; at most "
+                                       f"{MAX_PREVIEW_BYTES} are published")
+    with open(path, "rb") as f:
+        head = f.read(12)
+    if len(head) < 12 or head[4:8] != b"ftyp":
+        raise ArtifactError(str(path), "the preview is not an MP4 file (no 'ftyp' box)")
+    return path
+
+
 def prepare_run(run_dir: str | Path, *, policy_id: str | None = None,
-                aliases: Sequence[str] = (), verify: bool = True) -> PreparedRun:
+                aliases: Sequence[str] = (), verify: bool = True,
+                preview: str | Path | None = None) -> PreparedRun:
     """Validate one run directory for publishing (no writes).
 
     The id defaults to ``<algorithm>/<dataset>/trial-<n>`` (or ``seed-<k>`` when the run has no
@@ -138,7 +173,8 @@ def prepare_run(run_dir: str | Path, *, policy_id: str | None = None,
                                str(src / "model.safetensors"))
         get_backend(config["backend"]).build(config, tensors)
     return PreparedRun(source=src, policy_id=pid, config=config, provenance=provenance,
-                       aliases=list(dict.fromkeys(aliases)))
+                       aliases=list(dict.fromkeys(aliases)),
+                       preview=check_preview(preview) if preview is not None else None)
 
 
 def _row(run: PreparedRun, folder: Path) -> dict[str, Any]:
@@ -179,12 +215,14 @@ def _row(run: PreparedRun, folder: Path) -> dict[str, Any]:
     libs = prov.get("libraries", {})
     for package in TRACKED_PACKAGES:
         row[version_column(package)] = libs.get(package)
-    for short, name in ARTIFACT_FILES.items():
+    hashes = {}
+    for short, name in {**ARTIFACT_FILES, **OPTIONAL_FILES}.items():
         path = folder / name
-        row[f"{short}_sha256"] = sha256_file(path)
+        if short in OPTIONAL_FILES and not path.exists():
+            continue
+        hashes[short] = row[f"{short}_sha256"] = sha256_file(path)
         row[f"{short}_size"] = path.stat().st_size
-    row["artifact_path"] = artifact_path(run.policy_id.base,
-                                         {short: row[f"{short}_sha256"] for short in ARTIFACT_FILES})
+    row["artifact_path"] = artifact_path(run.policy_id.base, hashes)
     return row
 
 
@@ -194,7 +232,14 @@ def _stage(run: PreparedRun, staging: Path) -> tuple[Path, dict[str, Any]]:
     try:
         for name in RUN_FILES:
             shutil.copyfile(run.source / name, folder / name)
-        card = render_card(run.policy_id.base, run.config, run.provenance)
+        video = None
+        if run.preview is not None:
+            check_preview(run.preview)  # again: it may have changed since prepare_run
+            video = OPTIONAL_FILES["preview"]
+            shutil.copyfile(run.preview, folder / video)
+            if os.path.getsize(folder / video) > MAX_PREVIEW_BYTES:
+                raise ArtifactError(str(run.preview), "the preview grew while it was copied")
+        card = render_card(run.policy_id.base, run.config, run.provenance, video=video)
         (folder / CARD_FILE).write_text(card, encoding="utf-8")
         return folder, _row(run, folder)
     except BaseException:

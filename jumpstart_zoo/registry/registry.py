@@ -25,7 +25,7 @@ from ..errors import ArtifactError, IntegrityError, PolicyNotFound, close_matche
 from ..hashing import sha256_bytes
 from ..ids import PolicyId, parse_policy_id
 from ..manifest.query import LIST_COLUMNS, filter_table, to_frame
-from ..manifest.schema import ARTIFACT_FILES
+from ..manifest.schema import ARTIFACT_FILES, OPTIONAL_FILES
 from ..manifest.validate import check_row_path
 from .roots import LocalRoot, ZooRoot, open_root
 
@@ -205,7 +205,7 @@ class Registry:
         path = check_row_path(row, self.url)
         folder = f"{self.url}/{path}"
         out: dict[str, bytes] = {}
-        lookup = {v: k for k, v in ARTIFACT_FILES.items()}
+        lookup = {v: k for k, v in {**ARTIFACT_FILES, **OPTIONAL_FILES}.items()}
         for name in names:
             short = lookup[name]
             data = self.root.read_file(path, name, int(row[f"{short}_size"]))
@@ -266,9 +266,17 @@ class Registry:
         local = self.root.fetch(row["artifact_path"]) if isinstance(self.root, LocalRoot) else None
         files = [{"name": name, "path": str(local / name) if local else f"{folder}/{name}",
                   "sha256": row[f"{short}_sha256"], "size": row[f"{short}_size"]}
-                 for short, name in ARTIFACT_FILES.items()]
+                 for short, name in {**ARTIFACT_FILES, **OPTIONAL_FILES}.items()
+                 if row.get(f"{short}_sha256")]
         return PolicyInfo(policy_id=row["policy_id"], requested=str(policy_id), zoo=self.url,
                           row=row, config=config, provenance=provenance, files=files)
+
+    def preview(self, policy_id: str | PolicyId) -> bytes | None:
+        """The verified rollout preview (``preview.mp4`` bytes) of a policy; None: it has none."""
+        row = self.resolve(policy_id)
+        if not row.get("preview_sha256"):
+            return None
+        return self._read_policy(policy_id, (OPTIONAL_FILES["preview"],))[2][OPTIONAL_FILES["preview"]]
 
     def card(self, policy_id: str | PolicyId) -> str:
         """The verified model card (README.md) text."""

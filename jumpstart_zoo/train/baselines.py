@@ -54,10 +54,13 @@ def p95_trial(zoo: Any, algorithm: str, dataset: str) -> dict[str, Any]:
 
 def retrain_p95(algorithm: str, dataset: str, *, seeds: int = 5, steps: int | None = None,
                 epochs: int | None = None, protocol: str | None = None, zoo: Any = None,
-                show_progress: bool = True, device: str | None = "cpu") -> list[str]:
+                show_progress: bool = True, device: str | None = "cpu",
+                with_video: bool = False) -> list[str]:
     """Retrain the p95 configuration over ``seeds`` seeds; publish ``seed-<k>``, set aliases.
 
     ``device``: where each seed trains (``cpu``, ``cuda``, ``cuda:N``, ``auto``), checked first.
+    ``with_video``: each seed's artifact gets a short ``preview.mp4`` of its first protocol
+    episode.
 
     Returns:
         The published ``seed-<k>`` ids.
@@ -76,7 +79,8 @@ def retrain_p95(algorithm: str, dataset: str, *, seeds: int = 5, steps: int | No
                                    d3rlpy_kwargs=fixed or None, steps=steps, epochs=epochs, seed=k,
                                    protocol=protocol, zoo=zoo,
                                    policy_id=format_policy_id(algorithm, entry.dataset, f"seed-{k}"),
-                                   overwrite=True, show_progress=show_progress, device=device)
+                                   overwrite=True, show_progress=show_progress, device=device,
+                                   with_video=with_video)
         ids.append(pid)
     set_alias(zoo, ids[0], "p95")
     best = max(_trials(zoo, algorithm, entry.dataset), key=lambda r: (r["normalized_score"], -r["trial"]))

@@ -228,8 +228,12 @@ def train_and_publish(
     overwrite: bool = False,
     show_progress: bool = True,
     device: str | None = "cpu",
+    with_video: bool = False,
 ) -> tuple[str, dict[str, Any] | None]:
     """Train one run, evaluate it (if an evaluator plugin is installed), publish it.
+
+    ``with_video`` attaches a few seconds of the protocol's first episode as the artifact's
+    ``preview.mp4`` (:mod:`jumpstart_zoo.registry.previews`).
 
     ``device`` (``cpu``, ``cuda``, ``cuda:N``, ``auto``) is where the run trains and is
     evaluated; it is recorded in provenance. The published tensors are CPU tensors, so the
@@ -255,5 +259,6 @@ def train_and_publish(
             search=search, study=study, protocol=protocol, evaluate=evaluate,
             show_progress=show_progress, device=device)
         [pid] = publish(final, zoo=zoo, policy_id=policy_id, aliases=aliases, overwrite=overwrite,
-                        replace_own_trials=study is not None)
+                        replace_own_trials=study is not None, with_video=with_video,
+                        protocol=protocol)
     return pid, evaluation
