@@ -258,3 +258,15 @@ def test_rows_claiming_a_revision_after_the_table_version_are_refused(zoo):
     write_deltalake(str(zoo / DELTA_RELPATH), table, mode="append")
     with pytest.raises(ManifestError, match="after the table's version"):
         jz.list_policies(zoo=zoo)
+
+
+def test_a_publish_reads_only_the_data_files_that_may_hold_its_rows(zoo, run_dirs):
+    from jumpstart_zoo.manifest.delta import ManifestLog
+
+    fresh = ManifestLog(zoo)  # a process that has read nothing yet
+    rows = fresh.rows_for([IQL], set())
+    assert rows.column("policy_id").to_pylist() == [IQL]
+    assert len(fresh._files) == 1  # the IQL commit's file, not the BC one
+    assert fresh.rows_for([f"cql/{CONTINUOUS}/seed-0"], set()).num_rows == 0
+    full, _ = fresh.read()
+    assert full.num_rows == 2 and len(fresh._files) == 2  # a full read takes every file

@@ -31,7 +31,7 @@ import shutil
 import stat
 import threading
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -97,16 +97,35 @@ class _File:
     revisions: np.ndarray
 
 
+@dataclass(frozen=True)
+class _Active:
+    """A data file the log lists: name, size, and its ``policy_id`` statistics (hints only)."""
+
+    name: str
+    size: int
+    rows: int | None
+    low: str | None  # min policy_id (delta-rs truncates long values: a prefix, still <= min)
+    high: str | None  # max policy_id (truncated values are bumped: still >= max)
+
+    def may_hold(self, ids: set[str], prefixes: set[str]) -> bool:
+        """Whether rows of ``ids`` or ids starting with one of ``prefixes`` may be in the file."""
+        if self.low is None or self.high is None:
+            return True
+        return (any(self.low <= i <= self.high for i in ids)
+                or any(self.low <= p + "\U0010ffff" and self.high >= p for p in prefixes))
+
+
 @dataclass
 class _State:
-    """The latest version's rows: data files in revision order and the latest row of each id."""
+    """The latest version: its data files (listed, not necessarily read) and, once built, rows."""
 
     version: int
-    paths: list[str]
+    active: list[_Active]
     table: pa.Table | None = None  # deduplicated, manifest schema (built on demand)
-    indexed: set[str] = field(default_factory=set)  # data files the index has taken in
-    index: dict[str, tuple[int, str, int]] = field(default_factory=dict)  # id -> (rev, file, row)
-    holders: dict[tuple[str, str], set[str]] = field(default_factory=dict)  # (algo, ds) -> ids
+
+    @property
+    def paths(self) -> list[str]:
+        return [a.name for a in self.active]
 
 
 class ManifestLog:
@@ -197,11 +216,17 @@ class ManifestLog:
         except ManifestError:
             return ""
 
-    def _active(self, dt: Any) -> list[tuple[str, int]]:
-        """``(file name, size)`` of the data files of a version, checked, in commit order."""
-        actions = dt.get_add_actions(flatten=True)
-        names = [str(p) for p in _column(actions, "path")]
-        sizes = [int(s) for s in _column(actions, "size_bytes")]
+    def _active(self, dt: Any) -> list[_Active]:
+        """The data files of a version (names checked), with their ``policy_id`` statistics."""
+        actions = pa.table(dt.get_add_actions(flatten=True))
+        names = [str(p) for p in actions.column("path").to_pylist()]
+        sizes = [int(s) for s in actions.column("size_bytes").to_pylist()]
+        n = len(names)
+
+        def stats(column: str) -> list[Any]:
+            return actions.column(column).to_pylist() if column in actions.column_names else [None] * n
+
+        rows, low, high = stats("num_records"), stats("min.policy_id"), stats("max.policy_id")
         if len(names) > MAX_DATA_FILES:
             raise ManifestError(f"{self.path} lists {len(names)} data files, more than the "
                                 f"{MAX_DATA_FILES} allowed; run `jumpstart-zoo compact`")
@@ -210,7 +235,12 @@ class ManifestLog:
                 raise ManifestError(f"{self.path}: the Delta log lists data file {name[:200]!r}, "
                                     "which is not a plain '*.parquet' name inside the table "
                                     "folder")
-        return list(zip(names, sizes, strict=True))
+        if sum(r or 0 for r in rows) > MAX_TOTAL_ROWS:
+            raise ManifestError(f"{self.path}: its data files declare more than {MAX_TOTAL_ROWS} "
+                                "rows")
+        return [_Active(nm, sz, r, lo if isinstance(lo, str) else None,
+                        hi if isinstance(hi, str) else None)
+                for nm, sz, r, lo, hi in zip(names, sizes, rows, low, high, strict=True)]
 
     def _read_file(self, name: str, size: int) -> _File:
         """One data file: bounded read, schema checked, every row validated (cached)."""
@@ -258,23 +288,20 @@ class ManifestLog:
         self._files[name] = out
         return out
 
-    def _files_of(self, dt: Any) -> tuple[list[str], list[_File]]:
-        active = self._active(dt)
-        files = [self._read_file(name, size) for name, size in active]
+    def _read_all(self, active: list[_Active], version: int) -> list[_File]:
+        """Read (or take from the cache) data files, checked, in commit order."""
+        files = [self._read_file(a.name, a.size) for a in active]
         # commit order (the log's file order is not): a compacted file first, appends after
-        ranked = sorted(zip(active, files, strict=True),
-                        key=lambda p: int(p[1].revisions.max()) if len(p[1].revisions) else -1)
-        active, files = [a for a, _ in ranked], [f for _, f in ranked]
+        files.sort(key=lambda f: int(f.revisions.max()) if len(f.revisions) else -1)
         total = sum(f.rows.num_rows for f in files)
         if total > MAX_TOTAL_ROWS:
             raise ManifestError(f"{self.path}: its data files hold {total} rows, more than the "
                                 f"{MAX_TOTAL_ROWS} allowed")
-        version = dt.version()
-        for (name, _), f in zip(active, files, strict=True):
+        for f in files:
             if len(f.revisions) and f.revisions.max() > version:
-                raise ManifestError(f"{self.path / name}: rows claim revision "
+                raise ManifestError(f"{self.path}: a data file's rows claim revision "
                                     f"{int(f.revisions.max())}, after the table's version {version}")
-        return [name for name, _ in active], files
+        return files
 
     def _unchanged(self) -> bool:
         """Whether every cached data file is still the file read (same lstat identity)."""
@@ -305,16 +332,12 @@ class ManifestLog:
         version = int(dt.version())
         if self._state is not None and self._state.version == version and self._unchanged():
             return self._state
-        names, _ = self._files_of(dt)
-        live = set(names)
+        active = self._active(dt)
+        live = {a.name for a in active}
         for gone in set(self._files) - live:
             del self._files[gone]
-        old = self._state
-        state = _State(version, names)
-        if old is not None and old.indexed <= live:  # only appends since: keep the index
-            state.indexed, state.index, state.holders = old.indexed, old.index, old.holders
-        self._state = state
-        return state
+        self._state = _State(version, active)
+        return self._state
 
     def read(self, version: int | None = None) -> tuple[pa.Table, int]:
         """The manifest (latest row per id, validated) and the table version it is from.
@@ -327,7 +350,7 @@ class ManifestLog:
             if version is None:
                 state = self._refresh()
                 if state.table is None:
-                    state.table = _latest(state.paths, [self._files[n] for n in state.paths],
+                    state.table = _latest(self._read_all(state.active, state.version),
                                           str(self.path))
                 return state.table, state.version
             if version < 0:
@@ -338,23 +361,44 @@ class ManifestLog:
                                        "manifest yet (nothing published, or run `jumpstart-zoo "
                                        "migrate`)")
             dt = self._open(version)
-            names, files = self._files_of(dt)
-            return _latest(names, files, f"{self.path}@{version}"), int(dt.version())
+            files = self._read_all(self._active(dt), int(dt.version()))
+            return _latest(files, f"{self.path}@{version}"), int(dt.version())
 
     def rows_for(self, ids: list[str], pairs: set[tuple[str, str]]) -> pa.Table:
-        """Latest rows of ``ids`` and of every alias holder of the ``(algorithm, dataset)`` pairs."""
+        """Latest rows of ``ids`` and of every alias holder of the ``(algorithm, dataset)`` pairs.
+
+        Only the data files whose ``policy_id`` statistics may hold such rows are read (a
+        publish reads the few files committed since it last looked, not the zoo); every row
+        read is validated. The statistics are hints from the log: a log that lies about them
+        can hide a row from this check, never make a bad row be used (full reads take every
+        file).
+        """
         with self._lock:
             state = self._refresh()
-            new = [n for n in state.paths if n not in state.indexed]
-            if new:
-                _index(state, new, self._files)
             wanted = set(ids)
-            for pair in pairs:
-                wanted |= state.holders.get(pair, set())
-            picks = sorted(state.index[i] for i in wanted if i in state.index)  # commit order
-            if not picks:
+            prefixes = {f"{a}/{d}/" for a, d in pairs}
+            picked = [a for a in state.active if a.may_hold(wanted, prefixes)]
+            if not picked:
                 return empty_table()
-            return pa.concat_tables([self._files[name].rows.slice(r, 1) for _, name, r in picks])
+            files = self._read_all(picked, state.version)
+            parts, revs = [], []
+            for f in files:
+                pid = f.rows.column("policy_id")
+                mask = pc.is_in(pid, value_set=pa.array(sorted(wanted), pa.string()))
+                for p in prefixes:
+                    mask = pc.or_(mask, pc.starts_with(pid, p))
+                if pc.any(mask).as_py():
+                    parts.append(f.rows.filter(mask))
+                    revs.append(f.revisions[np.asarray(mask.to_numpy(zero_copy_only=False))])
+            if not parts:
+                return empty_table()
+            latest = _latest([_File((0, 0, 0, 0), t, r) for t, r in zip(parts, revs, strict=True)],
+                             str(self.path))
+            has_alias = pc.fill_null(pc.greater(pc.list_value_length(latest.column("aliases")), 0),
+                                     False)
+            keep = pc.or_(pc.is_in(latest.column("policy_id"),
+                                   value_set=pa.array(sorted(wanted), pa.string())), has_alias)
+            return latest.filter(keep)
 
     # ---- writing (the caller holds the zoo lock) -----------------------------------------
     def append(self, rows: pa.Table) -> int:
@@ -434,10 +478,11 @@ class ManifestLog:
         from .store import MANIFEST_RELPATH, write_manifest_atomic
 
         with self._lock:
-            table, _ = self.read()
             state = self._refresh()
-            before = len(state.paths)
-            revisions = _revisions_of([self._files[n] for n in state.paths])
+            files = self._read_all(state.active, state.version)
+            table = _latest(files, str(self.path))
+            before = len(state.active)
+            revisions = _revisions_of(files)
             write_deltalake(self._dt, stamp(table, revisions), mode="overwrite",
                             schema_mode="overwrite")
             version = int(self._dt.version())
@@ -483,7 +528,7 @@ def _keep(files: list[_File], source: str) -> tuple[pa.Table, np.ndarray]:
     return table, np.sort(order[last])
 
 
-def _latest(names: list[str], files: list[_File], source: str) -> pa.Table:
+def _latest(files: list[_File], source: str) -> pa.Table:
     """The manifest of a version: per id the row with the highest revision, in commit order."""
     table, keep = _keep(files, source)
     if len(keep) == table.num_rows:
@@ -496,29 +541,6 @@ def _revisions_of(files: list[_File]) -> pa.Array:
     _, keep = _keep(files, "manifest")
     revisions = np.concatenate([f.revisions for f in files]) if files else np.zeros(0, np.int64)
     return pa.array(revisions[keep], pa.int64())
-
-
-def _index(state: _State, names: list[str], files: dict[str, _File]) -> None:
-    """Take data files into ``state.index`` (latest row of each id) and ``state.holders``."""
-    touched: set[str] = set()
-    for name in names:
-        f = files[name]
-        ids = f.rows.column("policy_id").to_pylist()
-        for r_no, (pid, rev) in enumerate(zip(ids, f.revisions.tolist(), strict=True)):
-            old = state.index.get(pid)
-            if old is None or rev >= old[0]:
-                state.index[pid] = (rev, name, r_no)
-                touched.add(pid)
-        state.indexed.add(name)
-    for pid in touched:
-        _, name, r_no = state.index[pid]
-        rows = files[name].rows
-        pair = (rows.column("algorithm")[r_no].as_py(), rows.column("dataset")[r_no].as_py())
-        held = state.holders.setdefault(pair, set())
-        if rows.column("aliases")[r_no].as_py():
-            held.add(pid)
-        else:
-            held.discard(pid)
 
 
 _LOGS: dict[str, ManifestLog] = {}
