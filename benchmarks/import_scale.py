@@ -9,7 +9,8 @@ dataset and written with d3rlpy's own ``save``; the N files are hard links to th
 importer reads, scans and converts each one as it would a distinct file).
 
 Each import runs in its own process (``python -c``, torch on one thread), so its peak RSS is its
-own (``resource.getrusage(RUSAGE_SELF).ru_maxrss``); the temporary folder's peak size is sampled
+own: ``VmHWM`` of ``/proc/self/status`` (not ``ru_maxrss``, which on Linux starts from the
+parent's RSS at the fork), ``ru_maxrss`` elsewhere; the temporary folder's peak size is sampled
 every 0.2 s from this process (``TMPDIR`` points the child at its own folder).
 
 - ``batched``: the whole release at ``--batch-size`` (one manifest commit per batch);
@@ -61,10 +62,12 @@ def hook(done, total):
     out.flush()
 t0 = time.perf_counter()
 r = import_release(db, files, zoo, batch_size=int(batch), normalize=False, progress=hook)
+# VmHWM: this program's own high-water mark (ru_maxrss would carry the parent's RSS at fork)
+hwm = [int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM:")]
+peak_kb = hwm[0] if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 print(json.dumps({"seconds": time.perf_counter() - t0, "imported": len(r.imported),
                   "already_imported": len(r.already_imported), "skipped": len(r.skipped),
-                  "commits": r.commits,
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "commits": r.commits, "peak_rss_mb": peak_kb / 1024}))
 """
 
 

@@ -170,6 +170,8 @@ def test_an_id_from_elsewhere_is_not_taken_for_an_imported_one(trained, run_dirs
     with pytest.raises(PolicyExists, match=f"cql/{DISCRETE}/trial-1"):
         import_release(db, files, done, normalize=False)
 
+    with pytest.raises(PolicyExists, match="resume is off"):
+        import_release(db, files, done, normalize=False, resume=False)
     report = import_release(db, files, zoo, batch_size=3, normalize=False, overwrite=True)
     assert len(report.imported) == ROWS and report.already_imported == []
     assert _rows(zoo)[pid]["protocol_id"] == "jumpstart-release-db"

@@ -286,10 +286,11 @@ def _plan(release: _Release, files: Path, zoo: _Zoo, *, skip_bad: bool, overwrit
                 done.add(plan.policy_id)
                 continue
             if not overwrite:
+                why = ("resume is off" if not resume else
+                       f"the zoo's row was not imported from {release.db.name}, table {table}, "
+                       f"rowid {plan.rowid}")
                 raise PolicyExists(plan.policy_id, zoo.registry.url,
-                                   f"the zoo's row was not imported from {release.db.name}, "
-                                   f"table {table}, rowid {plan.rowid}: pass overwrite=True "
-                                   "(CLI: --overwrite) to replace it")
+                                   f"{why}: pass overwrite=True (CLI: --overwrite) to replace it")
         try:
             check_file(plan, files)
         except Exception as exc:
