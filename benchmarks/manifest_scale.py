@@ -134,6 +134,7 @@ import sys, time, os
 import jumpstart_zoo as jz
 from jumpstart_zoo.manifest.delta import log_for
 zoo, run, k, n, go = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+verify = sys.argv[6] == "verify"
 from jumpstart_zoo.registry.publish import prepare_run
 log_for(zoo).rows_for([], set())  # open the manifest before the start (as a long-lived worker)
 prepare_run(run)  # and import the backend publish rebuilds the policy with
@@ -141,21 +142,25 @@ print("ready", flush=True)
 while not os.path.exists(go):
     time.sleep(0.005)
 for i in range(n):
-    jz.publish(run, zoo=zoo, policy_id=f"iql/demo-invertedpendulum-expert/seed-{50000 + k * n + i}")
+    jz.publish(run, zoo=zoo, policy_id=f"iql/demo-invertedpendulum-expert/seed-{50000 + k * n + i}",
+               verify=verify)
 """
 
 
-def _concurrent(zoo: Path, run: Path, publishers: int, per: int) -> dict[str, Any]:
-    """``publishers`` processes publishing ``per`` policies each at once into the full zoo."""
+def _concurrent(zoo: Path, run: Path, publishers: int, per: int, verify: bool,
+                offset: int = 0) -> dict[str, Any]:
+    """``publishers`` processes publishing ``per`` policies each at once into the full zoo
+    (``verify``: each rebuilds its policy through the backend first, as ``jz.publish`` does by
+    default)."""
     import subprocess
     import sys
 
     import jumpstart_zoo as jz
 
-    go = zoo.parent / "go"
+    go = zoo.parent / f"go-{offset}"
     before = jz.Registry(zoo).manifest().num_rows
-    procs = [subprocess.Popen([sys.executable, "-c", _PUBLISHER, str(zoo), str(run), str(k),
-                               str(per), str(go)], stdout=subprocess.PIPE, text=True)
+    procs = [subprocess.Popen([sys.executable, "-c", _PUBLISHER, str(zoo), str(run), str(offset + k),
+                               str(per), str(go), "verify" if verify else "no"], stdout=subprocess.PIPE, text=True)
              for k in range(publishers)]
     for p in procs:
         assert p.stdout is not None and p.stdout.readline().strip() == "ready"
@@ -166,8 +171,11 @@ def _concurrent(zoo: Path, run: Path, publishers: int, per: int) -> dict[str, An
         assert p.returncode == 0
     wall = time.perf_counter() - t0
     ids = jz.Registry(zoo).manifest().column("policy_id").to_pylist()
-    mine = [i for i in ids if i.startswith("iql/demo-invertedpendulum-expert/seed-5")]
-    return {"publishers": publishers, "publishes": publishers * per, "wall_s": round(wall, 2),
+    expected = {f"iql/demo-invertedpendulum-expert/seed-{50000 + k * per + i}"
+                for k in range(offset, offset + publishers) for i in range(per)}
+    mine = [i for i in ids if i in expected]
+    return {"publishers": publishers, "verify": verify, "publishes": publishers * per,
+            "wall_s": round(wall, 2),
             "publishes_per_s": round(publishers * per / wall, 1),
             "rows_added": len(ids) - before, "distinct_new_ids": len(set(mine)),
             "lost_or_duplicated": publishers * per - len(set(mine)) + (len(mine) - len(set(mine)))}
@@ -216,6 +224,19 @@ def main() -> None:
         runs = [export_run(run, Path(tmp) / f"pub{i}", trial=10_000 + i) for i in range(args.repeats)]
         it = iter(runs)
         publish_ms = _median_ms(lambda: jz.publish(next(it), zoo=zoo), args.repeats)
+        more = [export_run(run, Path(tmp) / f"nv{i}", trial=20_000 + i) for i in range(args.repeats)]
+        it = iter(more)
+        publish_nv_ms = _median_ms(lambda: jz.publish(next(it), zoo=zoo, verify=False), args.repeats)
+        from jumpstart_zoo.manifest.store import zoo_lock as _lock
+
+        one_row = reg.manifest().slice(0, 1)
+
+        def commit_only():
+            with _lock(zoo):
+                delta.log_for(zoo).rows_for([one_row.column("policy_id")[0].as_py()], set())
+                delta.log_for(zoo).append(one_row)
+
+        commit_ms = _median_ms(commit_only, args.repeats)
         after_publish_open_ms = _median_ms(lambda: reg.manifest(), 1)  # re-read after commits
 
         # the one-file design, same rows: open, and the manifest step of one publish
@@ -234,13 +255,17 @@ def main() -> None:
 
         old_publish_ms = _median_ms(old_publish_step, 3)
 
-        concurrent = _concurrent(zoo, runs[0], args.publishers, args.per_publisher)
+        concurrent = [_concurrent(zoo, runs[0], args.publishers, args.per_publisher, verify=False),
+                      _concurrent(zoo, runs[0], args.publishers, args.per_publisher, verify=True,
+                                  offset=args.publishers)]
+        final_rows = jz.Registry(zoo).manifest().num_rows
 
     result = {
-        "rows": reg.manifest().num_rows, "columns": table.num_columns, "manifest_mb": round(size_mb, 1),
+        "rows": final_rows, "columns": table.num_columns, "manifest_mb": round(size_mb, 1),
         "build_s": round(build_s, 1), "open_ms": round(open_ms, 1), "query_ms": round(query_ms, 2),
         "info_ms": round(info_ms, 2), "load_ms": round(load_ms, 2),
         "api_load_ms": round(api_load_ms, 2), "publish_one_ms": round(publish_ms, 1),
+        "publish_one_no_verify_ms": round(publish_nv_ms, 1), "manifest_commit_ms": round(commit_ms, 1),
         "reopen_after_publishes_ms": round(after_publish_open_ms, 1),
         "one_file_open_ms": round(old_open_ms, 1),
         "one_file_publish_manifest_step_ms": round(old_publish_ms, 1),

@@ -428,9 +428,13 @@ class ManifestLog:
             return got
 
     def _remember(self, before: list[str], stamped: pa.Table) -> None:
-        """Cache the rows just committed as the one new data file (no need to read them back)."""
-        names = {str(p) for p in _column(self._dt.get_add_actions(flatten=True), "path")}
-        new = names - set(before)
+        """Take the version just committed as the latest state, and cache its new rows.
+
+        The one new data file's rows are the ones just written: no need to read them back.
+        """
+        active = self._active(self._dt)
+        self._state = _State(int(self._dt.version()), active)
+        new = {a.name for a in active} - set(before)
         if len(new) != 1:
             return
         [name] = new
@@ -460,9 +464,13 @@ class ManifestLog:
         self._state = None
 
     def needs_compaction(self) -> bool:
-        """Whether the latest version has :data:`COMPACT_EVERY` data files or more."""
+        """Whether the state last seen has :data:`COMPACT_EVERY` data files or more.
+
+        Called right after this process's commit, under the lock: that state is the latest.
+        """
         with self._lock:
-            return len(self._refresh().paths) >= COMPACT_EVERY
+            state = self._state if self._state is not None else self._refresh()
+            return len(state.active) >= COMPACT_EVERY
 
     def compact(self, *, vacuum_hours: float | None = None) -> dict[str, int]:
         """Rewrite the latest rows as one data file and refresh ``manifests/policies.parquet``.

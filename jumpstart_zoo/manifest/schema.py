@@ -189,8 +189,9 @@ def rows_to_table(rows: list[Mapping[str, Any]]) -> pa.Table:
         raise ManifestError(f"manifest rows do not fit the schema: {exc}") from None
 
 
+@functools.lru_cache(maxsize=1)
 def empty_table() -> pa.Table:
-    """A manifest with no rows."""
+    """A manifest with no rows (one shared, immutable table)."""
     return schema().empty_table()
 
 

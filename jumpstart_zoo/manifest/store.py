@@ -65,7 +65,8 @@ def zoo_lock(zoo: str | Path, timeout: float | None = None) -> Iterator[None]:
     wait = timeout
     lock = FileLock(str(Path(zoo) / LOCK_NAME), timeout=wait)
     try:
-        lock.acquire()
+        # a publish holds the lock for milliseconds: poll often, or waiters idle between holders
+        lock.acquire(poll_interval=0.002)
     except Timeout:
         raise ZooLocked(str(zoo), wait) from None
     try:
