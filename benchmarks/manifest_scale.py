@@ -136,7 +136,7 @@ from jumpstart_zoo.manifest.delta import log_for
 zoo, run, k, n, go = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
 verify = sys.argv[6] == "verify"
 from jumpstart_zoo.registry.publish import prepare_run
-log_for(zoo).rows_for([], set())  # open the manifest before the start (as a long-lived worker)
+log_for(zoo).rows_for([f"iql/demo-invertedpendulum-expert/seed-{50000 + k * n}"], set())  # warm, as a long-lived worker
 prepare_run(run)  # and import the backend publish rebuilds the policy with
 print("ready", flush=True)
 while not os.path.exists(go):

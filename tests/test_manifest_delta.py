@@ -123,7 +123,7 @@ def test_a_zoo_of_the_one_file_format_reads_refuses_writes_and_migrates_once(zoo
     first = subprocess.run([exe, "migrate", "--zoo", str(zoo), "--json"], capture_output=True,
                            text=True, timeout=120)
     assert first.returncode == 0 and json.loads(first.stdout) == {"migrated": True, "rows": 2,
-                                                                  "version": 0}, first.stderr
+                                                                  "version": 1}, first.stderr
     again = subprocess.run([exe, "migrate", "--zoo", str(zoo), "--json"], capture_output=True,
                            text=True, timeout=120)
     assert json.loads(again.stdout)["migrated"] is False

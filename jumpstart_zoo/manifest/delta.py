@@ -54,6 +54,8 @@ REVISION_COLUMN = "revision"
 SCHEMA_VERSION_COLUMN = "schema_version"
 #: A publish compacts the table when it has this many data files or more.
 COMPACT_EVERY = 256
+#: Size a compaction cuts the table's data files to (bytes; a publish reads about one).
+COMPACT_FILE_BYTES = 1024**2
 #: Largest ``_delta_log`` file (commit JSON or checkpoint) delta-rs is allowed to parse (bytes).
 MAX_LOG_FILE_BYTES = 256 * 1024**2
 #: Most data files a table version may list.
@@ -491,8 +493,12 @@ class ManifestLog:
             table = _latest(files, str(self.path))
             before = len(state.active)
             revisions = _revisions_of(files)
-            write_deltalake(self._dt, stamp(table, revisions), mode="overwrite",
-                            schema_mode="overwrite")
+            # sorted by id and cut into files of ~COMPACT_FILE_BYTES: each file's policy_id
+            # statistics then cover a narrow range, so a publish reads one of them, not all
+            order = pc.sort_indices(table, sort_keys=[("policy_id", "ascending")])
+            write_deltalake(self._dt, stamp(table.take(order), revisions.take(order)),
+                            mode="overwrite", schema_mode="overwrite",
+                            target_file_size=COMPACT_FILE_BYTES)
             version = int(self._dt.version())
             snapshot = table.replace_schema_metadata({
                 SCHEMA_VERSION_KEY: str(SCHEMA_VERSION).encode(),

@@ -61,6 +61,7 @@ def migrate(zoo: str | Path) -> dict[str, int | bool]:
             return {"migrated": False, "rows": table.num_rows, "version": version}
         table = read_manifest(zoo / MANIFEST_RELPATH, missing_ok=False)
         log.append(table)
+        log.compact()  # files cut by id range (and the snapshot rewritten from the table)
         back, version = log.read()
         if back.num_rows != table.num_rows:  # pragma: no cover - a delta-rs fault
             raise ManifestError(f"migration of {zoo} read back {back.num_rows} rows of "
