@@ -67,7 +67,8 @@ def configure_gl() -> str:
 
     ``MUJOCO_GL`` when set (``osmesa``, ``egl`` or ``glfw``); else ``glfw`` when a display is
     set, else ``osmesa`` when libOSMesa is installed, else ``egl``. ``PYOPENGL_PLATFORM`` is set
-    to match when unset (PyOpenGL reads it on its first import).
+    to match when unset (PyOpenGL reads it on its first import); offscreen, SDL (pygame, which
+    draws the classic-control envs) gets its ``dummy`` drivers when unset.
 
     Returns:
         The back-end chosen.
@@ -93,6 +94,9 @@ def configure_gl() -> str:
         os.environ["MUJOCO_GL"] = chosen
     if chosen in ("osmesa", "egl"):
         os.environ.setdefault("PYOPENGL_PLATFORM", chosen)
+    if chosen != "glfw":  # classic-control envs draw with pygame/SDL: offscreen, no sound
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
     return chosen
 
 

@@ -210,3 +210,20 @@ def test_atari_frames_come_from_ales_screen_and_image_inputs_skip_the_observatio
     topics = {c.topic: counts.get(c.id, 0) for c in summary.channels.values()}
     assert topics["/camera"] == 31 and topics["/episode/reward"] == 60
     assert "/episode/observation" not in topics or topics["/episode/observation"] == 0
+
+
+def test_classic_control_envs_render_offscreen_through_pygame(run_dirs, tmp_path):
+    """CartPole (the discrete demo) draws with pygame: offscreen SDL, same returns, real frames."""
+    from conftest import DISCRETE
+
+    z = tmp_path / "zoo"
+    pid = f"bc/{DISCRETE}/seed-0"
+    jz.publish([run_dirs[("bc", DISCRETE)]], zoo=z, verify=False)
+    proto = Protocol(episodes=2, seed=1, num_envs=1)
+    plain = evaluate(pid, proto, zoo=z, progress=False)
+    out = tmp_path / "v"
+    filmed = evaluate(pid, proto, zoo=z, progress=False, video_dir=out, video_episodes=1)
+    assert np.array(filmed.returns).tobytes() == np.array(plain.returns).tobytes()
+    codec, pix_fmt, w, h, frames, faststart = _probe(out / "episode-0.mp4")
+    assert (codec, pix_fmt, faststart) == ("h264", "yuv420p", True)
+    assert len(frames) == plain.lengths[0] + 1 and frames[0].std() > 5
