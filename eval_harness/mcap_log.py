@@ -12,9 +12,9 @@ Channels (JSON-encoded messages with a JSON Schema each):
   256 steps);
 - ``/episode``: one message per episode boundary ``{env, episode, seed, return, length,
   terminated}``;
-- unless the log is *lite*, per-step channels Foxglove plots (``/episode/reward``,
-  ``/episode/action``, ``/episode/observation``, ``/episode/log``, and with video ``/camera``
-  frames) on a synthetic per-step timeline: :mod:`eval_harness.foxglove_channels`.
+- unless the log is *lite*, per-step channels Foxglove plots (``/episode/reward``: reward,
+  return, action, observation; ``/episode/log``; with video ``/camera`` frames) on a synthetic
+  per-step timeline: :mod:`eval_harness.foxglove_channels`.
 
 Metadata records (string → string maps; JSON documents as strings):
 
@@ -202,7 +202,7 @@ class McapLogger:
         self._step = self._w.register_channel("/steps", "json", step_schema)
         self._episode = self._w.register_channel("/episode", "json", ep_schema)
         self._fox = None if lite else FoxgloveChannels(
-            self._w, t0_ns=self._now(), dt_s=dt_s, span_ns=episode_span_ns(dt_s, time_limit),
+            self._w, t0_ns=time.time_ns(), dt_s=dt_s, span_ns=episode_span_ns(dt_s, time_limit),
             camera=camera)
         self._w.add_metadata("evaluation", metadata)
         self._w.add_metadata("artifacts", artifacts)
@@ -211,11 +211,8 @@ class McapLogger:
         self._obs: list[np.ndarray] = []
         self._actions: list[np.ndarray] = []
 
-    def _now(self) -> int:
-        return time.time_ns()
-
     def _write(self, channel: int, doc: dict[str, Any]) -> None:
-        now = self._now()
+        now = time.time_ns()
         self._w.add_message(channel, log_time=now, publish_time=now, sequence=self._seq,
                             data=json.dumps(doc).encode())
         self._seq += 1
@@ -264,6 +261,8 @@ class McapLogger:
     def finish(self, result: dict[str, str]) -> Path:
         """Write the claimed result, close the file and move it into place."""
         self._flush()
+        if self._fox is not None:
+            self._fox.flush()
         self._w.add_metadata("result", result)
         self._w.finish()
         self._f.close()

@@ -19,8 +19,6 @@ EXPECTED = {
     "/steps": ("jumpstart.StepChunk", "jsonschema", "json"),
     "/episode": ("jumpstart.Episode", "jsonschema", "json"),
     "/episode/reward": ("jumpstart.Reward", "jsonschema", "json"),
-    "/episode/action": ("jumpstart.Vector", "jsonschema", "json"),
-    "/episode/observation": ("jumpstart.Vector", "jsonschema", "json"),
     "/episode/log": ("foxglove.Log", "jsonschema", "json"),
     "/camera": ("foxglove.CompressedImage", "protobuf", "protobuf"),
 }
@@ -74,15 +72,22 @@ def test_every_channel_declares_the_schema_foxglove_expects_and_messages_validat
             names = {f"{f.package}.{t.name}" for f in files.file for t in f.message_type}
             assert "foxglove.CompressedImage" in names and "google.protobuf.Timestamp" in names
     rewards = [json.loads(m.data) for m in msgs["/episode/reward"]]
-    assert len(rewards) == sum(result.lengths) == len(msgs["/episode/action"])
-    assert len(msgs["/episode/observation"]) == sum(result.lengths)
+    assert len(rewards) == sum(result.lengths)  # one message a step, carrying all four fields
     for k, (ret, length) in enumerate(zip(result.returns, result.lengths, strict=True)):
         mine = [r for r in rewards if r["episode"] == k]
         assert [r["t"] for r in mine] == list(range(length))
         assert mine[-1]["return"] == pytest.approx(ret, rel=1e-12)
         assert sum(r["value"] for r in mine) == pytest.approx(ret, rel=1e-12)
-    assert all(len(json.loads(m.data)["values"]) == 1 for m in msgs["/episode/action"])
-    assert all(len(json.loads(m.data)["values"]) == 4 for m in msgs["/episode/observation"])
+    assert all(len(r["action"]) == 1 and len(r["observation"]) == 4 for r in rewards)
+    assert all(isinstance(x, float) for r in rewards for x in r["action"] + r["observation"])
+    # the per-step view is the audited /steps data, to the float32 they were logged as
+    log = read_log(path)
+    for r in rewards:
+        step = log.steps[r["episode"]][r["t"]]
+        assert r["env"] == step["env"] and r["value"] == step["reward"]
+        assert np.array_equal(np.array(r["action"], step["action"].dtype), step["action"].ravel())
+        assert np.array_equal(np.array(r["observation"], step["observation"].dtype),
+                              step["observation"].ravel())
     logs = [json.loads(m.data) for m in msgs["/episode/log"]]
     assert len(logs) == 2 * 3 and all(entry["level"] == 2 for entry in logs)
     assert sum("end: return" in entry["message"] for entry in logs) == 3
@@ -184,6 +189,9 @@ def test_crafted_foxglove_channels_and_frames_are_refused_naming_the_problem(fil
                                   "(jsonschema, messages json)"),
         "reward as protobuf": ("/episode/reward", proto, "protobuf", b"",
                                "channel /episode/reward declares schema"),
+        # older logs' per-step vectors: no longer written, still checked when present
+        "legacy action as protobuf": ("/episode/action", proto, "protobuf", b"",
+                                      "channel /episode/action declares schema"),
     }
     for name, (topic, schema, enc, data, match) in cases.items():
         bad = tmp_path / f"{name.replace(' ', '_')}.mcap"
@@ -209,3 +217,142 @@ def test_crafted_foxglove_channels_and_frames_are_refused_naming_the_problem(fil
     monkeypatch.setattr(fc, "MAX_FRAMES", 0)
     with pytest.raises(McapFormatError, match="more than 0 frames"):
         read_log(ok)
+
+
+def _message_indexes_point_at_their_messages(path):
+    """Every MessageIndex entry of every chunk is a Message record of its channel at its time,
+    and every message of a chunk is indexed once."""
+    import struct
+
+    import zstandard
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as f:
+        records = list(StreamReader(f, emit_chunks=True).records)
+    checked = 0
+    for i, rec in enumerate(records):
+        if not isinstance(rec, Chunk):
+            continue
+        data = zstandard.ZstdDecompressor().decompress(rec.data, rec.uncompressed_size)
+        messages, pos = set(), 0
+        while pos < len(data):
+            op, length = struct.unpack_from("<BQ", data, pos)
+            if op == 0x05:
+                messages.add(pos)
+            pos += 9 + length
+        indexed = set()
+        for idx in records[i + 1:]:
+            if not isinstance(idx, MessageIndex):
+                break
+            for when, offset in idx.records:
+                op, _, channel, _, log_time = struct.unpack_from("<BQHIQ", data, offset)
+                assert (op, channel, log_time) == (0x05, idx.channel_id, when)
+                indexed.add(offset)
+            checked += len(idx.records)
+        assert indexed == messages
+    return checked
+
+
+def test_step_messages_bypass_add_message_but_read_back_as_if_written_by_it(tmp_path, monkeypatch):
+    """The batched chunk path (pinned mcap) writes what ``Writer.add_message`` would: the same
+    messages, statistics and a valid message index; the fallback is ``add_message`` itself."""
+    import io
+    import types
+
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    import eval_harness.foxglove_channels as fc
+    import eval_harness.mcap_log as mcap_log
+    from eval_harness.mcap_log import McapLogger
+
+    assert fc._ChunkAppender(Writer(io.BytesIO())).available  # not silently off
+    monkeypatch.setattr(mcap_log, "time", types.SimpleNamespace(time_ns=lambda: 1_766_000_000 * 10**9))
+    rng = np.random.default_rng(0)
+
+    def write(path):
+        log = McapLogger(path, {"policy_id": "x"}, {}, dt_s=0.04, time_limit=50)
+        for t in range(60):  # 3 envs; episode k on env k % 3, 20 steps each
+            k = [t // 20 * 3 + j for j in range(3)]
+            log.steps(env_indices=[0, 1, 2], episodes=k, ts=[t % 20] * 3,
+                      observations=rng.standard_normal((3, 5)).astype(np.float32),
+                      actions=rng.integers(0, 4, (3,)), rewards=[0.5, -1.25, float(t)],
+                      terminated=[False] * 3, truncated=[t % 20 == 19] * 3)
+            if t % 20 == 19:
+                for j in range(3):
+                    log.episode_end(env_index=j, episode=k[j], seed=k[j], episode_return=0.0,
+                                    length=20, terminated=False)
+        return log.finish({"returns": "[]"})
+
+    def read(path):
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            topic = {c.id: c.topic for c in summary.channels.values()}
+            msgs = sorted((topic[c.id], m.sequence, m.log_time, m.publish_time,
+                           m.data if topic[c.id] == "/episode/reward" else b"")
+                          for _, c, m in reader.iter_messages())
+            counts = {topic[i]: n for i, n in summary.statistics.channel_message_counts.items()}
+            return msgs, counts, summary.statistics.message_count
+
+    fast = read(write(tmp_path / "fast.mcap"))
+    rng = np.random.default_rng(0)
+    monkeypatch.setattr(fc._ChunkAppender, "__init__",
+                        lambda self, w: setattr(self, "_w", w) or setattr(self, "available", False))
+    slow = read(write(tmp_path / "slow.mcap"))
+    steps = [m for m in fast[0] if m[0] == "/episode/reward"]
+    assert len(steps) == 180 and [m[1] for m in steps] == list(range(180))
+    assert fast == slow and fast[1]["/episode/reward"] == 180
+    assert _message_indexes_point_at_their_messages(tmp_path / "fast.mcap") == fast[2]
+    doc = json.loads(steps[0][4])
+    assert set(doc) == {"value", "return", "episode", "t", "env", "action", "observation"}
+    assert len(doc["observation"]) == 5 and isinstance(doc["action"][0], int)
+
+
+def test_numbers_text_round_trips_each_dtype_and_nulls_non_finite_values():
+    from eval_harness.foxglove_channels import numbers_text
+
+    cases = [np.array([[0.1, 2.0], [np.nan, -np.inf]]), np.array([[0.1, 1e-45, 3.4e38]], np.float32),
+             np.array([[2**62, -5], [0, 1]]), np.array([[True], [False]]), np.array([[7]], np.uint8),
+             np.array([[1e300, -1e-300, 5e-324]]), np.array([[1.5, np.nan]], np.float32),
+             np.array([[0.25]], np.float16), np.zeros((2, 0))]
+    for a in cases:
+        out = numbers_text(a)
+        assert len(out) == len(a)
+        for text, row in zip(out, a, strict=True):
+            back = json.loads(f"[{text}]")
+            assert len(back) == len(row)
+            for x, y in zip(back, row, strict=True):
+                assert (x is None) == (not np.isfinite(y)), (a.dtype, text)
+                assert x is None or np.array(x, a.dtype) == y, (a.dtype, text)
+    assert numbers_text(np.array([[0.1, 3]], np.float32)) == ["0.100000001,3"]  # %.9g
+    assert numbers_text(np.array([[0.1, 3]])) == ["0.1,3.0"]  # repr
+    assert numbers_text(np.zeros((0, 3))) == [] and numbers_text(np.zeros((2, 0))) == ["", ""]
+    rng = np.random.default_rng(1)  # float32 from all magnitudes convert back exactly
+    wide = (rng.standard_normal((500, 8)) * 10.0 ** rng.integers(-40, 38, (500, 8))).astype(np.float32)
+    back = np.array([json.loads(f"[{t}]") for t in numbers_text(wide)], np.float32)
+    assert np.array_equal(back, wide)
+
+
+def test_step_messages_fast_format_writes_the_bytes_of_the_general_one():
+    from eval_harness.foxglove_channels import step_messages
+
+    rng = np.random.default_rng(2)
+    n = 7
+    base = dict(rewards=list(rng.standard_normal(n)), returns=list(rng.standard_normal(n) * 1e3),
+                episodes=list(range(n)), ts=list(range(100, 100 + n)), envs=[3] * n)
+    cases = [(rng.standard_normal((n, 2)).astype(np.float32), rng.standard_normal((n, 4))),
+             (rng.integers(-3, 3, (n, 1)), rng.standard_normal((n, 3)).astype(np.float32)),
+             (rng.standard_normal((n, 1)), None),
+             (rng.integers(0, 2, (n, 1)).astype(bool), rng.integers(0, 255, (n, 5)).astype(np.uint8)),
+             (np.full((n, 1), np.nan, np.float32), rng.standard_normal((n, 4)))]  # nan: general
+    for acts, obs in cases:
+        fast = step_messages(**base, actions=acts, observations=obs)
+        assert fast == step_messages(**base, actions=acts, observations=obs, general=True)
+        for j, doc in enumerate(map(json.loads, fast)):
+            assert doc["value"] == base["rewards"][j] and doc["return"] == base["returns"][j]
+            assert (doc["episode"], doc["t"], doc["env"]) == (j, 100 + j, 3)
+            assert np.array_equal(np.array(doc["action"], acts.dtype), acts[j], equal_nan=True)
+            assert obs is None and "observation" not in doc or \
+                np.array_equal(np.array(doc["observation"], obs.dtype), obs[j])

@@ -85,8 +85,7 @@ def test_log_holds_every_step_and_the_metadata(logged):
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         n_steps = sum(len(json.loads(m.data)["steps"]) for _, _, m in reader.iter_messages(topics=["/steps"]))
     # the audit's channels, and the per-step Foxglove ones (tests/test_foxglove_mcap.py)
-    assert topics == {"/steps", "/episode", "/episode/reward", "/episode/action",
-                      "/episode/observation", "/episode/log"}
+    assert topics == {"/steps", "/episode", "/episode/reward", "/episode/log"}
     assert n_steps == sum(result.lengths)
     assert meta["evaluation"]["policy_id"] == PID
     assert json.loads(meta["evaluation"]["protocol"])["id"] == result.protocol_id
