@@ -235,7 +235,7 @@ def compact_cmd(
                                                        "readable).")] = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Rewrite a local zoo's manifest as one file and refresh manifests/policies.parquet.
+    """Compact a local zoo's manifest (~1 MiB files by id) and refresh manifests/policies.parquet.
 
     Example: jumpstart-zoo compact --zoo ./zoo
     """

@@ -11,9 +11,9 @@ besides the manifest's own columns (:func:`~.schema.schema`). The manifest at ta
 ``V`` is, per ``policy_id``, the row with the highest ``revision`` among the files active at
 ``V``; so ``DeltaTable(version=V)`` (Delta's time travel) gives the zoo as it was, and a
 publish writes one small file however large the zoo is. :meth:`ManifestLog.compact` rewrites
-the latest rows into one file (a Delta ``overwrite``: older versions stay readable until
-``vacuum``) and refreshes the plain-Parquet snapshot ``manifests/policies.parquet`` that Parquet
-readers and ``hf://`` zoos use.
+the latest rows, sorted by id, into files of about :data:`COMPACT_FILE_BYTES` (a Delta
+``overwrite``: older versions stay readable until ``vacuum``) and refreshes the plain-Parquet
+snapshot ``manifests/policies.parquet`` that Parquet readers and ``hf://`` zoos use.
 
 Every file is hostile until checked. delta-rs parses only the log (after each log file is
 checked to be a regular file within :data:`MAX_LOG_FILE_BYTES`); the data files it lists must be
@@ -475,7 +475,7 @@ class ManifestLog:
             return len(state.active) >= COMPACT_EVERY
 
     def compact(self, *, vacuum_hours: float | None = None) -> dict[str, int]:
-        """Rewrite the latest rows as one data file and refresh ``manifests/policies.parquet``.
+        """Rewrite the latest rows sorted by id in ~1 MiB files; refresh the Parquet snapshot.
 
         With ``vacuum_hours``, data files no version newer than that many hours needs are
         deleted (older versions stop being readable) and expired log entries cleaned.

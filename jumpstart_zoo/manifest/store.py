@@ -66,7 +66,7 @@ def zoo_lock(zoo: str | Path, timeout: float | None = None) -> Iterator[None]:
     lock = FileLock(str(Path(zoo) / LOCK_NAME), timeout=wait)
     try:
         # a publish holds the lock for milliseconds: poll often, or waiters idle between holders
-        lock.acquire(poll_interval=0.002)
+        lock.acquire(poll_interval=0.005)
     except Timeout:
         raise ZooLocked(str(zoo), wait) from None
     try:
