@@ -519,11 +519,6 @@ def _first_line(exc: BaseException) -> str:
     return (text[0] if text else type(exc).__name__)[:300]
 
 
-def _column(table: Any, name: str) -> list[Any]:
-    """A column of the arro3 table delta-rs returns, as Python values."""
-    return pa.table(table).column(name).to_pylist()
-
-
 def _keep(files: list[_File], source: str) -> tuple[pa.Table, np.ndarray]:
     """All rows concatenated and the sorted positions of the latest row of each id."""
     table = pa.concat_tables([f.rows for f in files]) if files else empty_table()
