@@ -4,7 +4,8 @@
 (b) the sequential per-step ``predict`` loop of d3rlpy's evaluator / the study's code;
 (c) our runner (``eval_harness.runner.run_episodes``, batched ``act`` over ``num_envs``),
     without and with the MCAP audit log: the default log (``/steps`` chunks + the per-step
-    Foxglove channels) and the ``--mcap-lite`` log (``/steps`` chunks only).
+    Foxglove channels) and the ``--mcap-lite`` log (``/steps`` chunks only); the three take
+    turns, repeat by repeat, so a drift in the machine's speed falls on all of them.
 
 All three are timed from the first reset to the last step; building the envs is not timed
 (PointMaze compiles its maze XML: about 0.1 s per env).
@@ -171,11 +172,18 @@ def main() -> None:
             row["sequential_steps_per_s"] = steps / wall
             row["policy_steps"] = steps
             for n in (int(x) for x in args.num_envs.split(",")):
-                w0, s0 = median(lambda: _ours(env_id, policy, args.episodes, n, None))
-                w1, s1 = median(lambda: _ours(env_id, policy, args.episodes, n,
-                                              Path(tmp) / f"{env_id}-{n}.mcap"))
-                w2, s2 = median(lambda: _ours(env_id, policy, args.episodes, n,
-                                              Path(tmp) / f"{env_id}-{n}-lite.mcap", lite=True))
+                # the three runs take turns (none, default log, lite log) so that a change in
+                # the machine's speed during the benchmark falls on all three alike
+                walls: dict[str, list[float]] = {"none": [], "": [], "-lite": []}
+                counts: dict[str, int] = {}
+                for _ in range(args.repeats):
+                    for kind in walls:
+                        log = None if kind == "none" else Path(tmp) / f"{env_id}-{n}{kind}.mcap"
+                        w, s = _ours(env_id, policy, args.episodes, n, log, lite=kind == "-lite")
+                        walls[kind].append(w)
+                        counts[kind] = s
+                (w0, s0), (w1, s1), (w2, s2) = ((statistics.median(walls[k]), counts[k])
+                                                for k in ("none", "", "-lite"))
                 assert s0 == s1 == s2 == steps, (s0, s1, s2, steps)
                 row[f"ours_{n}_mcap_lite_steps_per_s"] = s2 / w2
                 row[f"mcap_lite_{n}_overhead"] = w2 / w0 - 1

@@ -141,9 +141,11 @@ prepare_run(run)  # and import the backend publish rebuilds the policy with
 print("ready", flush=True)
 while not os.path.exists(go):
     time.sleep(0.005)
+c0 = time.process_time()
 for i in range(n):
     jz.publish(run, zoo=zoo, policy_id=f"iql/demo-invertedpendulum-expert/seed-{50000 + k * n + i}",
                verify=verify)
+print(time.process_time() - c0, flush=True)  # CPU seconds of all its threads, publishing
 """
 
 
@@ -166,10 +168,13 @@ def _concurrent(zoo: Path, run: Path, publishers: int, per: int, verify: bool,
         assert p.stdout is not None and p.stdout.readline().strip() == "ready"
     t0 = time.perf_counter()
     go.touch()
+    cpu_s = 0.0
     for p in procs:
         p.wait(timeout=3600)
-        assert p.returncode == 0
+        assert p.returncode == 0 and p.stdout is not None
+        cpu_s += float(p.stdout.read().split()[-1])
     wall = time.perf_counter() - t0
+    cpu_per = cpu_s / (publishers * per)
     ids = jz.Registry(zoo).manifest().column("policy_id").to_pylist()
     expected = {f"iql/demo-invertedpendulum-expert/seed-{50000 + k * per + i}"
                 for k in range(offset, offset + publishers) for i in range(per)}
@@ -177,6 +182,9 @@ def _concurrent(zoo: Path, run: Path, publishers: int, per: int, verify: bool,
     return {"publishers": publishers, "verify": verify, "publishes": publishers * per,
             "wall_s": round(wall, 2),
             "publishes_per_s": round(publishers * per / wall, 1),
+            # the rate if every core did nothing but publish and nothing waited on the lock
+            "cpu_ms_per_publish": round(cpu_per * 1000, 1),
+            "cpu_bound_publishes_per_s": round((os.cpu_count() or 1) / cpu_per, 1),
             "rows_added": len(ids) - before, "distinct_new_ids": len(set(mine)),
             "lost_or_duplicated": publishers * per - len(set(mine)) + (len(mine) - len(set(mine)))}
 

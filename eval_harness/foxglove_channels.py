@@ -26,8 +26,9 @@ Plot ``/episode/reward.value``, ``/episode/reward.return``, ``/episode/reward.ac
 2026-12-18 had ``/episode/action`` and ``/episode/observation`` as ``jumpstart.Vector``
 messages with ``values``; the reader still checks those channels' declarations).
 
-Cost: the step messages are encoded a batch at a time (:func:`numbers_text`: each number as
-text that converts back to the same value of its dtype) and appended to the MCAP writer's open chunk
+Cost: the step messages are encoded a batch at a time (:func:`numbers_text`: each field of
+all the steps in one orjson call, each number as the shortest text that converts back to the
+same value of its dtype) and appended to the MCAP writer's open chunk
 as one write with their message-index entries and statistics (:class:`_ChunkAppender`), not
 through ``Writer.add_message`` one by one (about 5 µs of Python a message in mcap 1.6, and
 its message-index entry packed field by field when the chunk closes); a writer without that chunk
@@ -57,6 +58,7 @@ import struct
 from typing import Any
 
 import numpy as np
+import orjson
 
 from .errors import McapFormatError
 
@@ -71,8 +73,6 @@ MAX_FRAMES = 1_000_000
 #: JPEG quality of ``/camera`` frames (OpenCV's 0-100 scale).
 JPEG_QUALITY = 85
 _LEVEL_INFO = 2  # foxglove.Log level INFO
-#: Step messages buffered before they are encoded and written together.
-_BATCH = 256
 _NUMBERS = {"type": "array", "items": {"type": "number"}}
 
 _REWARD_SCHEMA = {
@@ -106,8 +106,9 @@ TOPICS: dict[str, tuple[str, str, str]] = {
 }
 #: The topics the logger writes (``/episode/action`` and ``/episode/observation``: older logs).
 WRITTEN = ("/episode/reward", "/episode/log", "/camera")
-_ENCODE = json.JSONEncoder(separators=(",", ":")).encode
-_HEAD = struct.Struct("<BQHIQQ")  # a Message record: opcode 5, length, channel, sequence, times
+_NUMPY = orjson.OPT_SERIALIZE_NUMPY
+_HEAD = np.dtype([("op", "u1"), ("len", "<u8"), ("channel", "<u2"), ("seq", "<u4"), ("log", "<u8"),
+                  ("pub", "<u8")])  # a Message record's 31 bytes before its data
 
 
 def episode_span_ns(dt_s: float, time_limit: int | None) -> int:
@@ -119,70 +120,47 @@ def episode_span_ns(dt_s: float, time_limit: int | None) -> int:
     return int(math.ceil(steps * dt_s)) * 1_000_000_000
 
 
-def numbers_text(rows: np.ndarray) -> list[str]:
-    """Each row of a 2-D array as comma-separated JSON numbers, all rows in one conversion.
+def numbers_text(rows: np.ndarray) -> list[bytes]:
+    """Each row of a 2-D array as comma-separated JSON numbers, all rows in one C call.
 
-    Each number converts back to the same value of the array's dtype: float64 and integers as
-    Python's ``repr`` (through the C JSON encoder), float32 with 9 significant digits (enough
-    for any float32: ``%.9g``, 2.5x faster than numpy's shortest text), float16 as numpy's
-    shortest text; non-finite values become ``null``; booleans are 0/1.
+    Encoded by orjson (numpy arrays natively): each number is the shortest text that converts
+    back to the same value of the array's dtype (float64, float32 and float16 alike; integers
+    exactly); non-finite values become ``null``; booleans are 0/1; other dtypes go through
+    float64.
     """
     rows = np.asarray(rows)
     if rows.dtype.kind == "b":
         rows = rows.astype(np.uint8)
-    elif rows.dtype.kind not in "iuf":
+    elif rows.dtype.kind not in "iuf" or rows.dtype.itemsize > 8:
         rows = rows.astype(np.float64)
-    finite = rows.dtype.kind != "f" or bool(np.isfinite(rows).all())
-    if not len(rows) or not rows.shape[1]:
-        return [""] * len(rows)
-    if finite and (rows.dtype.kind != "f" or rows.dtype.itemsize == 8):
-        if rows.shape[1] == 1:
-            return _ENCODE(rows[:, 0].tolist())[1:-1].split(",")
-        return _ENCODE(rows.tolist())[2:-2].split("],[")
-    if finite and rows.dtype == np.float32:
-        fmt = ",".join(["%.9g"] * rows.shape[1])
-        return [fmt % r for r in map(tuple, rows.astype(np.float64).tolist())]
-    text = rows.astype(str)
-    if not finite:
-        text = np.where(np.isfinite(rows), text, "null")
-    return [",".join(r) for r in text.tolist()]
+    if not len(rows):
+        return []
+    if not rows.shape[1]:
+        return [b""] * len(rows)
+    return orjson.dumps(np.ascontiguousarray(rows), option=_NUMPY)[2:-2].split(b"],[")
 
 
-_FORMAT = {"f4": "%.9g", "f8": "%r", "i": "%d"}
+def _floats(values: list[float]) -> list[bytes]:
+    text = orjson.dumps(np.asarray(values, np.float64).reshape(-1), option=_NUMPY)
+    return text[1:-1].split(b",") if len(text) > 2 else []
 
 
 def step_messages(rewards: list[float], returns: list[float], episodes: list[int], ts: list[int],
-                  envs: list[int], actions: np.ndarray, observations: np.ndarray | None, *,
-                  general: bool = False) -> list[bytes]:
+                  envs: list[int], actions: np.ndarray, observations: np.ndarray | None
+                  ) -> list[bytes]:
     """The ``/episode/reward`` messages of steps ``j`` (``actions``/``observations``: 2-D).
 
-    Finite float32/float64/integer arrays take one ``%``-format per step over a stacked float64
-    table (integers below 2**53 exactly); anything else, or ``general``, joins
-    :func:`numbers_text` of each field (the same numbers, the same JSON).
+    Each float field of all the steps is encoded at once by orjson (:func:`numbers_text`;
+    rewards and returns as float64), then each message is one bytes ``%``-format of the field
+    texts and the integer ``episode``, ``t`` and ``env``.
     """
-    fields = [np.asarray(rewards, np.float64).reshape(-1, 1),
-              np.asarray(returns, np.float64).reshape(-1, 1), actions]
-    fields += [] if observations is None else [observations]
-    kinds = [{"f": f"f{a.dtype.itemsize}", "i": "i", "u": "i"}.get(a.dtype.kind, "?")
-             for a in fields[2:]]
-    fast = (not general and all(k in _FORMAT for k in kinds) and len(envs) > 0
-            and all(not a.size or (np.isfinite(a).all() and np.abs(a).max() < 2**53) for a in fields))
-    if not fast:
-        value, ret, act = (numbers_text(a) for a in fields[:3])
-        tail = [""] * len(envs) if observations is None else [
-            f',"observation":[{o}]' for o in numbers_text(observations)]
-        return [f'{{"value":{v},"return":{r},"episode":{k},"t":{t},"env":{e},"action":[{a}]{o}}}'
-                .encode() for v, r, k, t, e, a, o in zip(value, ret, episodes, ts, envs, act, tail,
-                                                         strict=True)]
-    fmt = ('{"value":%r,"return":%r,"episode":%d,"t":%d,"env":%d,"action":['
-           + ",".join([_FORMAT[kinds[0]]] * actions.shape[1]) + "]")
+    fields = [_floats(rewards), _floats(returns), episodes, ts, envs, numbers_text(actions)]
+    fmt = b'{"value":%s,"return":%s,"episode":%d,"t":%d,"env":%d,"action":[%s]'
     if observations is not None:
-        fmt += ',"observation":[' + ",".join([_FORMAT[kinds[1]]] * observations.shape[1]) + "]"
-    table = np.column_stack([fields[0], fields[1], np.asarray(episodes, np.float64),
-                             np.asarray(ts, np.float64), np.asarray(envs, np.float64),
-                             *(a.astype(np.float64) for a in fields[2:])])
-    fmt += "}"
-    return [(fmt % row).encode() for row in map(tuple, table.tolist())]
+        fields.append(numbers_text(observations))
+        fmt += b',"observation":[%s]'
+    fmt += b"}"
+    return [fmt % row for row in zip(*fields, strict=True)]
 
 
 class _ChunkAppender:
@@ -200,8 +178,15 @@ class _ChunkAppender:
         from mcap.records import MessageIndex, Statistics
 
         class _Index(MessageIndex):
-            def write(self, stream: Any) -> None:  # one pack, not two calls per entry
-                entries = np.asarray(self.records, "<u8").reshape(-1, 2).tobytes()
+            """A message index whose entries are ``(n, 2)`` arrays (``blocks``), packed at once."""
+
+            def __init__(self, **kwargs: Any):
+                super().__init__(**kwargs)
+                self.blocks: list[np.ndarray] = []
+
+            def write(self, stream: Any) -> None:
+                rows = [np.asarray(self.records, "<u8").reshape(-1, 2), *self.blocks]
+                entries = np.concatenate(rows).tobytes()
                 stream.write(struct.pack("<BQHI", 0x07, 6 + len(entries), self.channel_id,
                                          len(entries)) + entries)
 
@@ -212,29 +197,36 @@ class _ChunkAppender:
         self.available = (isinstance(self._chunks, ChunkBuilder)
                           and isinstance(self._stats, Statistics) and callable(self._close))
 
-    def add(self, channel: int, seq: int, times: list[int], data: list[bytes]) -> None:
-        """Messages ``seq, seq + 1, ...`` on ``channel`` at ``times`` (log and publish time)."""
-        if not times:
+    def add(self, channel: int, seq: int, times: np.ndarray, data: list[bytes]) -> None:
+        """Messages ``seq, seq + 1, ...`` on ``channel`` at ``times`` (int64 ns: log = publish).
+
+        All their Message records are packed by numpy and written as one bytes object.
+        """
+        n = len(data)
+        if not n:
             return
         if not self.available:
-            for i, (when, d) in enumerate(zip(times, data, strict=True)):
+            for i, (when, d) in enumerate(zip(times.tolist(), data, strict=True)):
                 self._w.add_message(channel, log_time=when, publish_time=when, sequence=seq + i,
                                     data=d)
             return
         cb, stats = self._chunks, self._stats
         out = cb.record_writer
-        offset = out.count
-        index = cb.message_indices.get(channel)
-        if index is None:
-            index = cb.message_indices[channel] = self._index(channel_id=channel, records=[])
-        entries, parts, pack = index.records, [], _HEAD.pack
-        for i, (when, d) in enumerate(zip(times, data, strict=True)):
-            entries.append((when, offset))
-            parts.append(pack(5, 22 + len(d), channel, seq + i, when, when))
-            parts.append(d)
-            offset += 31 + len(d)
+        lens = np.fromiter(map(len, data), np.int64, n)
+        offsets = out.count + np.concatenate(([0], np.cumsum(31 + lens[:-1])))
+        head = np.empty(n, _HEAD)
+        head["op"], head["len"], head["channel"] = 5, 22 + lens, channel
+        head["seq"], head["log"], head["pub"] = np.arange(seq, seq + n), times, times
+        raw = head.tobytes()
+        parts: list[bytes] = [b""] * (2 * n)
+        parts[0::2] = [raw[i:i + 31] for i in range(0, 31 * n, 31)]
+        parts[1::2] = data
         out.write(b"".join(parts))
-        lo, hi, n = min(times), max(times), len(times)
+        index = cb.message_indices.get(channel)
+        if not isinstance(index, self._index):
+            index = cb.message_indices[channel] = self._index(channel_id=channel, records=[])
+        index.blocks.append(np.column_stack([times, offsets]).astype("<u8"))
+        lo, hi = int(times.min()), int(times.max())
         cb.message_start_time = lo if cb.num_messages == 0 else min(lo, cb.message_start_time)
         cb.message_end_time = max(hi, cb.message_end_time)
         cb.num_messages += n
@@ -249,8 +241,8 @@ class _ChunkAppender:
 class FoxgloveChannels:
     """Registers the channels above on an ``mcap.writer.Writer`` and writes their messages.
 
-    Step messages are buffered (up to :data:`_BATCH` steps) and written by :meth:`flush`,
-    which :meth:`episode_end` and the logger's ``finish`` call.
+    Step messages are written a run of steps at a time: the logger calls :meth:`steps` with
+    each ``/steps`` chunk it writes (up to 256 steps; every episode's end flushes one).
 
     Args:
         writer: the open MCAP writer (the logger's).
@@ -276,10 +268,7 @@ class FoxgloveChannels:
             self._chan["/camera"] = writer.register_channel(
                 "/camera", "protobuf", register_schema(writer, CompressedImage))
         self._seq = dict.fromkeys(self._chan, 0)
-        self._returns: dict[int, float] = {}
-        #: buffered steps: envs, episodes, ts, rewards, returns, action and observation arrays
-        self._buf: tuple[list[Any], ...] = ([], [], [], [], [], [], [])
-        self._rows, self._key = 0, None
+        self._returns: dict[int, float] = {}  # return so far of each open episode
         self.frames = 0
 
     def time_ns(self, episode: int, t: int) -> int:
@@ -299,54 +288,35 @@ class FoxgloveChannels:
         self._add("/episode/log", when, json.dumps(doc, separators=(",", ":")).encode())
 
     def steps(self, *, env_indices: list[int], episodes: list[int], ts: list[int],
-              observations: np.ndarray, actions: np.ndarray, rewards: list[float]) -> None:
-        """One batched env step: row ``j`` is step ``ts[j]`` of episode ``episodes[j]``."""
+              rewards: list[float], actions: np.ndarray, observations: np.ndarray) -> None:
+        """Write the ``/episode/reward`` messages of a run of steps (the logger's ``/steps`` chunk).
+
+        Row ``j`` is step ``ts[j]`` of episode ``episodes[j]``, in the order they were taken;
+        ``actions`` and ``observations`` are ``(rows, ...)`` arrays (flattened per row here).
+        A step ``t == 0`` also writes its episode's start on ``/episode/log``.
+        """
         n = len(ts)
         if n == 0:
             return
         acts = np.asarray(actions).reshape(n, -1)
-        obs = (np.asarray(observations).reshape(n, -1)
-               if observations[0].size <= MAX_OBSERVATION_VALUES else None)
-        key = (acts.shape[1], acts.dtype, None if obs is None else (obs.shape[1], obs.dtype))
-        if self._rows and key != self._key:
-            self.flush()  # what is buffered stacks into one array per field
-        self._key, (envs, eps, steps, rews, rets, act_rows, obs_rows) = key, self._buf
-        returns = self._returns
-        for e, k, t, r in zip(env_indices, episodes, ts, rewards, strict=True):
-            if t == 0:
-                returns[k] = 0.0
-                self._log(self.time_ns(k, 0), f"episode {k} start (env {e})")
-            ret = returns[k] = returns.get(k, 0.0) + r
+        obs = np.asarray(observations).reshape(n, -1)
+        returns, rets = self._returns, []
+        for k, t, r in zip(episodes, ts, rewards, strict=True):
+            ret = returns[k] = (0.0 if t == 0 else returns.get(k, 0.0)) + r
             rets.append(ret)
-        envs += env_indices
-        eps += episodes
-        steps += ts
-        rews += rewards
-        act_rows.append(acts)
-        if obs is not None:
-            obs_rows.append(obs)
-        self._rows += n
-        if self._rows >= _BATCH:
-            self.flush()
-
-    def flush(self) -> None:
-        """Encode and write the buffered step messages on ``/episode/reward``."""
-        if not self._rows:
-            return
-        envs, eps, steps, rews, rets, act_rows, obs_rows = self._buf
-        self._buf, self._rows = ([], [], [], [], [], [], []), 0
-        times = (self.t0 + np.asarray(eps, np.int64) * self.span
-                 + np.asarray(steps, np.int64) * self.dt_ns).tolist()
-        data = step_messages(rews, rets, eps, steps, envs, np.concatenate(act_rows),
-                             np.concatenate(obs_rows) if obs_rows else None)
+        for j in np.flatnonzero(np.asarray(ts) == 0).tolist():
+            self._log(self.time_ns(episodes[j], 0), f"episode {episodes[j]} start (env {env_indices[j]})")
+        times = (self.t0 + np.asarray(episodes, np.int64) * self.span
+                 + np.asarray(ts, np.int64) * self.dt_ns)
+        data = step_messages(rewards, rets, episodes, ts, env_indices, acts,
+                             obs if obs.shape[1] <= MAX_OBSERVATION_VALUES else None)
         seq = self._seq["/episode/reward"]
         self._out.add(self._chan["/episode/reward"], seq, times, data)
-        self._seq["/episode/reward"] = seq + len(data)
+        self._seq["/episode/reward"] = seq + n
 
     def episode_end(self, *, episode: int, episode_return: float, length: int,
                     terminated: bool) -> None:
         """The end of an episode, on ``/episode/log`` at the time of its last frame."""
-        self.flush()
         self._returns.pop(episode, None)
         how = "terminated" if terminated else "truncated"
         self._log(self.time_ns(episode, length),

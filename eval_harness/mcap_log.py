@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
+import orjson
 
 from .errors import McapFormatError
 
@@ -107,6 +108,24 @@ _EPISODE_SCHEMA = {
         "terminated": {"type": "boolean"},
     },
 }
+
+
+_BOOL = {False: b"false", True: b"true"}  # numpy bools hash and compare equal
+_STEP = b'{"env":%d,"episode":%d,"t":%d,"reward":%s,"terminated":%s,"truncated":%s}'
+
+
+def _steps_text(envs: list[int], eps: list[int], ts: list[int], rewards: list[float],
+                terms: list[bool], truncs: list[bool]) -> bytes | None:
+    """The ``steps`` array's items as JSON (comma-joined), or None if a reward is not finite.
+
+    Rewards are written as float64's shortest text (what Python's JSON encoder writes).
+    """
+    r = np.asarray(rewards, np.float64)
+    if not np.isfinite(r).all():
+        return None
+    reward_text = orjson.dumps(r, option=orjson.OPT_SERIALIZE_NUMPY)[1:-1].split(b",")
+    return b",".join([_STEP % (e, k, t, x, _BOOL[te], _BOOL[tr]) for e, k, t, x, te, tr
+                      in zip(envs, eps, ts, reward_text, terms, truncs, strict=True)])
 
 
 def encode_array(a: np.ndarray) -> dict[str, Any]:
@@ -207,7 +226,8 @@ class McapLogger:
         self._w.add_metadata("evaluation", metadata)
         self._w.add_metadata("artifacts", artifacts)
         self._seq = 0
-        self._steps: list[dict[str, Any]] = []
+        #: buffered steps, a column each: env, episode, t, reward, terminated, truncated
+        self._cols: tuple[list[Any], ...] = ([], [], [], [], [], [])
         self._obs: list[np.ndarray] = []
         self._actions: list[np.ndarray] = []
 
@@ -218,28 +238,43 @@ class McapLogger:
         self._seq += 1
 
     def _flush(self) -> None:
-        if not self._steps:
+        envs, eps, ts, rewards, terms, truncs = self._cols
+        if not envs:
             return
-        obs = np.concatenate(self._obs)
-        self._write(self._step, {"steps": self._steps, "observations": encode_array(obs),
-                                 "actions": encode_array(np.concatenate(self._actions)),
-                                 "obs_sha256": array_sha256(obs)})
-        self._steps, self._obs, self._actions = [], [], []
+        obs, acts = np.concatenate(self._obs), np.concatenate(self._actions)
+        self._cols, self._obs, self._actions = ([], [], [], [], [], []), [], []
+        tail = {"observations": encode_array(obs), "actions": encode_array(acts),
+                "obs_sha256": array_sha256(obs)}
+        text = _steps_text(envs, eps, ts, rewards, terms, truncs)
+        if text is None:  # a non-finite reward: the JSON encoder's NaN/Infinity, as before
+            data = json.dumps({"steps": [
+                {"env": e, "episode": k, "t": t, "reward": r, "terminated": te, "truncated": tr}
+                for e, k, t, r, te, tr in zip(envs, eps, ts, rewards, terms, truncs, strict=True)],
+                **tail}).encode()
+        else:
+            data = b'{"steps":[' + text + b"]," + json.dumps(tail).encode()[1:]
+        now = time.time_ns()
+        self._w.add_message(self._step, log_time=now, publish_time=now, sequence=self._seq,
+                            data=data)
+        self._seq += 1
+        if self._fox is not None:
+            self._fox.steps(env_indices=envs, episodes=eps, ts=ts, rewards=rewards,
+                            actions=acts, observations=obs)
 
     def steps(self, *, env_indices: list[int], episodes: list[int], ts: list[int],
               observations: np.ndarray, actions: np.ndarray, rewards: list[float],
               terminated: list[bool], truncated: list[bool]) -> None:
-        """Log one batched env step (buffered; written in chunks of about :data:`CHUNK` steps)."""
-        self._steps.extend({"env": e, "episode": k, "t": t, "reward": r, "terminated": te,
-                            "truncated": tr}
-                           for e, k, t, r, te, tr in zip(env_indices, episodes, ts, rewards,
-                                                         terminated, truncated, strict=True))
+        """Log one batched env step (buffered; written in chunks of about :data:`CHUNK` steps).
+
+        Row ``j`` of ``observations`` (the policy inputs) and ``actions`` is env
+        ``env_indices[j]``'s step ``ts[j]`` of episode ``episodes[j]``.
+        """
+        for column, values in zip(self._cols, (env_indices, episodes, ts, rewards, terminated,
+                                               truncated), strict=True):
+            column.extend(values)
         self._obs.append(observations)
         self._actions.append(actions)
-        if self._fox is not None:
-            self._fox.steps(env_indices=env_indices, episodes=episodes, ts=ts,
-                            observations=observations, actions=actions, rewards=rewards)
-        if len(self._steps) >= CHUNK:
+        if len(self._cols[0]) >= CHUNK:
             self._flush()
 
     def episode_end(self, *, env_index: int, episode: int, seed: int, episode_return: float,
@@ -261,8 +296,6 @@ class McapLogger:
     def finish(self, result: dict[str, str]) -> Path:
         """Write the claimed result, close the file and move it into place."""
         self._flush()
-        if self._fox is not None:
-            self._fox.flush()
         self._w.add_metadata("result", result)
         self._w.finish()
         self._f.close()

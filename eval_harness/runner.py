@@ -158,7 +158,12 @@ def run_episodes(
             batch = np.stack(inputs)  # type: ignore[arg-type]
             actions = act(batch, rewards, seeds.copy()) if row_seeds else act(batch, rewards)
             done_mask = np.zeros(n, dtype=bool)
-            log: tuple[list, ...] = ([], [], [], [], [], [])  # env, episode, t, r, term, trunc
+            log_env: list[int] = []  # what the sink gets: env, episode, t, r, term, trunc
+            log_ep: list[int] = []
+            log_t: list[int] = []
+            log_r: list[float] = []
+            log_term: list[bool] = []
+            log_trunc: list[bool] = []
             finished: list[Episode] = []
             for i in range(n):
                 if not active[i] or complete:
@@ -167,9 +172,12 @@ def run_episodes(
                 raw, r, terminated, truncated, _ = envs[i].step(a)
                 r = float(r)
                 if sink is not None:
-                    for column, value in zip(log, (i, slot_episode[i], lengths[i], r,
-                                                   bool(terminated), bool(truncated)), strict=True):
-                        column.append(value)
+                    log_env.append(i)
+                    log_ep.append(slot_episode[i])
+                    log_t.append(lengths[i])
+                    log_r.append(r)
+                    log_term.append(bool(terminated))
+                    log_trunc.append(bool(truncated))
                 returns[i] += r
                 lengths[i] += 1
                 rewards[i] = r
@@ -200,10 +208,10 @@ def run_episodes(
                 else:
                     inputs[i] = online.step(i, raw)
             if sink is not None:
-                rows = log[0]
-                sink.steps(env_indices=rows, episodes=log[1], ts=log[2],
+                rows = log_env
+                sink.steps(env_indices=rows, episodes=log_ep, ts=log_t,
                            observations=batch[rows], actions=np.asarray(actions)[rows],
-                           rewards=log[3], terminated=log[4], truncated=log[5])
+                           rewards=log_r, terminated=log_term, truncated=log_trunc)
                 for ep in finished:
                     sink.episode_end(env_index=ep.env_index, episode=ep.index, seed=ep.seed,
                                      episode_return=ep.episode_return, length=ep.length,

@@ -316,26 +316,28 @@ def test_numbers_text_round_trips_each_dtype_and_nulls_non_finite_values():
     cases = [np.array([[0.1, 2.0], [np.nan, -np.inf]]), np.array([[0.1, 1e-45, 3.4e38]], np.float32),
              np.array([[2**62, -5], [0, 1]]), np.array([[True], [False]]), np.array([[7]], np.uint8),
              np.array([[1e300, -1e-300, 5e-324]]), np.array([[1.5, np.nan]], np.float32),
-             np.array([[0.25]], np.float16), np.zeros((2, 0))]
+             np.array([[0.25, 0.1]], np.float16), np.array([[2**64 - 1]], np.uint64),
+             np.asfortranarray(np.arange(6.0).reshape(2, 3)), np.zeros((2, 0))]
     for a in cases:
         out = numbers_text(a)
         assert len(out) == len(a)
         for text, row in zip(out, a, strict=True):
-            back = json.loads(f"[{text}]")
+            back = json.loads(b"[" + text + b"]")
             assert len(back) == len(row)
             for x, y in zip(back, row, strict=True):
                 assert (x is None) == (not np.isfinite(y)), (a.dtype, text)
                 assert x is None or np.array(x, a.dtype) == y, (a.dtype, text)
-    assert numbers_text(np.array([[0.1, 3]], np.float32)) == ["0.100000001,3"]  # %.9g
-    assert numbers_text(np.array([[0.1, 3]])) == ["0.1,3.0"]  # repr
-    assert numbers_text(np.zeros((0, 3))) == [] and numbers_text(np.zeros((2, 0))) == ["", ""]
+    assert numbers_text(np.array([[0.1, 3]], np.float32)) == [b"0.1,3.0"]  # float32's shortest
+    assert numbers_text(np.array([[0.1, 3]])) == [b"0.1,3.0"]
+    assert numbers_text(np.array([[True, False]])) == [b"1,0"]  # numbers, not JSON booleans
+    assert numbers_text(np.zeros((0, 3))) == [] and numbers_text(np.zeros((2, 0))) == [b"", b""]
     rng = np.random.default_rng(1)  # float32 from all magnitudes convert back exactly
     wide = (rng.standard_normal((500, 8)) * 10.0 ** rng.integers(-40, 38, (500, 8))).astype(np.float32)
-    back = np.array([json.loads(f"[{t}]") for t in numbers_text(wide)], np.float32)
+    back = np.array([json.loads(b"[" + t + b"]") for t in numbers_text(wide)], np.float32)
     assert np.array_equal(back, wide)
 
 
-def test_step_messages_fast_format_writes_the_bytes_of_the_general_one():
+def test_step_messages_carry_each_field_exactly_for_each_dtype():
     from eval_harness.foxglove_channels import step_messages
 
     rng = np.random.default_rng(2)
@@ -346,13 +348,34 @@ def test_step_messages_fast_format_writes_the_bytes_of_the_general_one():
              (rng.integers(-3, 3, (n, 1)), rng.standard_normal((n, 3)).astype(np.float32)),
              (rng.standard_normal((n, 1)), None),
              (rng.integers(0, 2, (n, 1)).astype(bool), rng.integers(0, 255, (n, 5)).astype(np.uint8)),
-             (np.full((n, 1), np.nan, np.float32), rng.standard_normal((n, 4)))]  # nan: general
+             (np.full((n, 1), np.nan, np.float32), rng.standard_normal((n, 4)))]
     for acts, obs in cases:
-        fast = step_messages(**base, actions=acts, observations=obs)
-        assert fast == step_messages(**base, actions=acts, observations=obs, general=True)
-        for j, doc in enumerate(map(json.loads, fast)):
+        msgs = step_messages(**base, actions=acts, observations=obs)
+        assert len(msgs) == n
+        for j, doc in enumerate(map(json.loads, msgs)):
             assert doc["value"] == base["rewards"][j] and doc["return"] == base["returns"][j]
             assert (doc["episode"], doc["t"], doc["env"]) == (j, 100 + j, 3)
-            assert np.array_equal(np.array(doc["action"], acts.dtype), acts[j], equal_nan=True)
+            if np.isnan(acts).all():
+                assert doc["action"] == [None]  # non-finite: null, still valid JSON
+            else:
+                assert np.array_equal(np.array(doc["action"], acts.dtype), acts[j])
             assert obs is None and "observation" not in doc or \
                 np.array_equal(np.array(doc["observation"], obs.dtype), obs[j])
+    assert step_messages([], [], [], [], [], np.zeros((0, 1)), None) == []
+
+
+def test_steps_chunk_text_is_the_json_of_the_step_dicts():
+    """The ``/steps`` items are formatted in one pass; they parse to the dicts the JSON encoder
+    wrote before (rewards exactly, numpy bools as JSON booleans); a non-finite reward falls back
+    to the encoder (its NaN/Infinity)."""
+    from eval_harness.mcap_log import _steps_text
+
+    rng = np.random.default_rng(3)
+    rewards = [float(x) for x in rng.standard_normal(6) * 10.0 ** rng.integers(-30, 30, 6)]
+    cols = ([0, 1, 2, 0, 1, 2], [0, 1, 2, 3, 4, 5], [5, 0, 7, 6, 1, 8], rewards,
+            [False, np.bool_(True), False, True, False, False], [False] * 5 + [np.True_])
+    docs = json.loads(b"[" + _steps_text(*cols) + b"]")
+    keys = ("env", "episode", "t", "reward", "terminated", "truncated")
+    assert docs == [dict(zip(keys, (int(e), k, t, r, bool(te), bool(tr)), strict=True))
+                    for e, k, t, r, te, tr in zip(*cols, strict=True)]
+    assert _steps_text(*cols[:3], [1.0, float("nan"), 0, 0, 0, 0], *cols[4:]) is None

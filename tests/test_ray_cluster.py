@@ -1,10 +1,16 @@
 """Batch re-evaluation and sweeps on a real two-node Ray cluster on this machine.
 
 One module-scoped cluster (``ray.cluster_utils.Cluster``: a head and a second node, separate
-raylet processes with their own ports, 1 CPU each, on this machine's own address — Ray rewrites
-a loopback address to it for drivers, so a 127.0.0.1-only cluster could not take one) serves every test here; its teardown shuts
-it down and checks with ``ps`` that no process it started is left. The node-kill test runs
-last of the cluster's tests (file order): after it the cluster has only its head.
+raylet processes with their own ports, 1 CPU each, on loopback) serves every test here; its
+teardown shuts it down and checks with ``ps`` that no process it started is left.
+
+Loopback: Ray replaces ``127.0.0.1`` by this machine's address, for nodes and drivers alike,
+unless ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` (Ray's switch for machines where a cluster
+stays on loopback); the fixture sets it in the environment every Ray process here inherits
+(the nodes, the CLI drivers the tests start, and Ray in this process) and checks that every
+node's address is 127.0.0.1. The batch's node-kill test
+runs after the other batch tests (file order): after it the cluster has only its head, and the
+sweep's node-kill test adds a node of its own to kill.
 """
 
 import json
@@ -27,6 +33,8 @@ from jumpstart_zoo.errors import IntegrityError, InvalidOption
 from jumpstart_zoo.manifest.evaluations import read_evaluations
 
 BIN = Path(sys.executable).parent
+#: Ray's switch that keeps a cluster's nodes and drivers on loopback when set to 0.
+LOOPBACK = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 QUICK = Protocol(episodes=2, num_envs=2, max_episode_steps=15, name="ray-quick")
 
 
@@ -76,12 +84,15 @@ class RayCluster:
 def cluster(minari_dir, tmp_path_factory):
     """:class:`RayCluster`: a head and a second node, 1 CPU each."""
     import ray
+    from ray._private import ray_constants
     from ray.cluster_utils import Cluster
 
     temp_dir = str(tmp_path_factory.mktemp("rayc"))
     home = tmp_path_factory.mktemp("ray_home")
-    old_home = os.environ.get("JUMPSTART_ZOO_HOME")
+    saved = {k: os.environ.get(k) for k in ("JUMPSTART_ZOO_HOME", LOOPBACK)}
     os.environ["JUMPSTART_ZOO_HOME"] = str(home)  # the nodes' own environment (tests forward theirs)
+    os.environ[LOOPBACK] = "0"  # every node and driver on 127.0.0.1 (the module's docstring)
+    was_cluster, ray_constants.ENABLE_RAY_CLUSTER = ray_constants.ENABLE_RAY_CLUSTER, False
     c = None
     rc = None
     try:
@@ -92,19 +103,23 @@ def cluster(minari_dir, tmp_path_factory):
                                "health_check_initial_delay_ms": 0}})
         second = c.add_node(num_cpus=1, object_store_memory=100 * 1024**2)
         c.wait_for_nodes()
+        assert c.address.startswith("127.0.0.1:"), c.address
+        assert {c.head_node.node_ip_address, second.node_ip_address} == {"127.0.0.1"}
         rc = RayCluster(c, second, temp_dir)
         assert len(rc.track()) >= 3, "the cluster's processes do not name its temp dir"
         yield rc
     finally:
-        if old_home is None:
-            os.environ.pop("JUMPSTART_ZOO_HOME", None)
-        else:
-            os.environ["JUMPSTART_ZOO_HOME"] = old_home
         started = rc.track() if rc is not None else _ray_processes(temp_dir, set())
         if ray.is_initialized():
             ray.shutdown()
         if c is not None:
             c.shutdown()
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+        ray_constants.ENABLE_RAY_CLUSTER = was_cluster
         deadline = time.time() + 30
         while _ray_processes(temp_dir, started) and time.time() < deadline:
             time.sleep(0.2)
@@ -242,6 +257,61 @@ def test_batch_on_two_nodes_survives_losing_one(cluster, zoo24, tmp_path, capfd)
     again = batch_evaluate(zoo, QUICK, executor="ray", ray_address=c.address, progress=False)
     assert again.evaluated == [] and len(again.skipped) == 24
     assert read_evaluations(zoo).num_rows == 24
+
+
+def test_sweep_survives_losing_a_node(cluster, tmp_path):
+    """A sweep trial whose node is killed while it trains is restarted by Tune on the head; every
+    trial completes and is published once, the study and zoo agree. (Runs after the batch's
+    node kill: it adds a fresh node and kills that one.)"""
+    import threading
+
+    import optuna
+    from ray._private import ray_constants
+
+    from jumpstart_zoo.train.sweep import sweep
+
+    c = cluster.c
+    third = c.add_node(num_cpus=1, object_store_memory=100 * 1024**2)
+    c.wait_for_nodes()
+    assert third.node_ip_address == "127.0.0.1"
+    raylet = third.all_processes[ray_constants.PROCESS_TYPE_RAYLET][0].process.pid
+    cluster.track()
+    killed: list[str] = []
+    stop = threading.Event()
+
+    def kill_when_a_trial_runs_there():
+        while not stop.is_set():  # a Tune trial is an ImplicitFunc actor, a child of the raylet
+            there = [a for ppid, a in _processes().values() if ppid == raylet and "ImplicitFunc" in a]
+            if there:
+                cluster.track()
+                c.remove_node(third, allow_graceful=False)
+                killed.append(there[0])
+                return
+            time.sleep(0.05)
+
+    watcher = threading.Thread(target=kill_when_a_trial_runs_there, daemon=True)
+    watcher.start()
+    proto = str(save_protocol(Protocol(episodes=2, num_envs=2, name="q"), tmp_path / "q.json"))
+    storage = f"sqlite:///{tmp_path / 's.db'}"
+    zoo = tmp_path / "zoo"
+    try:
+        report = sweep("bc", CONTINUOUS, trials=4, search="random", storage=storage, steps=200,
+                       d3rlpy_kwargs={"batch_size": 8}, protocol=proto, zoo=zoo, progress=False,
+                       executor="ray", ray_address=c.address)
+    finally:
+        stop.set()
+        watcher.join(timeout=30)
+    assert killed, "no trial ran on the added node before the sweep ended"
+    assert report.completed == [0, 1, 2, 3] and not report.failed
+    assert third.node_id not in report.nodes.values()  # its trial's result came from the head
+    study = optuna.load_study(study_name=report.study_name, storage=storage)
+    assert [t.state for t in study.get_trials(deepcopy=False)] == [optuna.trial.TrialState.COMPLETE] * 4
+    ids = list(jz.list_policies(zoo=zoo)["policy_id"])
+    assert sorted(ids) == [f"bc/{CONTINUOUS}/trial-{n}" for n in range(4)]  # each once
+    for t in study.get_trials(deepcopy=False):
+        info = jz.info(f"bc/{CONTINUOUS}/trial-{t.number}", zoo=zoo)
+        assert info.row["normalized_score"] == pytest.approx(t.value)
+        jz.load(info.row["policy_id"], zoo=zoo)
 
 
 def test_the_worker_gets_bytes_not_paths_and_checks_them(zoo24, minari_dir, tmp_path):
