@@ -46,6 +46,24 @@ def test_demo_trains_bc_bcp_dt_at_a_constant_rate_and_the_rest_under_the_studys_
 
 
 @pytest.mark.slow
+def _check_watchable(mp4, log):
+    """The Makefile's video step: a browser-playable MP4 (H.264, yuv420p, frames of the
+    episode) and a log with Foxglove's per-step channel and the same episode's frames."""
+    import av
+    from mcap.reader import make_reader
+
+    with av.open(str(mp4)) as f:
+        stream = f.streams.video[0]
+        assert stream.codec_context.name == "h264" and stream.codec_context.pix_fmt == "yuv420p"
+        frames = sum(1 for _ in f.decode(stream))
+    assert frames > 100  # the episode runs 1000 steps at the demo's quality bar
+    counts: dict[str, int] = {}
+    with open(log, "rb") as f:
+        for _, channel, _ in make_reader(f).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    assert counts["/camera"] == frames and counts["/episode/reward"] >= frames - 1
+
+
 def test_demo_builds_a_zoo_sweeps_retrains_and_audits(tmp_path, monkeypatch):
     home = tmp_path / "demo_home"
     monkeypatch.setenv("JUMPSTART_ZOO_HOME", str(home))
@@ -70,10 +88,13 @@ def test_demo_builds_a_zoo_sweeps_retrains_and_audits(tmp_path, monkeypatch):
     assert len(base["seed_policies"]) == 5 and len(base["seed_scores"]) == 5
     log = home / "audit" / "demo-bc-best.mcap"
     pid = "bc/demo-invertedpendulum-expert/best"  # --quick retrains p95 for 5 steps only
-    r = subprocess.run([EV, "run", pid, "--episodes", "20", "--mcap", str(log), "--record", "--json"],
+    videos = home / "zoo" / "videos" / pid
+    r = subprocess.run([EV, "run", pid, "--episodes", "20", "--mcap", str(log), "--record", "--json",
+                        "--video", str(videos), "--video-episodes", "1"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert json.loads(r.stdout)["normalized_score"] > 0.5
+    _check_watchable(videos / "episode-0.mp4", log)
     r = subprocess.run([EV, "audit", str(log), "--replay"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0 and "audit passed" in r.stdout, r.stderr[-3000:]
     r = subprocess.run([EXE, "analyze", "leaderboard", "--zoo", str(home / "zoo"), "--by", "action_space",
