@@ -64,7 +64,7 @@ from .errors import McapFormatError
 
 __all__ = ["FoxgloveChannels", "TOPICS", "WRITTEN", "MAX_OBSERVATION_VALUES", "MAX_FRAMES",
            "check_channel", "check_camera", "check_message", "episode_span_ns", "JPEG_QUALITY",
-           "numbers_text", "step_messages"]
+           "numbers_text", "float_texts", "step_messages"]
 
 #: Observations with more numbers than this are not written to ``/episode/observation``.
 MAX_OBSERVATION_VALUES = 1024
@@ -140,7 +140,8 @@ def numbers_text(rows: np.ndarray) -> list[bytes]:
     return orjson.dumps(np.ascontiguousarray(rows), option=_NUMPY)[2:-2].split(b"],[")
 
 
-def _floats(values: list[float]) -> list[bytes]:
+def float_texts(values: list[float]) -> list[bytes]:
+    """Each value as float64's shortest JSON text (orjson, one C call; non-finite: ``null``)."""
     text = orjson.dumps(np.asarray(values, np.float64).reshape(-1), option=_NUMPY)
     return text[1:-1].split(b",") if len(text) > 2 else []
 
@@ -154,7 +155,7 @@ def step_messages(rewards: list[float], returns: list[float], episodes: list[int
     rewards and returns as float64), then each message is one bytes ``%``-format of the field
     texts and the integer ``episode``, ``t`` and ``env``.
     """
-    fields = [_floats(rewards), _floats(returns), episodes, ts, envs, numbers_text(actions)]
+    fields = [float_texts(rewards), float_texts(returns), episodes, ts, envs, numbers_text(actions)]
     fmt = b'{"value":%s,"return":%s,"episode":%d,"t":%d,"env":%d,"action":[%s]'
     if observations is not None:
         fields.append(numbers_text(observations))
@@ -223,8 +224,9 @@ class _ChunkAppender:
         parts[1::2] = data
         out.write(b"".join(parts))
         index = cb.message_indices.get(channel)
-        if not isinstance(index, self._index):
-            index = cb.message_indices[channel] = self._index(channel_id=channel, records=[])
+        if not isinstance(index, self._index):  # none yet, or add_message's: keep its entries
+            index = cb.message_indices[channel] = self._index(
+                channel_id=channel, records=list(index.records) if index is not None else [])
         index.blocks.append(np.column_stack([times, offsets]).astype("<u8"))
         lo, hi = int(times.min()), int(times.max())
         cb.message_start_time = lo if cb.num_messages == 0 else min(lo, cb.message_start_time)
@@ -304,10 +306,10 @@ class FoxgloveChannels:
         for k, t, r in zip(episodes, ts, rewards, strict=True):
             ret = returns[k] = (0.0 if t == 0 else returns.get(k, 0.0)) + r
             rets.append(ret)
-        for j in np.flatnonzero(np.asarray(ts) == 0).tolist():
+        steps = np.asarray(ts, np.int64)
+        for j in np.flatnonzero(steps == 0).tolist():
             self._log(self.time_ns(episodes[j], 0), f"episode {episodes[j]} start (env {env_indices[j]})")
-        times = (self.t0 + np.asarray(episodes, np.int64) * self.span
-                 + np.asarray(ts, np.int64) * self.dt_ns)
+        times = self.t0 + np.asarray(episodes, np.int64) * self.span + steps * self.dt_ns
         data = step_messages(rewards, rets, episodes, ts, env_indices, acts,
                              obs if obs.shape[1] <= MAX_OBSERVATION_VALUES else None)
         seq = self._seq["/episode/reward"]

@@ -44,9 +44,9 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
-import orjson
 
 from .errors import McapFormatError
+from .foxglove_channels import float_texts
 
 __all__ = ["McapLogger", "read_log", "LoggedRun", "encode_array", "decode_array", "array_sha256",
            "MAX_LOG_BYTES", "MAX_ARRAY_BYTES", "MAX_CHUNK_BYTES", "MAX_MESSAGE_BYTES",
@@ -120,10 +120,9 @@ def _steps_text(envs: list[int], eps: list[int], ts: list[int], rewards: list[fl
 
     Rewards are written as float64's shortest text (what Python's JSON encoder writes).
     """
-    r = np.asarray(rewards, np.float64)
-    if not np.isfinite(r).all():
+    if not np.isfinite(np.asarray(rewards, np.float64)).all():
         return None
-    reward_text = orjson.dumps(r, option=orjson.OPT_SERIALIZE_NUMPY)[1:-1].split(b",")
+    reward_text = float_texts(rewards)
     return b",".join([_STEP % (e, k, t, x, _BOOL[te], _BOOL[tr]) for e, k, t, x, te, tr
                       in zip(envs, eps, ts, reward_text, terms, truncs, strict=True)])
 
@@ -231,10 +230,10 @@ class McapLogger:
         self._obs: list[np.ndarray] = []
         self._actions: list[np.ndarray] = []
 
-    def _write(self, channel: int, doc: dict[str, Any]) -> None:
+    def _write(self, channel: int, data: bytes) -> None:
         now = time.time_ns()
         self._w.add_message(channel, log_time=now, publish_time=now, sequence=self._seq,
-                            data=json.dumps(doc).encode())
+                            data=data)
         self._seq += 1
 
     def _flush(self) -> None:
@@ -253,10 +252,7 @@ class McapLogger:
                 **tail}).encode()
         else:
             data = b'{"steps":[' + text + b"]," + json.dumps(tail).encode()[1:]
-        now = time.time_ns()
-        self._w.add_message(self._step, log_time=now, publish_time=now, sequence=self._seq,
-                            data=data)
-        self._seq += 1
+        self._write(self._step, data)
         if self._fox is not None:
             self._fox.steps(env_indices=envs, episodes=eps, ts=ts, rewards=rewards,
                             actions=acts, observations=obs)
@@ -281,9 +277,9 @@ class McapLogger:
                     length: int, terminated: bool) -> None:
         """Log an episode boundary."""
         self._flush()  # the episode's steps precede its boundary in the file
-        self._write(self._episode, {"env": env_index, "episode": episode, "seed": seed,
-                                    "return": episode_return, "length": length,
-                                    "terminated": terminated})
+        self._write(self._episode, json.dumps({
+            "env": env_index, "episode": episode, "seed": seed, "return": episode_return,
+            "length": length, "terminated": terminated}).encode())
         if self._fox is not None:
             self._fox.episode_end(episode=episode, episode_return=episode_return, length=length,
                                   terminated=terminated)

@@ -208,9 +208,8 @@ def run_episodes(
                 else:
                     inputs[i] = online.step(i, raw)
             if sink is not None:
-                rows = log_env
-                sink.steps(env_indices=rows, episodes=log_ep, ts=log_t,
-                           observations=batch[rows], actions=np.asarray(actions)[rows],
+                sink.steps(env_indices=log_env, episodes=log_ep, ts=log_t,
+                           observations=batch[log_env], actions=np.asarray(actions)[log_env],
                            rewards=log_r, terminated=log_term, truncated=log_trunc)
                 for ep in finished:
                     sink.episode_end(env_index=ep.env_index, episode=ep.index, seed=ep.seed,

@@ -45,7 +45,6 @@ def test_demo_trains_bc_bcp_dt_at_a_constant_rate_and_the_rest_under_the_studys_
             assert "schedule" not in f
 
 
-@pytest.mark.slow
 def _check_watchable(mp4, log):
     """The Makefile's video step: a browser-playable MP4 (H.264, yuv420p, frames of the
     episode) and a log with Foxglove's per-step channel and the same episode's frames."""
@@ -64,6 +63,7 @@ def _check_watchable(mp4, log):
     assert counts["/camera"] == frames and counts["/episode/reward"] >= frames - 1
 
 
+@pytest.mark.slow
 def test_demo_builds_a_zoo_sweeps_retrains_and_audits(tmp_path, monkeypatch):
     home = tmp_path / "demo_home"
     monkeypatch.setenv("JUMPSTART_ZOO_HOME", str(home))

@@ -379,3 +379,21 @@ def test_steps_chunk_text_is_the_json_of_the_step_dicts():
     assert docs == [dict(zip(keys, (int(e), k, t, r, bool(te), bool(tr)), strict=True))
                     for e, k, t, r, te, tr in zip(*cols, strict=True)]
     assert _steps_text(*cols[:3], [1.0, float("nan"), 0, 0, 0, 0], *cols[4:]) is None
+
+
+def test_appender_keeps_the_index_entries_add_message_made_in_the_same_chunk(tmp_path):
+    """A message written through ``add_message`` on a channel, then a batch through the appender
+    into the same chunk: both are indexed (the appender takes over the writer's index entries)."""
+    from mcap.writer import Writer
+
+    from eval_harness.foxglove_channels import _ChunkAppender
+
+    path = tmp_path / "mixed.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        chan = w.register_channel("/x", "json", w.register_schema("s", "jsonschema", b"{}"))
+        w.add_message(chan, log_time=5, publish_time=5, sequence=0, data=b'{"a":0}')
+        _ChunkAppender(w).add(chan, 1, np.array([6, 7], np.int64), [b'{"a":1}', b'{"a":22}'])
+        w.finish()
+    assert _message_indexes_point_at_their_messages(path) == 3
