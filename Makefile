@@ -14,28 +14,27 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip check
 	touch $(STAMP)
 
-DEMO_ID := bc/demo-invertedpendulum-expert/p95
-DEMO_HOME = $${JUMPSTART_ZOO_HOME:-$$HOME/.cache/jumpstart_zoo}
-DEMO_LOG = $(DEMO_HOME)/audit/demo-bc-p95.mcap
+# When `make` began (read as the Makefile is parsed, before any recipe): the demo reports its set-up
+# (venv, Debian packages) as a phase of its own.
+MAKE_START := $(shell date +%s.%N)
 
+# The steps and the time of each phase: scripts/demo.sh.
 demo: $(STAMP) system
-	$(BIN)/jumpstart-zoo demo
-	$(BIN)/jumpstart-zoo analyze leaderboard --zoo $(DEMO_HOME)/zoo --by action_space --plot $(DEMO_HOME)/leaderboard.png
-	$(BIN)/jumpstart-zoo baseline $(DEMO_ID)
-	$(BIN)/jumpstart-eval run $(DEMO_ID) --episodes 20 --mcap $(DEMO_LOG) --record \
-	  --video $(DEMO_HOME)/zoo/videos/$(DEMO_ID) --video-episodes 1
-	$(BIN)/jumpstart-eval audit $(DEMO_LOG) --replay
-	$(BIN)/jumpstart-eval run bc/demo-pointmaze-umaze/best --record
+	bash scripts/demo.sh $(MAKE_START)
 
 # Debian packages the tests and the demo need (PostgreSQL, Chromium, OSMesa), installed only when missing.
 system:
 	bash scripts/system_packages.sh
 
+# Two pytest-xdist workers (this machine's two cores), one module per worker at a time, longest
+# first (tests/xdist_plan.py); the 40 slowest tests' durations are printed at the end.
+XDIST := -n 2 --dist loadgroup --no-loadscope-reorder
+
 test: $(STAMP) system
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(XDIST) --durations=40
 
 test-fast: $(STAMP) system
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest $(XDIST) -m "not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check jumpstart_zoo eval_harness jumpstart_site tests benchmarks scripts

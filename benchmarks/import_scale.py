@@ -17,9 +17,12 @@ every 0.2 s from this process (``TMPDIR`` points the child at its own folder).
 - ``all_at_end`` (``--compare``): ``batch_size = N``, i.e. one commit at the end, as the importer
   did before batches;
 - ``resume``: an import SIGKILLed after ``--kill-at`` of the rows (the child writes its progress
-  to a file; this process kills it), then the same import rerun (timed), checked to hold every
-  row exactly once with the ids of ``batched``; then once more over the complete zoo, which is
-  the cost of recognising N already-imported rows (manifest fingerprint + verified provenance).
+  to a file; this process kills it), then the same import rerun (timed), checked to list every
+  row with the ids, hashes and scores of ``batched``; then once more over the complete zoo, which
+  is the cost of recognising N already-imported rows (manifest fingerprint + verified
+  provenance). ``all_imported_once`` is computed from the resumed zoo's raw Delta commits: every
+  id of ``batched`` appended exactly once over the killed run and both reruns (none lost, none
+  re-imported).
 
 Usage: python benchmarks/import_scale.py [--files 10000] [--batch-size 256] [--kill-at 0.3]
        [--compare] [--workdir DIR]
@@ -185,6 +188,18 @@ def _listing(zoo: Path) -> dict[str, tuple]:
     return {pid: tuple(c.values()) for pid, c in zip(ids, cols, strict=True)}
 
 
+def _commits_per_id(zoo: Path) -> dict[str, int]:
+    """Rows appended per policy id over all of the zoo's Delta commits (the raw log: an id
+    imported again after the kill shows as 2; the deduplicated manifest would show it once)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("manifest_scale", Path(__file__).with_name("manifest_scale.py"))
+    assert spec is not None and spec.loader is not None
+    scale = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(scale)
+    return scale.committed_rows_per_id(zoo)[0]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--files", type=int, default=10_000)
@@ -220,6 +235,9 @@ def main() -> None:
         assert rerun["already_imported"] == committed and rerun["imported"] == n - committed
         noop = run_import(db, files, zoo, args.batch_size, work, "complete")
         assert noop["imported"] == 0 and noop["already_imported"] == n
+        per_id = _commits_per_id(zoo)  # over the kill, the rerun and the no-op rerun
+        imported_once = set(per_id) == set(want) and all(c == 1 for c in per_id.values())
+        twice = sorted(i for i, c in per_id.items() if c > 1)
 
     result = {
         "files": n, "batch_size": args.batch_size, "build_release_s": round(build_s, 1),
@@ -227,7 +245,8 @@ def main() -> None:
         "resume": {"killed": killed, "committed_before_kill": committed, "rerun": rerun,
                    "rerun_over_complete_zoo": noop,
                    "recognise_ms_per_row": round(1000 * noop["seconds"] / n, 2),
-                   "all_imported_once": True},
+                   "ids_committed": len(per_id), "ids_committed_twice_or_more": len(twice),
+                   "all_imported_once": imported_once},
         "cpu_count": os.cpu_count(),
         "measured_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }

@@ -11,7 +11,9 @@ Medians of repeated runs in one process:
   one Delta commit); the one-file design's manifest step: the file re-read, validated and
   rewritten under the lock, as its publish did;
 - concurrent: N publisher processes (8 by default) publishing M policies each at once; reports
-  publishes/s and checks no row is lost or duplicated.
+  publishes/s and counts lost rows (an expected id missing from the manifest) and duplicated
+  ones (an id appended more than once, counted in the raw Delta commits, not in the
+  deduplicated manifest, where a duplicate could never show).
 
 One row is a real published IQL policy (the probe of info/load, which read, verify and rebuild
 its files; the registry also checks the files agree with the row); the others are synthetic.
@@ -35,6 +37,37 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute  # noqa: F401  (pa.compute)
+
+
+def committed_rows_per_id(zoo: Path, since: int = -1) -> tuple[dict[str, int], int]:
+    """How many rows each policy id was appended with in the zoo's Delta commits after version
+    ``since``, counted in the data files those commits added (the raw log, not the manifest,
+    which keeps one row per id whatever was committed).
+
+    Commits that rewrite the table (a compaction's overwrite: it has ``remove`` actions) copy
+    rows already counted and are skipped. Returns ``(counts, rewrites skipped)``.
+    """
+    import collections
+
+    import pyarrow.parquet as pq
+
+    from jumpstart_zoo.manifest.delta import DELTA_RELPATH
+
+    table = Path(zoo) / DELTA_RELPATH
+    counts: collections.Counter[str] = collections.Counter()
+    rewrites = 0
+    for path in sorted((table / "_delta_log").glob("*.json")):
+        if int(path.stem) <= since:
+            continue
+        actions = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        if any("remove" in a for a in actions):
+            rewrites += 1
+            continue
+        for action in actions:
+            if "add" in action:
+                ids = pq.read_table(table / action["add"]["path"], columns=["policy_id"])
+                counts.update(ids.column("policy_id").to_pylist())
+    return dict(counts), rewrites
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -158,9 +191,11 @@ def _concurrent(zoo: Path, run: Path, publishers: int, per: int, verify: bool,
     import sys
 
     import jumpstart_zoo as jz
+    from jumpstart_zoo.manifest.delta import log_for
 
     go = zoo.parent / f"go-{offset}"
     before = jz.Registry(zoo).manifest().num_rows
+    version_before = log_for(zoo).latest_version()
     procs = [subprocess.Popen([sys.executable, "-c", _PUBLISHER, str(zoo), str(run), str(offset + k),
                                str(per), str(go), "verify" if verify else "no"], stdout=subprocess.PIPE, text=True)
              for k in range(publishers)]
@@ -178,15 +213,19 @@ def _concurrent(zoo: Path, run: Path, publishers: int, per: int, verify: bool,
     ids = jz.Registry(zoo).manifest().column("policy_id").to_pylist()
     expected = {f"iql/demo-invertedpendulum-expert/seed-{50000 + k * per + i}"
                 for k in range(offset, offset + publishers) for i in range(per)}
-    mine = [i for i in ids if i in expected]
+    committed, rewrites = committed_rows_per_id(zoo, since=version_before)
+    lost = len(expected - set(ids))
+    duplicated = (sum(c - 1 for i, c in committed.items() if i in expected and c > 1)
+                  + sum(c for i, c in committed.items() if i not in expected))
     return {"publishers": publishers, "verify": verify, "publishes": publishers * per,
             "wall_s": round(wall, 2),
             "publishes_per_s": round(publishers * per / wall, 1),
             # the rate if every core did nothing but publish and nothing waited on the lock
             "cpu_ms_per_publish": round(cpu_per * 1000, 1),
             "cpu_bound_publishes_per_s": round((os.cpu_count() or 1) / cpu_per, 1),
-            "rows_added": len(ids) - before, "distinct_new_ids": len(set(mine)),
-            "lost_or_duplicated": publishers * per - len(set(mine)) + (len(mine) - len(set(mine)))}
+            "rows_added": len(ids) - before, "rows_committed": sum(committed.values()),
+            "compactions_meanwhile": rewrites, "lost": lost, "duplicated": duplicated,
+            "lost_or_duplicated": lost + duplicated}
 
 
 def main() -> None:

@@ -8,7 +8,8 @@ the overlay, one H.264 frame encoded into the MP4 (PyAV, libx264 ``veryfast``), 
 
 Part 2, one evaluation (the runner with a BC policy trained on the demo InvertedPendulum expert
 data, ``--episodes`` episodes of 1000 steps, ``--num-envs`` envs, torch at one thread), timed
-from the first reset to the closed files: (a) no log, (b) ``--mcap-lite`` log, (c) the default
+from the first reset to the closed files (building the envs is not timed: the runner's clock
+starts after it has built them): (a) no log, (b) ``--mcap-lite`` log, (c) the default
 log (with the Foxglove channels), (d) the default log + ``--video`` of ``--video-episodes``
 episodes (frames in the MP4s and on ``/camera``), (e) ``--video`` without a log. Median of
 ``--repeats`` runs each, the variants interleaved; every variant must give the same returns as
@@ -115,15 +116,17 @@ def _evaluation(policy, variant: str, episodes: int, num_envs: int, video_episod
     def make():
         return gym.make("InvertedPendulum-v5", render_mode="rgb_array" if video else None)
 
-    t0 = time.perf_counter()
     stats = run_episodes(lambda b, r: policy.act(b, rewards=r), policy.reset,
                          recorder.wrap(make) if recorder else make, Identity(), episodes=episodes,
                          seed=0, num_envs=num_envs, sink=logger)
+    t0 = time.perf_counter()
     if logger:
         logger.finish({"returns": json.dumps([e.episode_return for e in stats.episodes])})
     if recorder:
         recorder.commit(policy.policy_id, "bench")
-    wall = time.perf_counter() - t0
+    # the runner's own clock starts after it has built its envs (not timed here, as in
+    # eval_throughput.py); finishing the log and the videos counts
+    wall = stats.wall_time_s + (time.perf_counter() - t0)
     size = log.stat().st_size if logger else 0
     return wall, [e.episode_return for e in stats.episodes], size
 

@@ -14,6 +14,13 @@ Two levels:
   terminated/truncated flags, then per episode length and return, and finally recomputes the
   normalized score. The dataset name and content hash, env spec and recipe in the log must equal
   what was rebuilt. Each mismatch is one problem naming what differs.
+
+Both levels also check the **Foxglove view** (:mod:`eval_harness.foxglove_audit`): every
+message of ``/episode/reward`` (values, returns so far, actions, observations), ``/episode/log``
+(starts, ends with their returns and lengths) and ``/camera`` (frames per filmed episode), and
+their timeline, against ``/steps`` and ``/episode``, and no channel the logger does not write.
+Under replay the view is checked first and ``/steps`` is then proven against the replayed
+episodes, so what a person plots is what the replay re-derived.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from .errors import AuditError
+from .foxglove_audit import audit_view
 from .mcap_log import LoggedRun, read_log
 from .protocol import STUDY_PROTOCOL, Protocol
 from .references import References
@@ -275,7 +283,7 @@ def _compare_records(log: LoggedRun, again: LoggedRun, provenance: dict[str, Any
         problems.append("references: the log has no references record to compare")
         refs = {}
     for key in ("r_random", "r_expert", "random_seeds", "random_returns", "method",
-                "expert_reference", "r_expert_dataset_mean"):
+                "expert_reference", "r_expert_dataset_mean", "expert_dataset", "expert_dataset_sha256"):
         if refs.get(key, References.__dataclass_fields__[key].default) != fresh.get(key):
             problems.append(_differs(key if key.startswith("r_") else f"references {key}",
                                      refs.get(key), fresh[key]))
@@ -398,7 +406,8 @@ def audit(path: str | Path, *, replay: bool = False, zoo: Any = None,
         replay: prove the claim (see the module docstring): reload the policy (all four files
             verified and equal to the log's sha256), rebuild env and references from scratch,
             re-run every episode and compare every step, length, flag and the score. Without
-            it the audit is a consistency check of the log with itself only.
+            it the audit is a consistency check of the log with itself only. Either way the
+            Foxglove channels must show exactly the logged steps and records.
         zoo: where to reload the policy from (replay only).
         allow_long: replay a protocol of more than the study's 100 episodes, or with a time
             limit above the env's own (refused by default: the log picks what replay runs).
@@ -408,7 +417,7 @@ def audit(path: str | Path, *, replay: bool = False, zoo: Any = None,
         AuditError: any mismatch; ``problems`` names each episode, step, file or field.
     """
     log = read_log(path)
-    problems = _check_log(log)
+    problems = _check_log(log) + audit_view(path, log)
     if not problems and replay:
         problems = _replay(log, zoo, str(path), allow_long)
     if problems:

@@ -25,6 +25,7 @@ from typing import Any
 import pyarrow.compute as pc
 
 from .evaluate import EvalResult, evaluate
+from .evaluation_rows import result_row
 from .protocol import Protocol
 
 __all__ = ["BatchReport", "result_row", "record_result", "plan_batch", "log_path", "batch_evaluate"]
@@ -50,20 +51,6 @@ class BatchReport:
     failed: list[tuple[str, str]] = field(default_factory=list)
     duplicates: list[str] = field(default_factory=list)
     nodes: dict[str, str] = field(default_factory=dict)
-
-
-def result_row(result: EvalResult) -> dict[str, Any]:
-    """The evaluations-table row of a result."""
-    import json
-
-    return {"policy_id": result.policy_id, "protocol_id": result.protocol_id,
-            "protocol": json.dumps(result.protocol.to_dict(), sort_keys=True),
-            "normalized_score": result.normalized_score, "return_mean": result.return_mean,
-            "return_std": result.return_std, "n_episodes": len(result.returns),
-            "returns": result.returns, "lengths": result.lengths, "seeds": result.seeds,
-            "r_random": result.r_random, "r_expert": result.r_expert, "env_id": result.env_id,
-            "model_sha256": result.weights_sha256.get("model.safetensors"),
-            "mcap_path": result.mcap_path, "steps_per_s": result.steps_per_s}
 
 
 def record_result(result: EvalResult, zoo: str | Path) -> None:

@@ -21,7 +21,7 @@ from jumpstart_zoo.versions import library_versions
 from .envs import EnvInfo, env_info, make_env_fn
 from .mcap_log import McapLogger
 from .protocol import Protocol
-from .references import get_references, normalized_score, with_expert_override
+from .references import get_references, normalized_score, with_expert_reference
 from .runner import run_episodes
 from .scoring import minari_score, rerun
 
@@ -62,8 +62,9 @@ class EvalResult:
             ``"not available: <reason>"`` (the policy has no stochastic mode: the returns are
             its deterministic ones). Each episode samples from its own generator, seeded with
             its reset seed, so the returns do not depend on ``num_envs``.
-        expert_reference: ``"override"`` (the protocol's ``expert_overrides``) or
-            ``"dataset_mean"``.
+        expert_reference: ``"override"`` (the protocol's ``expert_overrides``),
+            ``"expert_sibling"`` (``manifests/expert_references.json``: the mean return of the
+            dataset's expert sibling, named in the log's references) or ``"dataset_mean"``.
         minari_score_env: which env and returns ``minari_normalized_score`` comes from
             (:func:`~eval_harness.scoring.minari_score`), None without reference scores.
         episode_ids: the result's episodes' indices (start order), in ``returns`` order.
@@ -250,9 +251,9 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
     recipe = recipe_from_config(policy.config["preprocessing"])
     check_spaces(policy, info, recipe)
     minari_id = catalog.get(dataset_name).minari_id
-    refs = with_expert_override(get_references(info, minari_ds, content_sha256(minari_ds),
-                                               references_cache),
-                                protocol.expert_overrides, minari_id)
+    refs = with_expert_reference(get_references(info, minari_ds, content_sha256(minari_ds),
+                                                references_cache),
+                                 protocol.expert_overrides, minari_id, dataset_name)
     seed = _base_seed(protocol, base_seed)
 
     meta = {"policy_id": str(policy.policy_id), "dataset": dataset_name,

@@ -46,8 +46,9 @@ Reading (:func:`check_channel`, :func:`check_camera`): a log's channels on these
 on the older ``/episode/action`` and ``/episode/observation``) must declare the schema name
 and encodings of :data:`TOPICS`; ``/camera`` messages are parsed (bounded by the
 reader's per-message and per-chunk limits) and must be non-empty ``jpeg`` or ``png`` images.
-The JSON channels are a view of ``/steps``, which the audit checks: the reader does not decode
-them (their bytes still count toward the log's size limits).
+The reader does not decode the JSON channels (their bytes count toward the log's size limits);
+they are a view of ``/steps`` and ``/episode``, and ``audit`` checks every message of every
+channel here against them (:mod:`eval_harness.foxglove_audit`).
 """
 
 from __future__ import annotations

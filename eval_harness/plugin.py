@@ -119,7 +119,7 @@ def references_for_import(dataset: str) -> dict[str, Any]:
     Returns:
         ``{"r_random", "r_expert"}`` (undiscounted returns), the ``protocol_id`` they were
         computed under, ``dataset_sha256``, ``env_id``, ``max_episode_steps``, ``method`` and
-        ``expert_reference`` (``"override"`` or ``"dataset_mean"``).
+        ``expert_reference`` (``"override"``, ``"expert_sibling"`` or ``"dataset_mean"``).
 
     Raises:
         DatasetNotFound: not in the catalog. FileNotFoundError: not available locally.
@@ -131,7 +131,7 @@ def references_for_import(dataset: str) -> dict[str, Any]:
     from jumpstart_zoo.datasets.minari_io import content_sha256, load_dataset
 
     from .envs import env_info
-    from .references import get_references, with_expert_override
+    from .references import get_references, with_expert_reference
 
     ds = load_dataset(dataset)
     # No version-mismatch warning here: it belongs to evaluation results, which record it, and
@@ -143,8 +143,9 @@ def references_for_import(dataset: str) -> dict[str, Any]:
         info = env_info(dataset, STUDY_PROTOCOL, ds)
     finally:
         logger.setLevel(level)
-    refs = with_expert_override(get_references(info, ds, content_sha256(ds)),
-                                STUDY_PROTOCOL.expert_overrides, catalog.get(dataset).minari_id)
+    refs = with_expert_reference(get_references(info, ds, content_sha256(ds)),
+                                 STUDY_PROTOCOL.expert_overrides, catalog.get(dataset).minari_id,
+                                 dataset)
     return {"r_random": refs.r_random, "r_expert": refs.r_expert,
             "protocol_id": STUDY_PROTOCOL.id, "dataset_sha256": refs.dataset_sha256,
             "env_id": info.env_id, "max_episode_steps": info.max_episode_steps,

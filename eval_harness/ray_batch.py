@@ -148,8 +148,8 @@ def evaluate_shipped(payload: dict[str, Any], protocol_doc: dict[str, Any], refe
     from jumpstart_zoo.datasets.minari_io import content_sha256, load_dataset
     from jumpstart_zoo.errors import IntegrityError
 
-    from .batch import result_row
     from .evaluate import evaluate
+    from .evaluation_rows import result_row
 
     pid = payload["policy_id"]
     files, sha = payload["files"], payload["sha256"]

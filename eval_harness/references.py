@@ -3,7 +3,10 @@
 ``normalized = (R_eval − R_random) / (R_expert − R_random)`` where ``R_expert`` is the mean
 episode return of the dataset and ``R_random`` the mean return of 100 seeded random-policy
 episodes in the protocol's env, or the protocol's ``expert_overrides`` entry for the dataset
-(:func:`with_expert_override`; ``expert_reference`` says which). The cache is a JSON file
+(:func:`with_expert_override`), or, for a dataset whose own data is not an expert's, the mean
+return of its expert sibling named in ``manifests/expert_references.json``
+(:func:`with_expert_sibling`: the demo's noisy pendulum data is scored against the scripted
+expert's); ``expert_reference`` says which. The cache is a JSON file
 (default ``$JUMPSTART_ZOO_HOME/references.json``) keyed by ``<minari id>|<env choice>|<max
 steps>|spec:<sha256 of the env spec>|<gymnasium, gymnasium-robotics, ale-py, minari versions>``
 (:func:`cache_key`) and holding the dataset's content hash, so neither a regenerated dataset,
@@ -35,7 +38,8 @@ from .runner import run_episodes
 
 __all__ = ["RANDOM_EPISODES", "RANDOM_SEED", "RANDOM_NUM_ENVS", "METHOD", "KEY_PACKAGES",
            "References", "references_path", "cache_key", "get_references", "compute_references",
-           "with_expert_override", "normalized_score"]
+           "with_expert_override", "expert_sibling", "with_expert_sibling", "with_expert_reference",
+           "normalized_score"]
 
 RANDOM_EPISODES = 100
 RANDOM_SEED = 1_000_000  # random-policy episode i resets with RANDOM_SEED + i
@@ -63,9 +67,13 @@ class References:
         random_seeds: ``(100,)`` reset seed of each random-policy episode.
         method: how they were computed (:data:`METHOD`).
         expert_reference: ``"dataset_mean"`` (``r_expert`` is the dataset's mean episode
-            return) or ``"override"`` (the protocol's ``expert_overrides`` entry).
+            return), ``"override"`` (the protocol's ``expert_overrides`` entry) or
+            ``"expert_sibling"`` (the mean episode return of ``expert_dataset``).
         r_expert_dataset_mean: the dataset's mean episode return (None in cache entries,
             where it is ``r_expert``).
+        expert_dataset: with ``"expert_sibling"``: the catalog name of the dataset whose mean
+            return ``r_expert`` is.
+        expert_dataset_sha256: that dataset's content sha256.
     """
 
     r_random: float
@@ -78,6 +86,8 @@ class References:
     method: str = METHOD
     expert_reference: str = "dataset_mean"
     r_expert_dataset_mean: float | None = None
+    expert_dataset: str | None = None
+    expert_dataset_sha256: str | None = None
 
     def to_doc(self) -> dict[str, Any]:
         """JSON-able dict of every field (what the MCAP log's ``references`` holds)."""
@@ -144,7 +154,8 @@ def _from_cache(hit: Any, dataset_sha256: str) -> References | None:
     if not isinstance(hit, dict) or set(hit) != names or hit["dataset_sha256"] != dataset_sha256:
         return None
     if (hit["method"] != METHOD or not isinstance(hit["random_returns"], list)
-            or hit["expert_reference"] != "dataset_mean" or hit["r_expert_dataset_mean"] is not None):
+            or hit["expert_reference"] != "dataset_mean" or hit["r_expert_dataset_mean"] is not None
+            or hit["expert_dataset"] is not None or hit["expert_dataset_sha256"] is not None):
         return None
     if (not _number(hit["r_random"]) or not _number(hit["r_expert"])
             or not all(_number(r) for r in hit["random_returns"])
@@ -214,6 +225,85 @@ def with_expert_override(refs: References, overrides: dict[str, float],
         return refs
     return dataclasses.replace(refs, r_expert=float(overrides[minari_id]),
                                expert_reference="override", r_expert_dataset_mean=refs.r_expert)
+
+
+#: Where the expert siblings are listed (``{"siblings": {dataset: {"expert_dataset", "why"}}}``).
+EXPERT_REFERENCES_FILE = "expert_references.json"
+_MAX_REFERENCES_FILE = 1024**2
+
+
+def expert_sibling(dataset: str) -> str | None:
+    """The catalog name of ``dataset``'s expert sibling, or None when it is scored on its own data.
+
+    Raises:
+        DatasetError: ``manifests/expert_references.json`` is not a small JSON document of
+            the expected shape, or names a dataset the catalog does not have.
+    """
+    from jumpstart_zoo import catalog
+    from jumpstart_zoo._resources import manifests_dir
+    from jumpstart_zoo.errors import DatasetError, DatasetNotFound
+
+    path = manifests_dir() / EXPERT_REFERENCES_FILE
+    if not path.is_file() or path.stat().st_size > _MAX_REFERENCES_FILE:
+        raise DatasetError(dataset, str(path), f"not a regular file of at most {_MAX_REFERENCES_FILE} bytes")
+    try:
+        doc = json.loads(path.read_text())
+        table = doc["siblings"]
+        entry = table.get(dataset) if isinstance(table, dict) else None
+        if doc.get("schema_version") != 1 or not isinstance(table, dict):
+            raise ValueError("expected schema_version 1 and a 'siblings' object")
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise DatasetError(dataset, str(path), f"not an expert-references document ({exc})") from None
+    if entry is None:
+        return None
+    sibling = entry.get("expert_dataset") if isinstance(entry, dict) else None
+    if not isinstance(sibling, str):
+        raise DatasetError(dataset, str(path), "its entry names no expert_dataset")
+    try:
+        return catalog.get(sibling).dataset
+    except DatasetNotFound:
+        raise DatasetError(dataset, str(path), f"its expert sibling {sibling!r} is not a catalog "
+                                               "dataset") from None
+
+
+def with_expert_sibling(refs: References, dataset: str) -> References:
+    """The references with ``r_expert`` = the mean return of ``dataset``'s expert sibling.
+
+    Args:
+        refs: computed references (``expert_reference == "dataset_mean"``).
+        dataset: the evaluated dataset's catalog name.
+
+    Returns:
+        ``refs`` itself when the dataset has no sibling (:func:`expert_sibling`); else a copy
+        with ``expert_reference = "expert_sibling"``, ``r_expert`` the sibling's mean episode
+        return, ``r_expert_dataset_mean`` the dataset's own, and the sibling's name and content
+        sha256.
+
+    Raises:
+        FileNotFoundError: the sibling is not available locally (the message says how to get it).
+        DatasetError: as :func:`expert_sibling`, or the sibling's metadata is unreadable.
+    """
+    from jumpstart_zoo.datasets.minari_io import content_sha256, episode_returns, load_dataset
+
+    sibling = expert_sibling(dataset)
+    if sibling is None:
+        return refs
+    ds = load_dataset(sibling)
+    return dataclasses.replace(refs, r_expert=float(np.mean(episode_returns(ds))),
+                               expert_reference="expert_sibling", r_expert_dataset_mean=refs.r_expert,
+                               expert_dataset=sibling, expert_dataset_sha256=content_sha256(ds))
+
+
+def with_expert_reference(refs: References, overrides: dict[str, float], minari_id: str,
+                          dataset: str) -> References:
+    """``R_expert`` by precedence: the protocol's override, the expert sibling's, the dataset's own.
+
+    ``refs`` are the computed references (the dataset's own mean); see
+    :func:`with_expert_override` and :func:`with_expert_sibling`.
+    """
+    if minari_id in overrides:
+        return with_expert_override(refs, overrides, minari_id)
+    return with_expert_sibling(refs, dataset)
 
 
 def normalized_score(mean_return: float, low: float | None, high: float | None) -> float | None:

@@ -7,7 +7,7 @@
   on the server (:mod:`jumpstart_site.plots`), served as ``image/svg+xml`` under a
   Content-Security-Policy that runs nothing;
 - ``/policies/<algorithm>/<dataset>/<selector>/mcap?protocol=<id>``: an evaluation's MCAP log,
-  only when it is a file inside the zoo's folder (:func:`jumpstart_site.analyze.read_mcap`).
+  only when it is a file inside the zoo's folder (:func:`jumpstart_site.zoo_files.read_mcap`).
 
 Every input is validated (:mod:`jumpstart_site.params`, :mod:`jumpstart_site.analyze`) before
 anything is read; a bad value is one :class:`~jumpstart_site.errors.InvalidQuery` (HTTP 422)
@@ -28,11 +28,12 @@ from jumpstart_zoo.analysis.features import CATEGORICAL, FEATURES, NUMERIC
 from jumpstart_zoo.ids import PolicyId
 
 from . import analyze as an
-from . import params, plots
-from .app import html
+from . import params, plots, schemas
 from .errors import InvalidQuery, NotFound
 from .search import SearchQuery
 from .state import Site
+from .templating import html
+from .zoo_files import read_mcap
 
 __all__ = ["router", "evaluation_row", "feature_args"]
 
@@ -44,6 +45,18 @@ SourceQ = Annotated[str, Query(description="Scores to analyze: " + " | ".join(an
 _FORMS = ("subset", "recommend")
 _FEATURES_DOC = ("Dataset features as query parameters, each optional (absent: what the catalog "
                  "knows of the dataset; empty: unknown): " + ", ".join(FEATURES) + ".")
+
+
+def _feature_doc(name: str) -> str:
+    if name in an.CATEGORY_CHOICES:
+        return f"dataset feature {name}: one of " + ", ".join(an.CATEGORY_CHOICES[name]) + " (empty: unknown)"
+    lo, hi, whole = an.NUMERIC_RANGES[name]
+    return f"dataset feature {name}: a {'whole ' if whole else ''}number in {lo:g}..{hi:g} (empty: unknown)"
+
+
+#: The features as OpenAPI query parameters (the handler reads them from the query string).
+_FEATURE_PARAMS = {"parameters": [{"name": f, "in": "query", "required": False, "schema": {"type": "string"},
+                                   "description": _feature_doc(f)} for f in FEATURES]}
 
 
 def _site(request: Request) -> Site:
@@ -105,7 +118,8 @@ def _suites(site: Site) -> list[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------- JSON
-@router.get("/api/analyze/subset", tags=["api"],
+@router.get("/api/analyze/subset", tags=["api"], response_model=schemas.SubsetBody,
+            responses=schemas.errors(422, 500),
             summary="Leaderboard of a subset of datasets and Kendall's τ against the full suite")
 def api_subset(request: Request, source: SourceQ = "paper",
                datasets: Annotated[list[str] | None, Query(description="2 or more datasets of the "
@@ -115,9 +129,11 @@ def api_subset(request: Request, source: SourceQ = "paper",
     return an.subset(_site(request), source, datasets)
 
 
-@router.get("/api/analyze/recommend", tags=["api"],
+@router.get("/api/analyze/recommend", tags=["api"], response_model=schemas.RecommendBody,
+            responses=schemas.errors(422, 500),
             summary="Top-3 algorithms with confidence for a dataset's features",
-            description=_FEATURES_DOC)
+            description=_FEATURES_DOC, openapi_extra=_FEATURE_PARAMS)
+@params.allow_query(*FEATURES)
 def api_recommend(request: Request, dataset: Annotated[str, Query(description="a catalog dataset: "
                                                                   "held out of the training suite")],
                   source: SourceQ = "paper") -> dict[str, Any]:
@@ -127,6 +143,7 @@ def api_recommend(request: Request, dataset: Annotated[str, Query(description="a
 
 # ---------------------------------------------------------------- the analyze page
 @router.get("/analyze", response_class=HTMLResponse, include_in_schema=False)
+@params.allow_query(*FEATURES)
 def analyze_page(request: Request, group: str = "collection", form: str | None = None,
                  source: str = "paper", datasets: _Multi = None,
                  dataset: str | None = None) -> HTMLResponse:
@@ -156,17 +173,23 @@ def subset_plot(request: Request, source: str = "paper", datasets: _Multi = None
 
 @router.get("/plots/datasets/{dataset}/trials.svg", include_in_schema=False)
 def trials_plot(request: Request, dataset: str) -> Response:
-    """Each algorithm's distribution of trial scores on one dataset (one marker per trial)."""
+    """Each algorithm's distribution of trial scores on one dataset (one marker per trial).
+
+    Algorithms are drawn in the dataset page's ranking order, the first on top.
+    """
     entry = params.dataset_entry(dataset)
-    table = _site(request).index().rows(SearchQuery(dataset=(entry.dataset,)),
-                                        ["algorithm", "selector_kind", "normalized_score"])
-    scores: dict[str, list[float]] = {}
+    site = _site(request)
+    table = site.index().rows(SearchQuery(dataset=(entry.dataset,)),
+                              ["algorithm", "selector_kind", "normalized_score"])
+    found: dict[str, list[float]] = {}
     for r in table.to_pylist():
         if r["selector_kind"] == "trial" and r["normalized_score"] is not None:
-            scores.setdefault(r["algorithm"], []).append(r["normalized_score"])
-    if not scores:
+            found.setdefault(r["algorithm"], []).append(r["normalized_score"])
+    if not found:
         raise NotFound("plot", entry.dataset, reason="no evaluated sweep trial on this dataset")
-    return _svg(plots.trial_scores_svg(scores, entry.dataset))
+    line = site.summary().hub().dataset(entry.dataset)
+    order = [a for a in (line["algorithms"] if line else sorted(found)) if a in found]
+    return _svg(plots.trial_scores_svg({a: found[a] for a in order}, entry.dataset))
 
 
 @router.get("/plots/policies/{algorithm}/{dataset}/{selector}/returns.svg", include_in_schema=False)
@@ -187,7 +210,7 @@ def mcap_download(request: Request, algorithm: str, dataset: str, selector: str,
     """An evaluation's MCAP audit log, when it is a file inside the zoo (with its sha256)."""
     site = _site(request)
     row = evaluation_row(site, params.policy_id(algorithm, dataset, selector), protocol)
-    data, sha = an.read_mcap(site, row["mcap_path"])
+    data, sha = read_mcap(site, row["mcap_path"])
     name = re.sub(r"[^A-Za-z0-9._-]", "_", f"{row['policy_id']}-{row['protocol_id']}")[:120]
     return Response(data, media_type="application/octet-stream", headers={
         "Content-Disposition": f'attachment; filename="{name}.mcap"', "X-Content-SHA256": sha,

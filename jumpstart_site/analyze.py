@@ -8,9 +8,8 @@
   ranking against the full suite's (the study's fragility result, for one chosen subset).
 - :func:`recommendation`: :func:`jumpstart_zoo.analysis.recommender.recommend` on dataset
   features given in a form, each validated (:func:`feature_values`).
-- :func:`score_ci`: a bootstrap interval of a dataset-level score (mean of the top 25% of trials).
-- :func:`mcap_log` / :func:`read_mcap`: an evaluation's MCAP audit log, offered only when it is
-  a regular MCAP file inside the zoo's folder.
+
+Intervals of the pages: :mod:`jumpstart_site.intervals`; MCAP logs: :mod:`jumpstart_site.zoo_files`.
 
 Scores are normalized (0 = random, 1 = expert); intervals are 95% percentile bootstraps, seeded
 (:data:`~jumpstart_site.summary.BOOTSTRAP_SEED`), so a page shows the same numbers on every load.
@@ -20,10 +19,7 @@ from __future__ import annotations
 
 import functools
 import math
-import os
-import stat
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,20 +28,18 @@ import pandas as pd
 from jumpstart_zoo import catalog
 from jumpstart_zoo.analysis.features import CATEGORICAL, NUMERIC, dataset_features, features_table, variant
 from jumpstart_zoo.analysis.leaderboard import leaderboard
-from jumpstart_zoo.analysis.metrics import iqm, kendall_tau, optimality_gap, stratified_bootstrap_ci
+from jumpstart_zoo.analysis.metrics import iqm, kendall_tau, optimality_gap
 from jumpstart_zoo.analysis.scores import PAPER, read_scores
 from jumpstart_zoo.analysis.subsets import score_matrix
 from jumpstart_zoo.catalog import COLLECTIONS, EXPERT_SOURCES
-from jumpstart_zoo.hashing import sha256_bytes
 
 from . import params
-from .errors import InvalidQuery, NotFound
+from .errors import InvalidQuery
 from .state import Site
 from .summary import BOOTSTRAP_REPS, BOOTSTRAP_SEED, records
 
 __all__ = ["paper_scores", "paper_board", "analyze", "SOURCES", "suite", "subset", "subset_board",
-           "CATEGORY_CHOICES", "NUMERIC_RANGES", "feature_values", "recommendation", "score_ci",
-           "MAX_MCAP_BYTES", "mcap_log", "read_mcap"]
+           "CATEGORY_CHOICES", "NUMERIC_RANGES", "feature_values", "recommendation"]
 
 #: Score tables an analysis can run on: the paper's published table or this zoo's trials.
 SOURCES = ("paper", "zoo")
@@ -309,104 +303,3 @@ def recommendation(site: Site, source: str, dataset: str, raw: Mapping[str, str 
     else:
         out = _recommend(scores, query)
     return {**out, "source": source, "features": shown}
-
-
-# ---------------------------------------------------------------- dataset-level score CI
-def _top_quarter_mean(x: np.ndarray) -> float:
-    s = np.sort(np.asarray(x, dtype=float).reshape(-1))[::-1]
-    return float(s[:max(1, math.ceil(0.25 * s.size))].mean())
-
-
-def score_ci(trial_scores: Sequence[float], reps: int = BOOTSTRAP_REPS) -> dict[str, float] | None:
-    """The dataset-level score (mean of the top 25% of trials) with a 95% bootstrap interval.
-
-    Trials are resampled with replacement (seeded); the point is
-    :func:`~jumpstart_zoo.analysis.scores.dataset_scores`'s value on the same trials.
-
-    Returns:
-        ``{"score", "low", "high", "confidence"}``, or None without an evaluated trial.
-    """
-    if not trial_scores:
-        return None
-    point, low, high = stratified_bootstrap_ci(np.asarray(trial_scores, dtype=float), _top_quarter_mean,
-                                               np.random.default_rng(BOOTSTRAP_SEED), reps=reps)
-    return {"score": point, "low": low, "high": high, "confidence": 0.95}
-
-
-# ---------------------------------------------------------------- MCAP audit logs
-#: Largest MCAP log the site sends (bytes); a larger one is listed, not served.
-MAX_MCAP_BYTES = 256 << 20
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
-
-
-def _mcap_file(site: Site, mcap_path: str) -> tuple[Path | None, str]:
-    """The log's resolved path inside the zoo, or None and why it is not served."""
-    from jumpstart_zoo.registry.roots import LocalRoot
-
-    root = site.registry.root
-    if not isinstance(root, LocalRoot):
-        return None, "the zoo is not a local folder"
-    if "\x00" in mcap_path or not mcap_path.endswith(".mcap"):
-        return None, "not an .mcap file"
-    given = Path(mcap_path)
-    try:  # resolve: every symlink and '..' followed before the containment check
-        path = (given if given.is_absolute() else root.path / given).resolve(strict=True)
-    except (OSError, RuntimeError):
-        return None, "no such file"
-    if not path.is_relative_to(root.path):
-        return None, "outside the zoo's folder"
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None, "no such file"
-    if not stat.S_ISREG(st.st_mode):
-        return None, "not a regular file"
-    if st.st_size > MAX_MCAP_BYTES:
-        return None, f"larger than {MAX_MCAP_BYTES >> 20} MiB"
-    return path, ""
-
-
-def mcap_log(site: Site, mcap_path: str | None, url: str) -> dict[str, Any] | None:
-    """How a policy page shows an evaluation's MCAP log: a download link, or the path as text.
-
-    Args:
-        site: the site (its zoo's folder).
-        mcap_path: the evaluation row's ``mcap_path`` (absolute, or relative to the zoo).
-        url: the download route of this evaluation's log.
-
-    Returns:
-        None without a log; else ``{"path", "served", "url" | None, "reason"}``: served only
-        when the path resolves (symlinks and ``..`` followed) to a regular ``.mcap`` file of at
-        most :data:`MAX_MCAP_BYTES` inside the zoo's folder.
-    """
-    if not mcap_path:
-        return None
-    path, reason = _mcap_file(site, mcap_path)
-    return {"path": mcap_path[:300], "served": path is not None, "url": url if path else None,
-            "reason": reason}
-
-
-def read_mcap(site: Site, mcap_path: str | None) -> tuple[bytes, str]:
-    """The bytes of a served MCAP log and their sha256 (hex), read within the same checks.
-
-    The file is opened without following a symlink, must still be a regular file of at most
-    :data:`MAX_MCAP_BYTES` and start with the MCAP magic.
-
-    Raises:
-        NotFound: no log, or it is not served (the reason is named, the server's path is not).
-    """
-    path, reason = _mcap_file(site, mcap_path) if mcap_path else (None, "no log recorded")
-    if path is None:
-        raise NotFound("MCAP log", "of this evaluation", reason=f"not served: {reason}")
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-    except OSError:
-        raise NotFound("MCAP log", "of this evaluation", reason="not served: cannot be opened") from None
-    with os.fdopen(fd, "rb") as f:
-        st = os.fstat(f.fileno())
-        if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_MCAP_BYTES:
-            raise NotFound("MCAP log", "of this evaluation", reason="not served: not a bounded regular file")
-        data = f.read(MAX_MCAP_BYTES + 1)
-    if len(data) > MAX_MCAP_BYTES or not data.startswith(_MCAP_MAGIC):
-        raise NotFound("MCAP log", "of this evaluation", reason="not served: not an MCAP file")
-    return data, sha256_bytes(data)

@@ -5,15 +5,13 @@ imports this one.
 
 Examples:
     jumpstart-zoo serve --zoo ./zoo --db sqlite:///site.db --workers 1 --port 8000
-    jumpstart-zoo worker --zoo ./zoo --db postgresql+psycopg://zoo@db/site --data /srv/site-data
+    jumpstart-zoo worker --zoo ./zoo --db postgresql+psycopg://zoo@db/site --data /srv/site-data --start fork
     jumpstart-zoo token create --name alice --db sqlite:///site.db
 """
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -62,9 +60,17 @@ def serve_cmd(
     host: Annotated[str, typer.Option("--host")] = "127.0.0.1",
     port: Annotated[int, typer.Option("--port", min=0, max=65535)] = 8000,
     workers: Annotated[int, typer.Option("--workers", min=0, max=64, help="Evaluation workers to start "
-                                         "beside the site (each runs one job at a time).")] = 1,
+                                         "beside the site (each runs one job at a time; one that dies "
+                                         "is started again, with back-off).")] = 1,
+    worker_args: Annotated[list[str] | None, typer.Option(
+        "--worker-arg", help="An option passed on to each worker (repeat; e.g. --worker-arg=--start "
+        "--worker-arg=spawn).")] = None,
+    restart_initial: Annotated[float, typer.Option("--restart-initial", min=0.05, hidden=True,
+                                                   help="First restart delay of a dead worker (s).")] = 1.0,
+    restart_cap: Annotated[float, typer.Option("--restart-cap", min=0.05, hidden=True,
+                                               help="Longest restart delay (s).")] = 60.0,
 ) -> None:
-    """Serve the site over a zoo, with N evaluation workers for submissions.
+    """Serve the site over a zoo, with N supervised evaluation workers for submissions.
 
     Example: jumpstart-zoo serve --zoo ./zoo --workers 2 --port 8000
     """
@@ -76,36 +82,43 @@ def serve_cmd(
     url, data_dir = _db_url(db), _data_dir(data)
     app = create_app(zoo, url, data_dir=data_dir, protocol=protocol)  # opens + migrates first
     site = app.state.site
-    procs: list[subprocess.Popen] = []
+    supervisor = None
     if workers and not site.registry.url.startswith("hf://"):
-        argv = [sys.executable, "-c", "from jumpstart_zoo.cli import main; main()", "worker",
-                "--zoo", site.registry.url, "--db", url, "--data", str(data_dir), "--protocol", protocol]
-        from .worker.sandbox import die_with_parent
+        from .worker.supervisor import Backoff, Supervisor
 
-        def detach() -> None:
-            os.setsid()
-            die_with_parent()
+        extra = list(worker_args or [])
+        stale = _option_value(extra, "--stale", 60.0)
 
-        procs = [subprocess.Popen(argv, preexec_fn=detach) for _ in range(workers)]
+        def argv(worker_id: str) -> list[str]:
+            return [sys.executable, "-c", "from jumpstart_zoo.cli import main; main()", "worker",
+                    "--zoo", site.registry.url, "--db", url, "--data", str(data_dir), "--protocol", protocol,
+                    "--id", worker_id, "--supervised", *extra]
+
+        backoff = Backoff(initial_s=restart_initial, cap_s=max(restart_cap, restart_initial))
+        supervisor = Supervisor(site.engine, argv, workers, data_dir=data_dir, stale_s=stale, backoff=backoff)
+        supervisor.start()
     typer.echo(f"JumpStart Zoo site: http://{host}:{port}/ (zoo {site.zoo_url}; store {redact_url(url)}; "
-               f"{len(procs)} worker(s); protocol {site.protocol.name or site.protocol.id}); Ctrl-C stops it",
-               err=True)
+               f"{workers if supervisor else 0} supervised worker(s); protocol "
+               f"{site.protocol.name or site.protocol.id}); Ctrl-C stops it", err=True)
     try:
         uvicorn.run(app, host=host, port=port, log_level="warning")
     finally:
-        for p in procs:
-            _stop(p)
+        if supervisor is not None:
+            supervisor.stop()
 
 
-def _stop(p: subprocess.Popen) -> None:
-    try:
-        os.killpg(p.pid, signal.SIGTERM)
-        p.wait(timeout=10)
-    except (ProcessLookupError, PermissionError):
-        pass
-    except subprocess.TimeoutExpired:
-        os.killpg(p.pid, signal.SIGKILL)
-        p.wait()
+def _option_value(args: list[str], name: str, default: float) -> float:
+    """The value of ``name`` among pass-through worker options (``--x v`` or ``--x=v``)."""
+    for i, arg in enumerate(args):
+        text = arg.split("=", 1)[1] if arg.startswith(name + "=") else (
+            args[i + 1] if arg == name and i + 1 < len(args) else None)
+        if text is not None:
+            try:
+                return float(text)
+            except ValueError:
+                raise typer.BadParameter(f"{name} {text!r} is not a number",
+                                         param_hint="--worker-arg") from None
+    return default
 
 
 def worker_cmd(
@@ -117,10 +130,20 @@ def worker_cmd(
     stale: Annotated[float, typer.Option("--stale", min=1.0, help="Re-queue a RUNNING job whose "
                                          "heartbeat is older than this (s).")] = 60.0,
     memory_gb: Annotated[float, typer.Option("--memory-gb", min=0.5, help="Address-space limit of the "
-                                             "evaluation child (GiB).")] = 8.0,
+                                             "evaluation child (GiB), its libraries included: with --start "
+                                             "fork the template's pre-imported ones (about 1.2 GiB) count; "
+                                             "the worker refuses a limit that leaves under 256 MiB beyond "
+                                             "them.")] = 8.0,
     cpu_s: Annotated[int, typer.Option("--cpu-s", min=10, help="CPU-time limit of the child (s).")] = 1800,
     wall_s: Annotated[float, typer.Option("--wall-s", min=10,
                                           help="Wall-clock limit of the child (s).")] = 1800,
+    start: Annotated[str, typer.Option("--start", envvar="JUMPSTART_ZOO_WORKER_START",
+                                       help="How each job's child starts: fork (from a template that "
+                                       "imported torch, d3rlpy and the harness once) or spawn (a fresh "
+                                       "interpreter per job).")] = "fork",
+    worker_id: Annotated[str | None, typer.Option("--id", hidden=True, help="This worker's id (w- and 12 "
+                                                  "hex digits; serve's supervisor passes it).")] = None,
+    supervised: Annotated[bool, typer.Option("--supervised", hidden=True)] = False,
 ) -> None:
     """Run evaluation jobs from the site's queue (start several, on this or other machines).
 
@@ -140,14 +163,24 @@ def worker_cmd(
     limits = Limits(address_space_bytes=int(memory_gb * 2**30), cpu_s=cpu_s, wall_s=wall_s)
     worker = Worker(WorkerConfig(zoo=zoo_path, db_url=_db_url(db), data_dir=_data_dir(data),
                                  protocol=load_protocol(protocol), heartbeat_s=heartbeat,
-                                 stale_s=stale, limits=limits))
+                                 stale_s=stale, limits=limits, start_method=start),
+                    worker_id=worker_id, supervised=supervised)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+    def on_term(*_: object) -> None:  # a running job is finished first; otherwise stop now
+        stop.set()
+        if not worker.busy:
+            raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
     worker.console.log(f"worker {worker.id}: zoo {zoo_path}, protocol {worker.config.protocol.id}")
     try:
+        worker.start()
         worker.run_forever(stop, max_jobs=1 if once else None)
     except KeyboardInterrupt:
         pass
+    finally:
+        worker.close()
 
 
 token_app = typer.Typer(help="API tokens of the site (only their hashes are stored).", no_args_is_help=True)

@@ -3,16 +3,27 @@
 - ``POST /api/submissions`` — ``Authorization: Bearer <token>``; a multipart body of separate
   parts (:data:`~jumpstart_site.submissions.service.PARTS`), streamed with caps; 201 with the
   submission and job ids (200 with ``duplicate: true`` for parts already submitted).
-- ``GET /api/submissions[?state=]``, ``GET /api/submissions/{id}``: state, reason, claims, results.
+- ``GET /api/submissions[?state=&page=&per_page=]``, ``GET /api/submissions/{id}``: state, reason,
+  claims, results; ``GET /api/results[?dataset=&tier=&page=&per_page=]`` (the site's paging).
 - ``POST /api/claimed-scores`` — a per-dataset scores table (the analysis module's CSV format:
   ``dataset,algorithm,score`` + optional ``collection, expert_source, ci95_halfwidth``; any
   algorithm name, since it is for an algorithm the zoo may not have): stored as tier ``claimed``,
   never mixed into verified results (a policy of an algorithm outside the zoo's ten cannot be
-  submitted for verification yet).
+  submitted for verification yet). A row the same token claimed already (same dataset,
+  algorithm and score) is not stored again: the answer lists its existing id; a table with at
+  least one new row counts against the token's hourly limit (201), one with none does not (200).
+  Listings rank every claimed score below the verified and imported ones.
 - ``POST /api/results/{id}/flag``, ``POST /api/submissions/{id}/rerun`` — maintainers only.
 - Pages: ``/submit`` (the form; CSRF double-submit), ``/submissions``, ``/submissions/{id}``
   (refreshes itself while the job is PENDING or RUNNING), ``/results`` (every stored result by
   tier, flagged ones with the reason).
+
+Every upload route authenticates before it reads the body: the API from ``Authorization``, the
+form from its ``csrf`` and ``token`` fields, which come before its file parts (the reader calls
+the check when the first file part begins; a token sent after the files is refused). A token
+over its hourly limit is refused then too (429 with ``Retry-After``), and again, atomically, in
+the transaction that would store (:func:`~jumpstart_site.auth.hold_quota`). Path ids are
+bounded to 1..2**63-1 (404 otherwise).
 """
 
 from __future__ import annotations
@@ -27,13 +38,15 @@ from sqlalchemy import select
 
 from jumpstart_zoo import catalog
 
-from . import auth, contrib_views
-from .app import html
-from .errors import InvalidQuery, InvalidSubmission, NotFound
+from . import auth, contrib_schemas, contrib_views, params, schemas
+from .errors import InvalidQuery, InvalidSubmission, NotFound, Unauthorized
+from .paging import PageQ, PerPageQ, page_body
 from .state import Site
-from .store.models import Flag, Submission, Tier, VerifiedResult
+from .store.models import ClaimUpload, Flag, Submission, Tier, VerifiedResult
 from .submissions.multipart import read_multipart
 from .submissions.service import accept, part_specs
+from .templating import html
+from .worker import health
 
 __all__ = ["api", "pages"]
 
@@ -49,12 +62,21 @@ def _site(request: Request) -> Site:
     return request.app.state.site
 
 
-async def _receive(request: Request, form: bool) -> Any:
+def _precheck(site: Site, token: auth.TokenInfo) -> None:
+    """Refuse a token over its hourly limit before its body is read (hold_quota decides later)."""
+    with site.sessions() as s:
+        auth.check_rate(s, token)
+
+
+async def _receive(request: Request, form: bool, before_files: Any = None) -> Any:
     site = _site(request)
     specs = part_specs(site.model_max_bytes, form=form)
-    return await read_multipart(request.headers.get("content-type", ""),
-                                request.headers.get("content-length"), request.stream(), specs,
-                                site.data_dir / "tmp", max_total=site.model_max_bytes + 4 * 2**20)
+    upload = await read_multipart(request.headers.get("content-type", ""),
+                                  request.headers.get("content-length"), request.stream(), specs,
+                                  site.data_dir / "tmp", max_total=site.model_max_bytes + 4 * 2**20,
+                                  before_files=before_files)
+    request.state.body_read = True  # an error from here on need not close the connection
+    return upload
 
 
 def _accept(site: Site, upload: Any, token: auth.TokenInfo) -> Any:
@@ -66,13 +88,18 @@ def _accept(site: Site, upload: Any, token: auth.TokenInfo) -> Any:
 
 # ---------------------------------------------------------------- JSON API
 @api.post("/submissions", status_code=201, summary="Submit a policy (multipart: model.safetensors, "
-          "config.json, provenance.json, optional claimed.json and title)")
+          "config.json, provenance.json, optional claimed.json and title)",
+          response_model=contrib_schemas.SubmitBody, openapi_extra=contrib_schemas.MULTIPART_SUBMISSION,
+          responses={200: {"model": contrib_schemas.SubmitBody, "description": "These parts were submitted "
+                           "before: the first submission (duplicate: true)"},
+                     **schemas.errors(401, 413, 422, 429, 500)})
 async def api_submit(request: Request, authorization: Annotated[str | None, Header()] = None) -> Response:
     """Validate and store a submission, and queue its evaluation under the site's protocol."""
     from starlette.concurrency import run_in_threadpool
 
     site = _site(request)
-    token = auth.authenticate(site.engine, auth.bearer(authorization))
+    token = auth.authenticate(site.engine, auth.bearer(authorization))  # before a byte of the body
+    _precheck(site, token)
     upload = await _receive(request, form=False)
     done = await run_in_threadpool(_accept, site, upload, token)
     body = {"submission_id": done.submission_id, "job_id": done.job_id, "duplicate": done.duplicate,
@@ -81,25 +108,33 @@ async def api_submit(request: Request, authorization: Annotated[str | None, Head
     return JSONResponse(body, status_code=200 if done.duplicate else 201)
 
 
-@api.get("/submissions", summary="The newest submissions and their jobs' states")
-def api_submissions(request: Request, state: str | None = None, limit: int = 100) -> dict[str, Any]:
+@api.get("/submissions", summary="The newest submissions and their jobs' states (paged)",
+         response_model=contrib_schemas.SubmissionsPage, responses=schemas.errors(422, 500))
+def api_submissions(request: Request, state: str | None = None, page: PageQ = 1,
+                    per_page: PerPageQ = 50) -> dict[str, Any]:
     """Newest first."""
     with _site(request).sessions() as s:
-        return {"submissions": contrib_views.submissions(s, state, limit)}
+        rows = contrib_views.submissions(s, state, per_page, offset=(page - 1) * per_page)
+        return page_body("submissions", rows, contrib_views.count_submissions(s, state), page, per_page)
 
 
-@api.get("/submissions/{submission_id}", summary="One submission: state, reason, claims, results")
+@api.get("/submissions/{submission_id}", summary="One submission: state, reason, claims, results",
+         response_model=contrib_schemas.SubmissionBody, responses=schemas.errors(404, 422, 500))
 def api_submission(request: Request, submission_id: int) -> dict[str, Any]:
     """Its jobs (state and reason) and results (tier, flags)."""
+    submission_id = params.row_id("submission", submission_id)
     with _site(request).sessions() as s:
         return contrib_views.submission(s, submission_id)
 
 
-@api.get("/results", summary="Every stored result by tier: verified, imported, claimed")
-def api_results(request: Request, dataset: str | None = None, tier: str | None = None) -> dict[str, Any]:
-    """Best first; flagged results stay listed with their flags."""
+@api.get("/results", summary="Every stored result by tier: verified, imported, claimed (paged)",
+         response_model=contrib_schemas.ResultsPage, responses=schemas.errors(422, 500))
+def api_results(request: Request, dataset: str | None = None, tier: str | None = None,
+                page: PageQ = 1, per_page: PerPageQ = 50) -> dict[str, Any]:
+    """Verified first, then imported, then claimed, best first in each; flagged ones with their flags."""
     with _site(request).sessions() as s:
-        return {"results": contrib_views.results(s, dataset, tier)}
+        rows = contrib_views.results(s, dataset, tier, limit=per_page, offset=(page - 1) * per_page)
+        return page_body("results", rows, contrib_views.count_results(s, dataset, tier), page, per_page)
 
 
 def _scores_rows(data: bytes) -> list[dict[str, Any]]:
@@ -141,31 +176,83 @@ def _scores_rows(data: bytes) -> list[dict[str, Any]]:
 
 
 @api.post("/claimed-scores", status_code=201, summary="Claim per-dataset scores for a new algorithm "
-          "(CSV dataset,algorithm,score): shown as tier 'claimed'")
+          "(CSV dataset,algorithm,score): shown as tier 'claimed'",
+          response_model=contrib_schemas.ClaimedBody, openapi_extra=contrib_schemas.MULTIPART_SCORES,
+          responses={200: {"model": contrib_schemas.ClaimedBody, "description": "Every row was claimed "
+                           "before: nothing stored"}, **schemas.errors(401, 413, 422, 429, 500)})
 async def api_claimed_scores(request: Request,
                              authorization: Annotated[str | None, Header()] = None) -> Response:
-    """Store each row as a ``claimed`` result (never mixed into verified leaderboards)."""
+    """Store each new row as a ``claimed`` result (never mixed into verified leaderboards).
+
+    A row this token claimed before (same dataset, algorithm and score) is not stored again;
+    ``ids`` lists every row's result id, existing or new, in the table's order. 201 when at
+    least one row was new (one use of the token's hourly limit), 200 when none was.
+    """
+    from starlette.concurrency import run_in_threadpool
+
     from .submissions.multipart import PartSpec
 
     site = _site(request)
-    token = auth.authenticate(site.engine, auth.bearer(authorization))
+    token = auth.authenticate(site.engine, auth.bearer(authorization))  # before a byte of the body
+    _precheck(site, token)
     specs = {"scores.csv": PartSpec(_SCORES_MAX_BYTES, is_file=False)}
     upload = await read_multipart(request.headers.get("content-type", ""),
                                   request.headers.get("content-length"), request.stream(), specs,
                                   site.data_dir / "tmp", max_total=_SCORES_MAX_BYTES + 64 * 1024)
-    rows = _scores_rows(upload.parts["scores.csv"].read())
-    with site.sessions() as s, s.begin():
-        for r in rows:
-            s.add(VerifiedResult(algorithm=r["algorithm"], dataset=r["dataset"], tier=Tier.CLAIMED,
-                                 protocol_id=f"claimed-by-token-{token.id}", normalized_score=r["score"]))
-    return JSONResponse({"stored": len(rows), "tier": "claimed"}, status_code=201)
+    request.state.body_read = True
+    part = upload.parts["scores.csv"]
+    rows = _scores_rows(part.read())
+    ids, stored = await run_in_threadpool(_store_claims, site, token, rows, part.sha256)
+    return JSONResponse({"stored": stored, "duplicates": len(rows) - stored, "tier": "claimed",
+                         "ids": ids}, status_code=201 if stored else 200)
+
+
+def _store_claims(site: Site, token: auth.TokenInfo, rows: list[dict[str, Any]],
+                  sha256: str) -> tuple[list[int], int]:
+    """Insert the rows this token has not claimed yet; ``(every row's id, how many were new)``.
+
+    One transaction, started by :func:`~jumpstart_site.auth.hold_quota`: the token's row is
+    locked, so two identical tables posted at once store their rows once, and the hourly count
+    and the insert are one step. When every row exists already it rolls back (nothing counted).
+    """
+    protocol = f"claimed-by-token-{token.id}"
+    have: dict[tuple[str, str, float], int] = {}
+    try:
+        with site.sessions() as s, s.begin():
+            now = auth.hold_quota(s, token)
+            for r in s.scalars(select(VerifiedResult).where(
+                    VerifiedResult.tier == Tier.CLAIMED, VerifiedResult.protocol_id == protocol,
+                    VerifiedResult.dataset.in_({r["dataset"] for r in rows}),
+                    VerifiedResult.algorithm.in_({r["algorithm"] for r in rows}))):
+                have.setdefault((r.dataset, r.algorithm, r.normalized_score), r.id)
+            new = [VerifiedResult(algorithm=r["algorithm"], dataset=r["dataset"], tier=Tier.CLAIMED,
+                                  protocol_id=protocol, normalized_score=r["score"], created_at=now)
+                   for r in rows if (r["dataset"], r["algorithm"], r["score"]) not in have]
+            if not new:  # nothing to store: roll back, so this table does not use the token's limit
+                raise _NothingNew
+            s.add_all(new)
+            s.add(ClaimUpload(token_id=token.id, rows=len(new), sha256=sha256, created_at=now))
+            s.flush()
+            for row in new:
+                have[(row.dataset, row.algorithm, row.normalized_score)] = row.id
+    except _NothingNew:
+        new = []
+    return [have[(r["dataset"], r["algorithm"], r["score"])] for r in rows], len(new)
+
+
+class _NothingNew(Exception):
+    """Every row of a claimed-scores table is stored already (rolls the transaction back)."""
 
 
 @api.post("/results/{result_id}/flag",
-          summary="Flag a result (maintainers): it stays visible with the reason")
+          summary="Flag a result (maintainers): it stays visible with the reason",
+          response_model=contrib_schemas.FlagBody, responses=schemas.errors(401, 403, 404, 422, 500),
+          openapi_extra={"requestBody": {"content": {"application/json": {
+              "schema": contrib_schemas.FlagRequest.model_json_schema()}}}})
 def api_flag(request: Request, result_id: int, body: dict[str, Any],
              authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
     """``{"reason": "..."}``."""
+    result_id = params.row_id("result", result_id)
     site = _site(request)
     token = auth.authenticate(site.engine, auth.bearer(authorization))
     auth.require_maintainer(token)
@@ -182,12 +269,14 @@ def api_flag(request: Request, result_id: int, body: dict[str, Any],
 
 
 @api.post("/submissions/{submission_id}/rerun", status_code=201, summary="Re-run a submission's "
-          "evaluation under the site's protocol (maintainers)")
+          "evaluation under the site's protocol (maintainers)",
+          response_model=contrib_schemas.RerunBody, responses=schemas.errors(401, 403, 404, 422, 500))
 def api_rerun(request: Request, submission_id: int,
               authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
     """Queue a new job; the earlier results stay."""
     from .queue import rerun
 
+    submission_id = params.row_id("submission", submission_id)
     site = _site(request)
     token = auth.authenticate(site.engine, auth.bearer(authorization))
     auth.require_maintainer(token)
@@ -222,15 +311,21 @@ async def submit_form(request: Request) -> Response:
     site = _site(request)
     if not request.cookies.get(auth.CSRF_COOKIE):  # refuse before reading the body
         auth.check_csrf(None, None, None, None)
-    upload = await _receive(request, form=True)
-    try:
+    held: list[auth.TokenInfo] = []
+
+    def before_files(upload: Any) -> None:
+        """The form's csrf and token fields precede its files: check them before any file byte."""
         auth.check_csrf(request.cookies.get(auth.CSRF_COOKIE), upload.text("csrf"),
                         request.headers.get("origin"), request.headers.get("host"))
+        if "token" not in upload.parts:
+            raise Unauthorized("an API token is required, in the form's token field before its "
+                                    "files (a browser sends the fields in the form's order)")
         token = auth.authenticate(site.engine, upload.text("token").strip())
-    except BaseException:
-        upload.cleanup()
-        raise
-    done = await run_in_threadpool(_accept, site, upload, token)
+        _precheck(site, token)
+        held.append(token)
+
+    upload = await _receive(request, form=True, before_files=before_files)
+    done = await run_in_threadpool(_accept, site, upload, held[0])
     return RedirectResponse(f"/submissions/{done.submission_id}", status_code=303)
 
 
@@ -240,16 +335,20 @@ def submissions_page(request: Request, state: str | None = None) -> HTMLResponse
     state = state or None
     with _site(request).sessions() as s:
         rows = contrib_views.submissions(s, state)
-    return html(request, "submissions.html", {"rows": rows, "state": state,
+        workers = health.status(s)
+    return html(request, "submissions.html", {"rows": rows, "state": state, "workers": workers,
                                               "states": contrib_views.STATES})
 
 
 @pages.get("/submissions/{submission_id}", response_class=HTMLResponse)
 def submission_page(request: Request, submission_id: int) -> HTMLResponse:
     """A submission: state and reason, claimed beside measured, its published policy."""
+    submission_id = params.row_id("submission", submission_id)
     with _site(request).sessions() as s:
         data = contrib_views.submission(s, submission_id)
-    return html(request, "submission.html", {"data": data, "protocol": _site(request).protocol})
+        workers = health.status(s)
+    return html(request, "submission.html", {"data": data, "protocol": _site(request).protocol,
+                                             "workers": workers})
 
 
 @pages.get("/results", response_class=HTMLResponse)

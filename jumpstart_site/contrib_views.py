@@ -10,20 +10,26 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session
 
 from .errors import InvalidQuery, NotFound
 from .store.models import Flag, Job, JobState, Submission, Tier, VerifiedResult
 
-__all__ = ["submission", "submissions", "results", "tier_of", "policy_tier", "STATES"]
+__all__ = ["submission", "submissions", "results", "tier_of", "policy_tier", "STATES", "TIER_RANK",
+           "count_submissions", "count_results"]
 
 STATES = tuple(s.value for s in JobState)
 _MAX_LIST = 500
+#: How listings order the tiers: verified, imported, claimed (an SQL expression).
+TIER_RANK = case({Tier.VERIFIED.value: 0, Tier.IMPORTED.value: 1}, value=VerifiedResult.tier, else_=2)
 
 
 def _iso(t: dt.datetime | None) -> str | None:
-    return None if t is None else t.isoformat()
+    """ISO 8601 with a time zone: the store keeps UTC (SQLite hands it back without its zone)."""
+    if t is None:
+        return None
+    return (t if t.tzinfo is not None else t.replace(tzinfo=dt.UTC)).isoformat()
 
 
 def _job(j: Job) -> dict[str, Any]:
@@ -78,18 +84,27 @@ def submission(s: Session, submission_id: int) -> dict[str, Any]:
             "verified_score": verified[-1]["normalized_score"] if verified else None}
 
 
-def submissions(s: Session, state: str | None = None, limit: int = 100) -> list[dict[str, Any]]:
-    """The newest submissions with their latest job's state (optionally only one state)."""
+def _submissions_query(state: str | None) -> Any:
     if state is not None and state not in STATES:
         raise InvalidQuery("state", state, "not a job state", STATES)
-    if not 1 <= limit <= _MAX_LIST:
-        raise InvalidQuery("limit", limit, f"an integer in 1..{_MAX_LIST}")
     latest = (select(Job.submission_id, func.max(Job.id).label("job_id"))
               .group_by(Job.submission_id).subquery())
     q = (select(Submission, Job).join(latest, latest.c.submission_id == Submission.id)
-         .join(Job, Job.id == latest.c.job_id).order_by(Submission.id.desc()).limit(limit))
-    if state is not None:
-        q = q.where(Job.state == state)
+         .join(Job, Job.id == latest.c.job_id))
+    return q if state is None else q.where(Job.state == state)
+
+
+def count_submissions(s: Session, state: str | None = None) -> int:
+    """How many submissions :func:`submissions` would list with no limit."""
+    return int(s.scalar(select(func.count()).select_from(_submissions_query(state).subquery())) or 0)
+
+
+def submissions(s: Session, state: str | None = None, limit: int = 100,
+                offset: int = 0) -> list[dict[str, Any]]:
+    """The newest submissions with their latest job's state (optionally only one state)."""
+    if not 1 <= limit <= _MAX_LIST:
+        raise InvalidQuery("limit", limit, f"an integer in 1..{_MAX_LIST}")
+    q = _submissions_query(state).order_by(Submission.id.desc()).limit(limit).offset(max(0, offset))
     out = []
     for sub, job in s.execute(q):
         best = s.scalars(select(VerifiedResult).where(VerifiedResult.submission_id == sub.id,
@@ -105,18 +120,32 @@ def submissions(s: Session, state: str | None = None, limit: int = 100) -> list[
     return out
 
 
-def results(s: Session, dataset: str | None = None, tier: str | None = None) -> list[dict[str, Any]]:
-    """Every result in the store, best first (flagged ones stay, with their reasons)."""
+def _results_query(dataset: str | None, tier: str | None) -> Any:
     tiers = tuple(t.value for t in Tier)
     if tier is not None and tier not in tiers:
         raise InvalidQuery("tier", tier, "not a tier", tiers)
     q = select(VerifiedResult)
     if dataset is not None:
         q = q.where(VerifiedResult.dataset == dataset)
-    if tier is not None:
-        q = q.where(VerifiedResult.tier == tier)
-    rows = list(s.scalars(q.order_by(VerifiedResult.normalized_score.desc().nulls_last(),
-                                     VerifiedResult.id).limit(_MAX_LIST)))
+    return q if tier is None else q.where(VerifiedResult.tier == tier)
+
+
+def count_results(s: Session, dataset: str | None = None, tier: str | None = None) -> int:
+    """How many results :func:`results` would list with no limit."""
+    return int(s.scalar(select(func.count()).select_from(_results_query(dataset, tier).subquery())) or 0)
+
+
+def results(s: Session, dataset: str | None = None, tier: str | None = None, limit: int = _MAX_LIST,
+            offset: int = 0) -> list[dict[str, Any]]:
+    """Every result in the store (``limit`` from ``offset``, at most 500), flagged ones with their reasons.
+
+    Ranked by tier first — verified, then imported, then claimed — and by score within a tier,
+    so no claimed score, however high, is listed above a measured one (nor can claims push the
+    verified rows out of the 500).
+    """
+    q = _results_query(dataset, tier)
+    rows = list(s.scalars(q.order_by(TIER_RANK, VerifiedResult.normalized_score.desc().nulls_last(),
+                                     VerifiedResult.id).limit(min(limit, _MAX_LIST)).offset(max(0, offset))))
     flags = _flags(s, [r.id for r in rows])
     return [_result(r, flags) for r in rows]
 

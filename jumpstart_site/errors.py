@@ -121,18 +121,18 @@ class Forbidden(SiteError, PermissionError):
 
 
 class RateLimited(SiteError, RuntimeError):
-    """The token has used its submissions for this hour (HTTP 429).
+    """The token has used its submissions for this hour (HTTP 429, with ``Retry-After``).
 
     Attributes:
-        limit: submissions allowed per hour.
-        retry_after_s: seconds until the oldest counted submission leaves the window.
+        limit: uses allowed per hour (policy submissions and claimed-scores tables together).
+        retry_after_s: seconds until the 60-minute window frees a use (1 to 3600).
     """
 
     def __init__(self, limit: int, retry_after_s: int):
         self.limit = limit
         self.retry_after_s = retry_after_s
-        super().__init__(f"rate limit: {limit} submissions per hour for this token; retry in "
-                         f"{retry_after_s} s")
+        super().__init__(f"rate limit: {limit} submissions per hour for this token (policies and "
+                         f"claimed-scores tables together); retry in {retry_after_s} s")
 
 
 class JobError(SiteError, RuntimeError):

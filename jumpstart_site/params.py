@@ -10,7 +10,10 @@ a name from a URL only ever selects among values known in advance.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, TypeVar
+
+from fastapi import Request
 
 from jumpstart_zoo import catalog
 from jumpstart_zoo.catalog import COLLECTIONS, EXPERT_SOURCES, DatasetEntry
@@ -21,12 +24,17 @@ from .errors import InvalidQuery, NotFound
 from .search import MAX_PER_PAGE, ORDERS, SORTS, STATUSES, SearchQuery
 
 __all__ = ["choice", "choices", "score_bound", "search_query", "dataset_entry", "policy_id",
-           "artifact_name", "LEADERBOARD_GROUPS"]
+           "artifact_name", "row_id", "MAX_ROW_ID", "LEADERBOARD_GROUPS", "allow_query",
+           "reject_unknown_query", "declared_query"]
 
 #: How the home page's leaderboard can be grouped (catalog columns).
 LEADERBOARD_GROUPS = ("action_space", "collection", "expert_source")
 _MAX_VALUES = 200  # values of one repeatable parameter
 _MAX_SEGMENT = 100  # characters of one part of a policy id in a URL
+_F = TypeVar("_F", bound=Callable[..., Any])
+#: The largest id a URL may name: the store's ids are signed 64-bit at most (SQLite's INTEGER,
+#: PostgreSQL's bigint); a larger number cannot even be bound as a query parameter.
+MAX_ROW_ID = 2**63 - 1
 
 
 def choice(param: str, value: str, valid: Sequence[str]) -> str:
@@ -147,3 +155,64 @@ def artifact_name(name: str) -> str:
     if name not in files:
         raise NotFound("artifact file", name, files)
     return name
+
+
+def row_id(what: str, value: int) -> int:
+    """A store id from a URL path (``/submissions/<id>``, ``/api/results/<id>/flag``, ...).
+
+    Raises:
+        NotFound: not in 1..2**63-1, so it names no row (checked before any query: SQLite
+            cannot bind an integer past 64 bits).
+    """
+    if not 1 <= value <= MAX_ROW_ID:
+        shown = str(value) if len(str(value)) <= 30 else str(value)[:30] + "…"
+        raise NotFound(what, shown, reason=f"ids are integers from 1 to {MAX_ROW_ID}")
+    return value
+
+
+# ---------------------------------------------------------------- unknown query parameters
+def allow_query(*names: str) -> Callable[[_F], _F]:
+    """Mark a route handler as reading ``names`` from the query string itself.
+
+    For parameters a handler takes from ``request.query_params`` rather than its signature
+    (the recommender's dataset features); apply it below the router's decorator.
+    """
+    def mark(fn: _F) -> _F:
+        fn.extra_query = frozenset(names)  # type: ignore[attr-defined]
+        return fn
+
+    return mark
+
+
+def _query_names(dependant: Any) -> Iterator[str]:
+    for field in dependant.query_params:
+        yield field.alias
+    for sub in dependant.dependencies:
+        yield from _query_names(sub)
+
+
+def declared_query(route: Any) -> frozenset[str]:
+    """The query parameters a FastAPI route declares (its handler's and its dependencies')."""
+    extra = getattr(route.endpoint, "extra_query", frozenset())
+    return frozenset(_query_names(route.dependant)) | extra
+
+
+def reject_unknown_query(request: Request) -> None:
+    """The app-wide dependency that refuses a query parameter the route does not take.
+
+    Every route of the app gets it, so a misspelt parameter (``?sortt=score``) is one 422
+    naming it and the route's parameters instead of being silently ignored.
+
+    Raises:
+        InvalidQuery: the first unknown parameter (its name, the close and the valid names).
+    """
+    route = request.scope.get("route")
+    if route is None or not hasattr(route, "dependant"):
+        return
+    names = declared_query(route)
+    for key in request.query_params:
+        if key not in names:
+            valid = sorted(names)
+            raise InvalidQuery("query parameter", key[:60],
+                               "not a parameter of this URL" if valid else
+                               "this URL takes no query parameters", valid)

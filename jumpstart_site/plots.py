@@ -44,7 +44,8 @@ def trial_scores_svg(scores: Mapping[str, Sequence[float]], dataset: str) -> byt
 
     Args:
         scores: ``{algorithm: normalized scores of its evaluated sweep trials}`` (unitless,
-            0 = random, 1 = expert); each list non-empty, every value finite.
+            0 = random, 1 = expert); each list non-empty, every value finite. Drawn in the
+            mapping's order from the top (the dataset page's ranking order).
         dataset: the dataset's short name (the title).
 
     Returns:
@@ -54,7 +55,7 @@ def trial_scores_svg(scores: Mapping[str, Sequence[float]], dataset: str) -> byt
     Raises:
         ValueError: no algorithm, an empty or non-finite list, or more than 40 algorithms.
     """
-    names = sorted(scores)
+    names = list(scores)
     if not names or len(names) > _MAX_ROWS:
         raise ValueError(f"expected 1..{_MAX_ROWS} algorithms, got {len(names)}")
     data = [np.asarray(scores[a], dtype=float) for a in names]
@@ -71,6 +72,7 @@ def trial_scores_svg(scores: Mapping[str, Sequence[float]], dataset: str) -> byt
         (line,) = ax.plot(x, y, "o", color="tab:blue", alpha=0.6, markersize=4, linestyle="none")
         line.set_gid(f"{TRIALS_GID}{a}")
     ax.set_yticks(list(range(len(names))), [f"{a} ({x.size})" for a, x in zip(names, data, strict=True)])
+    ax.invert_yaxis()  # the first algorithm on top, as in the page's table
     ax.set_xlabel("normalized score of a trial (0 = random, 1 = expert)")
     ax.set_title(f"{dataset}: trial scores per algorithm", fontsize=10)
     ax.grid(axis="x", alpha=0.3)

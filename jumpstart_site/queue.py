@@ -10,6 +10,11 @@ r"""The evaluation queue: PENDING → RUNNING → FINISHED | FAILED, claimed ato
   or FAILED once it has been tried :data:`MAX_ATTEMPTS` times, with the reason saying so.
 - :func:`finish` and :func:`fail` only touch a job the calling worker still holds, so a worker
   that was presumed dead and comes back cannot overwrite the new run's outcome.
+- :func:`release_worker` re-queues (or fails, likewise) the jobs one worker holds, at once: its
+  supervisor saw it die, or it is starting again under the same id and so holds nothing.
+
+The re-queueing functions return ``(job id, attempt)`` pairs: the dead attempts, whose job folders
+(``<data>/jobs/<job>-<attempt>-*``) the caller removes (:mod:`jumpstart_site.worker.folders`).
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from sqlalchemy.orm import Session, aliased
 from .store.models import Job, JobState
 
 __all__ = ["MAX_ATTEMPTS", "Claimed", "claim", "heartbeat", "finish", "fail", "requeue_stale",
-           "rerun", "now"]
+           "requeue_stale_attempts", "release_worker", "rerun", "now"]
 
 MAX_ATTEMPTS = 3
 _REASON_MAX = 2000
@@ -103,22 +108,41 @@ def requeue_stale(engine: Engine, timeout_s: float) -> list[int]:
 
     A job already tried :data:`MAX_ATTEMPTS` times is FAILED instead, with the reason.
     """
+    return [job_id for job_id, _ in requeue_stale_attempts(engine, timeout_s)]
+
+
+def requeue_stale_attempts(engine: Engine, timeout_s: float) -> list[tuple[int, int]]:
+    """:func:`requeue_stale`, returning ``(job id, the attempt that died)`` pairs."""
     cutoff = now() - dt.timedelta(seconds=timeout_s)
     stale = and_(Job.state == JobState.RUNNING, or_(Job.heartbeat_at.is_(None), Job.heartbeat_at < cutoff))
+    return _requeue(engine, stale, f"its worker stopped heartbeating {MAX_ATTEMPTS} times (died or was "
+                                   "killed); not retried again",
+                    f"re-queued: its worker stopped heartbeating for over {timeout_s:g} s")
+
+
+def release_worker(engine: Engine, worker_id: str, why: str) -> list[tuple[int, int]]:
+    """Re-queue the RUNNING jobs ``worker_id`` holds (FAILED after :data:`MAX_ATTEMPTS`).
+
+    For a worker known to be dead (``why`` says how, e.g. ``its worker was killed by signal
+    SIGKILL``) or one starting afresh under the same id; returns ``(job id, attempt)`` pairs.
+    """
+    held = and_(Job.state == JobState.RUNNING, Job.worker_id == worker_id)
+    return _requeue(engine, held, f"{why}, {MAX_ATTEMPTS} times; not retried again", f"re-queued: {why}")
+
+
+def _requeue(engine: Engine, where, fail_reason: str, requeue_reason: str) -> list[tuple[int, int]]:  # noqa: ANN001
     with Session(engine) as s, s.begin():
-        ids = list(s.scalars(select(Job.id).where(stale).with_for_update(skip_locked=True)))
-        if not ids:
+        rows = list(s.execute(select(Job.id, Job.attempts).where(where).with_for_update(skip_locked=True)))
+        if not rows:
             return []
-        s.execute(update(Job).where(Job.id.in_(ids), stale, Job.attempts >= MAX_ATTEMPTS)
-                  .values(state=JobState.FAILED, finished_at=now(),
-                          reason=f"its worker stopped heartbeating {MAX_ATTEMPTS} times (died or was "
-                                 "killed); not retried again")
+        ids = [r[0] for r in rows]
+        s.execute(update(Job).where(Job.id.in_(ids), where, Job.attempts >= MAX_ATTEMPTS)
+                  .values(state=JobState.FAILED, finished_at=now(), reason=fail_reason[:_REASON_MAX])
                   .execution_options(synchronize_session=False))
-        s.execute(update(Job).where(Job.id.in_(ids), stale)
-                  .values(state=JobState.PENDING, worker_id=None,
-                          reason=f"re-queued: its worker stopped heartbeating for over {timeout_s:g} s")
+        s.execute(update(Job).where(Job.id.in_(ids), where)
+                  .values(state=JobState.PENDING, worker_id=None, reason=requeue_reason[:_REASON_MAX])
                   .execution_options(synchronize_session=False))
-    return ids
+    return [(int(r[0]), int(r[1])) for r in rows]
 
 
 def rerun(engine: Engine, submission_id: int, protocol_id: str) -> int:

@@ -17,6 +17,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from .paging import MAX_PER_PAGE
+
 __all__ = ["SORTS", "ORDERS", "STATUSES", "MAX_PER_PAGE", "SearchQuery", "SearchPage", "SearchIndex"]
 
 #: Sort names → manifest columns.
@@ -25,7 +27,6 @@ SORTS: dict[str, str] = {"score": "normalized_score", "return": "return_mean", "
 ORDERS = ("desc", "asc")
 #: Row statuses a search can ask for (``any`` for both).
 STATUSES = ("published", "failed", "any")
-MAX_PER_PAGE = 200
 #: The columns a search result row carries.
 RESULT_COLUMNS = ["policy_id", "algorithm", "dataset", "collection", "expert_source", "action_space",
                   "selector", "aliases", "status", "normalized_score", "return_mean", "return_std",

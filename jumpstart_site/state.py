@@ -112,14 +112,18 @@ class Site:
         return summary
 
     def warm(self, group: str = "action_space") -> None:
-        """Build the index, the summary, the default leaderboard and its plot.
+        """Build the index, the summary, the default leaderboard and its plot, the datasets' index.
 
-        Run at start-up in a thread, so the first visitor does not wait for the bootstrap.
+        Run at start-up in a thread, so the first visitor does not wait for the bootstrap, and
+        the first submission not for the imports of its shape check (torch, its optimizers'
+        ``torch._dynamo``, the backends: about 10 s on a loaded 2-core machine).
         """
+        _import_shape_check()
         self.index()
         summary = self.summary()
         summary.board(group)
         summary.plot_svg(group)
+        summary.hub()
 
     def verified_results(self) -> int:
         """How many results this site's workers measured (tier ``verified``) are in the store."""
@@ -134,3 +138,15 @@ class Site:
     def close(self) -> None:
         """Release the store's connections."""
         self.engine.dispose()
+
+
+def _import_shape_check() -> None:
+    """Import what :func:`~jumpstart_site.submissions.service.validate` needs on first use."""
+    import torch
+    import torch._dynamo  # noqa: F401  (imported lazily by torch.optim, which the backends build)
+
+    from jumpstart_zoo.backends import get_backend
+
+    for name in ("d3rlpy", "chunked"):
+        get_backend(name)
+    torch.empty((1,), device="meta")

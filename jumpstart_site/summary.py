@@ -1,5 +1,7 @@
 """What the home and analyze pages show, computed once per manifest: counts, leaderboards, plots.
 
+The index of datasets and algorithms the home page links is :class:`~jumpstart_site.hub.ZooHub`.
+
 Dataset-level scores are the study's (mean of the top 25% of a dataset's sweep trials,
 :func:`jumpstart_zoo.analysis.scores.dataset_scores`); leaderboards are
 :func:`jumpstart_zoo.analysis.leaderboard.leaderboard` (IQM and optimality gap with 95%
@@ -22,6 +24,8 @@ import pyarrow.compute as pc
 
 from jumpstart_zoo.analysis.leaderboard import leaderboard
 from jumpstart_zoo.analysis.scores import ScoresError, dataset_scores
+
+from .hub import ZooHub
 
 __all__ = ["BOOTSTRAP_REPS", "BOOTSTRAP_SEED", "ZooSummary", "records"]
 
@@ -66,9 +70,18 @@ class ZooSummary:
             self.scores: pd.DataFrame | None = dataset_scores(frame)
         except ScoresError:  # no evaluated trials yet
             self.scores = None
+        self._published = published
+        self._hub: ZooHub | None = None
         self._boards: dict[str, pd.DataFrame] = {}
         self._plots: dict[str, bytes] = {}
         self._lock = threading.Lock()
+
+    def hub(self) -> ZooHub:
+        """The index of datasets and algorithms with their rankings (built once, cached)."""
+        with self._lock:
+            if self._hub is None:
+                self._hub = ZooHub(self._published, self.scores)
+            return self._hub
 
     def board(self, group: str) -> pd.DataFrame:
         """The leaderboard grouped by ``group`` (a catalog column), cached."""

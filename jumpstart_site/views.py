@@ -1,7 +1,9 @@
 """The data of every page, as JSON-able dicts: the HTML pages render them, ``/api/...`` returns them.
 
 Inputs are already validated (:mod:`jumpstart_site.params`); every value shown comes from the
-zoo's validated manifest, its verified files, or the analysis library.
+zoo's validated manifest, its verified files, or the analysis library. Values are exact; the
+pages round them (:mod:`jumpstart_site.templating`). A policy page's data is
+:func:`jumpstart_site.policy_view.policy`.
 """
 
 from __future__ import annotations
@@ -13,55 +15,75 @@ from typing import Any
 from urllib.parse import quote, urlencode
 
 import numpy as np
-import pyarrow.compute as pc
 
 from jumpstart_zoo.catalog import DatasetEntry
-from jumpstart_zoo.ids import PolicyId, parse_policy_id
-from jumpstart_zoo.manifest.schema import ARTIFACT_FILES
 
-from .analyze import mcap_log, score_ci
+from .hub import rank_key
+from .intervals import score_ci
+from .paging import page_body, page_slice
+from .policy_view import iso, load_snippet, policy
 from .search import SearchQuery
 from .state import Site
 from .summary import records
+from .urls import algorithm_url, policy_url
 
-__all__ = ["home", "dataset", "policy", "search", "policy_url", "p95_row", "alias_row"]
+__all__ = ["home", "datasets", "dataset", "algorithms", "algorithm", "policy", "search", "policy_url",
+           "p95_row", "alias_row"]
 
 _DATASET_COLUMNS = ["policy_id", "algorithm", "selector", "selector_kind", "trial", "seed", "aliases",
                     "normalized_score", "hyperparameters"]
-#: Manifest fields shown on a policy page (the rest stays in the JSON's ``row``).
-POLICY_FIELDS = ["algorithm", "dataset", "minari_id", "collection", "expert_source", "action_space",
-                 "selector", "trial", "seed", "aliases", "backend", "search", "study", "gradient_steps",
-                 "epochs", "wall_time_s", "normalized_score", "return_mean", "return_std",
-                 "n_episodes", "protocol_id", "dataset_sha256", "code_commit", "created_at"]
 
 
-def policy_url(policy_id: str) -> str:
-    """The page of a policy id (each segment percent-quoted)."""
-    return "/policies/" + "/".join(quote(p, safe="") for p in policy_id.split("/"))
-
-
-def _clean(v: Any) -> Any:
-    if hasattr(v, "isoformat"):
-        return v.isoformat()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
-
-
-def home(site: Site, group: str) -> dict[str, Any]:
-    """Counts and the leaderboard of the zoo's trials grouped by ``group``."""
-    summary = site.summary()
-    board = summary.board(group)
-    counts = {**summary.counts, "site_verified_results": site.verified_results()}
+def _contrib_results(site: Site, **kw: Any) -> list[dict[str, Any]]:
     from .contrib_views import results
 
     with site.sessions() as s:
-        verified = results(s, tier="verified")[:10]
-    return {"counts": counts, "group": group, "verified": verified,
+        return results(s, **kw)
+
+
+def _algorithm_line(a: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in a.items() if k != "per_dataset"}
+
+
+def home(site: Site, group: str) -> dict[str, Any]:
+    """Counts, every dataset (with its strongest baseline) and algorithm, the leaderboard."""
+    summary = site.summary()
+    board = summary.board(group)
+    hub = summary.hub()
+    counts = {**summary.counts, "site_verified_results": site.verified_results()}
+    return {"counts": counts, "group": group, "verified": _contrib_results(site, tier="verified")[:10],
+            "datasets": hub.datasets, "algorithms": [_algorithm_line(a) for a in hub.algorithms],
             "bootstrap": {"reps": summary.reps, "confidence": 0.95, "seed": 0,
                           "dataset_score": "mean of the top 25% of trials"},
-            "leaderboard": records(board),
+            "leaderboard": [{**r, "algorithm_url": algorithm_url(r["algorithm"])} for r in records(board)],
             "plot": f"/plots/leaderboard.svg?group={group}" if not board.empty else None}
+
+
+def datasets(site: Site, page: int, per_page: int) -> dict[str, Any]:
+    """One page of the dataset index (by name): policies, ranked algorithms, strongest baseline."""
+    lines = site.summary().hub().datasets
+    return page_body("datasets", lines[page_slice(page, per_page)], len(lines), page, per_page)
+
+
+def algorithms(site: Site, page: int, per_page: int) -> dict[str, Any]:
+    """One page of the algorithm index (by name): policies, datasets, first places."""
+    lines = [_algorithm_line(a) for a in site.summary().hub().algorithms]
+    return page_body("algorithms", lines[page_slice(page, per_page)], len(lines), page, per_page)
+
+
+def algorithm(site: Site, name: str) -> dict[str, Any]:
+    """One algorithm on every dataset it has policies on: score, rank there, best policy.
+
+    Raises:
+        NotFound: the zoo has no published policy of ``name``.
+    """
+    from .errors import NotFound
+
+    line = site.summary().hub().algorithm(name)
+    if line is None:
+        raise NotFound("algorithm", name, [a["algorithm"] for a in site.summary().hub().algorithms],
+                       reason="no published policy of it in this zoo")
+    return {**line, "search_url": "/search?" + urlencode({"algorithm": name})}
 
 
 def p95_row(trials: list[dict[str, Any]]) -> dict[str, Any] | None:
@@ -80,47 +102,8 @@ def _brief(row: dict[str, Any] | None) -> dict[str, Any] | None:
     if row is None:
         return None
     return {"policy_id": row["policy_id"], "url": policy_url(row["policy_id"]),
-            "normalized_score": _clean(row["normalized_score"]),
+            "normalized_score": iso(row["normalized_score"]),
             "hyperparameters": json.loads(row["hyperparameters"])}
-
-
-def dataset(site: Site, entry: DatasetEntry) -> dict[str, Any]:
-    """Per algorithm: top-25% score, trial-score spread, best and p95 policies, how to pull them."""
-    table = site.index().rows(SearchQuery(dataset=(entry.dataset,)), _DATASET_COLUMNS)
-    scores = site.summary().dataset_scores_of(entry.dataset)
-    by_algo: dict[str, list[dict[str, Any]]] = {}
-    for r in table.to_pylist():
-        by_algo.setdefault(r["algorithm"], []).append(r)
-    algorithms = []
-    for algo in sorted(by_algo):
-        rows = by_algo[algo]
-        trial_scores = sorted(r["normalized_score"] for r in rows
-                              if r["selector_kind"] == "trial" and r["normalized_score"] is not None)
-        best = alias_row(rows, "best")
-        baseline = alias_row(rows, "p95")
-        p95 = p95_row(rows)
-        load_id = f"{algo}/{entry.dataset}/p95" if baseline else (p95 or {}).get("policy_id")
-        algorithms.append({
-            "algorithm": algo, "policies": len(rows),
-            "dataset_score": scores.get(algo, {}).get("score"),
-            "n_trials": len(trial_scores),
-            "trial_scores": _quantiles(trial_scores),
-            # the dataset-level score's seeded 95% bootstrap interval over these trials
-            "score_ci": score_ci(trial_scores, site.bootstrap_reps),
-            "best": _brief(best), "p95_trial": _brief(p95), "p95_baseline": _brief(baseline),
-            "snippet": {
-                "load": (f'import jumpstart_zoo as jz\npolicy = jz.load("{load_id}")' if load_id else None),
-                "retrain": (f"jumpstart-zoo retrain-p95 --algorithm {algo} --dataset {entry.dataset} "
-                            "--seeds 5") if p95 else None,
-            },
-        })
-    has_trials = any(a["n_trials"] for a in algorithms)
-    from .contrib_views import results
-
-    with site.sessions() as s:
-        submitted = results(s, dataset=entry.dataset)
-    return {"dataset": asdict(entry), "algorithms": algorithms, "results": submitted,
-            "trials_plot": f"/plots/datasets/{quote(entry.dataset)}/trials.svg" if has_trials else None}
 
 
 def _quantiles(scores: list[float]) -> dict[str, float] | None:
@@ -146,39 +129,60 @@ def alias_row(rows: list[dict[str, Any]], alias: str) -> dict[str, Any] | None:
     return min(scored, key=lambda r: (-r["normalized_score"], r["policy_id"]))
 
 
-def policy(site: Site, pid: PolicyId) -> dict[str, Any]:
-    """Model card, config, provenance, files (with sha256 and download URLs), evaluations.
+def _algorithm_on(site: Site, algo: str, dataset_name: str, rows: list[dict[str, Any]],
+                  score: float | None) -> dict[str, Any]:
+    trial_scores = sorted(r["normalized_score"] for r in rows
+                          if r["selector_kind"] == "trial" and r["normalized_score"] is not None)
+    best = alias_row(rows, "best")
+    baseline = alias_row(rows, "p95")
+    p95 = p95_row(rows)
+    load_id = f"{algo}/{dataset_name}/p95" if baseline else (p95 or {}).get("policy_id")
+    return {
+        "algorithm": algo, "algorithm_url": algorithm_url(algo), "policies": len(rows),
+        "dataset_score": score, "n_trials": len(trial_scores),
+        "trial_scores": _quantiles(trial_scores),
+        # the dataset-level score's seeded 95% bootstrap interval over these trials
+        "score_ci": score_ci(trial_scores, site.bootstrap_reps),
+        "best": _brief(best), "p95_trial": _brief(p95), "p95_baseline": _brief(baseline),
+        "snippet": {
+            "load": load_snippet(load_id) if load_id else None,
+            "retrain": (f"jumpstart-zoo retrain-p95 --algorithm {algo} --dataset {dataset_name} "
+                        "--seeds 5") if p95 else None,
+        },
+    }
 
-    Raises:
-        PolicyNotFound, IntegrityError, ArtifactError: as :meth:`jumpstart_zoo.Registry.info`.
+
+def dataset(site: Site, entry: DatasetEntry) -> dict[str, Any]:
+    """A dataset's ranking of algorithms, then per algorithm its details, in the ranking's order.
+
+    ``ranking`` rows: ``rank``, ``algorithm``, ``dataset_score`` (mean of the top 25% of its
+    trials) with ``score_ci``, ``best`` and ``p95`` policy (the retrained p95 baseline when there
+    is one, else the p95 trial; ``p95_kind`` says which), ``n_trials``. ``algorithms`` holds the
+    same algorithms, in the same order, with their details; the trial plot draws them so too.
     """
-    info = site.registry.info(pid)
-    card = site.registry.card(info.policy_id)
-    url = policy_url(info.policy_id)
-    files = [{"name": name, "sha256": info.row[f"{short}_sha256"], "size": info.row[f"{short}_size"],
-              "url": f"{url}/files/{quote(name)}"} for short, name in ARTIFACT_FILES.items()]
-    evals = site.evaluations()
-    mine = evals.filter(pc.equal(evals.column("policy_id"), info.policy_id)).to_pylist()
-    evaluations = []
-    for e in mine:  # each with its returns plot and how its MCAP log is offered
-        q = urlencode({"protocol": e["protocol_id"]})
-        evaluations.append({**{k: _clean(v) for k, v in e.items()},
-                            "returns_plot": f"/plots{url}/returns.svg?{q}" if e["returns"] else None,
-                            "mcap": mcap_log(site, e["mcap_path"], f"{url}/mcap?{q}")})
-    row = {k: _clean(v) for k, v in info.row.items()}
-    from .contrib_views import policy_tier
-
-    with site.sessions() as s:
-        tier = policy_tier(s, info.policy_id, row.get("protocol_id"), site.protocol.id,
-                           {e["protocol_id"] for e in mine})
-    parsed = parse_policy_id(info.policy_id)
-    submission = parsed.number if parsed.kind == "sub" else None
-    return {"policy_id": info.policy_id, "requested": str(pid), "url": url,
-            "tier": tier, "site_protocol": site.protocol.id, "submission_id": submission,
-            "fields": {k: row.get(k) for k in POLICY_FIELDS},
-            "hyperparameters": info.config["hyperparameters"], "config": info.config,
-            "provenance": info.provenance, "card": card, "files": files,
-            "evaluations": evaluations, "row": row}
+    table = site.index().rows(SearchQuery(dataset=(entry.dataset,)), _DATASET_COLUMNS)
+    scores = site.summary().dataset_scores_of(entry.dataset)
+    by_algo: dict[str, list[dict[str, Any]]] = {}
+    for r in table.to_pylist():
+        by_algo.setdefault(r["algorithm"], []).append(r)
+    order = sorted(by_algo, key=lambda a: rank_key(a, scores.get(a, {}).get("score")))
+    details = [_algorithm_on(site, a, entry.dataset, by_algo[a], scores.get(a, {}).get("score"))
+               for a in order]
+    ranking = []
+    for i, a in enumerate(details):
+        p95 = a["p95_baseline"] or a["p95_trial"]
+        ranking.append({"rank": i + 1, "algorithm": a["algorithm"], "algorithm_url": a["algorithm_url"],
+                        "dataset_score": a["dataset_score"], "score_ci": a["score_ci"],
+                        "best": a["best"], "p95": p95,
+                        "p95_kind": ("baseline" if a["p95_baseline"] else "trial") if p95 else None,
+                        "n_trials": a["n_trials"], "policies": a["policies"]})
+    plot = f"/plots/datasets/{quote(entry.dataset, safe='')}/trials.svg"
+    line = site.summary().hub().dataset(entry.dataset)
+    return {"dataset": asdict(entry), "strongest": line["strongest"] if line else None,
+            "ranking": ranking, "algorithms": details,
+            "results": _contrib_results(site, dataset=entry.dataset),
+            "search_url": "/search?" + urlencode({"dataset": entry.dataset}),
+            "trials_plot": plot if any(a["n_trials"] for a in details) else None}
 
 
 def search(site: Site, q: SearchQuery) -> dict[str, Any]:
@@ -187,3 +191,4 @@ def search(site: Site, q: SearchQuery) -> dict[str, Any]:
     for r in page["rows"]:
         r["url"] = policy_url(r["policy_id"])
     return page
+

@@ -77,7 +77,14 @@ def list_policies(*, zoo: str | Path | None = None, revision: str | None = None,
 
 
 def info(policy_id: str, *, zoo: str | Path | None = None, revision: str | None = None) -> PolicyInfo:
-    """Config, provenance, scores and files of a published policy (verified)."""
+    """Config, provenance, scores and files of a published policy, every file verified.
+
+    ``config.json`` and ``provenance.json`` must verify (else IntegrityError/ArtifactError).
+    Every other listed file (the weights, the card, a preview) is read too, bounded by its
+    manifest size, and its sha256 checked; one that fails does not raise but is returned with
+    ``verified: False`` and its ``problem`` in ``files`` (see
+    :class:`~jumpstart_zoo.registry.registry.PolicyInfo`).
+    """
     return _registry(policy_id, zoo, revision).info(policy_id)
 
 

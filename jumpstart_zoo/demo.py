@@ -19,9 +19,11 @@
 an MCAP log, and audits it (``jumpstart-eval audit --replay``); this package never imports the
 harness. The budgets are tiny (hundreds to a few thousand gradient steps, not the study's 500k),
 so the scores of the slower learners mean little: the demo shows the pipeline, not the ranking.
-Scores are the study's normalization, ``R_expert`` = the dataset's mean return, so a policy that
-balances the pendulum for 1000 steps scores far above 1 on the noisy ``medium`` data (mean
-return 51).
+Scores are the study's normalization, ``R_expert`` = the dataset's mean return, except on the
+noisy ``medium`` pendulum data (mean return about 51), which is scored against its expert
+sibling's mean (``manifests/expert_references.json``; the references name it), as the study
+gives PointMaze expert returns of its own: a policy that balances the pendulum for 1000 steps
+scores about 1 there, not 20.
 
 Rerunning is cheap: datasets are regenerated identically, finished sweeps are resumed (nothing
 left to run), the p95 seeds are retrained.
@@ -31,7 +33,7 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -44,8 +46,8 @@ from rich.table import Table
 from .errors import JumpStartZooError
 from .paths import default_zoo, zoo_home
 
-__all__ = ["DemoSweep", "DEMO_SWEEPS", "CorrectnessBarFailed", "demo_sweeps", "run_demo",
-           "BAR_DATASETS", "DISCRETE_BAR"]
+__all__ = ["DemoSweep", "DEMO_SWEEPS", "CorrectnessBarFailed", "demo_sweeps", "start_order", "run_demo",
+           "BAR_DATASETS", "DISCRETE_BAR", "EXPECTED_TRIAL_S", "P95"]
 
 
 class CorrectnessBarFailed(JumpStartZooError, RuntimeError):
@@ -126,7 +128,11 @@ P95 = ("bc", "demo-invertedpendulum-expert")
 
 
 def demo_sweeps(quick: bool = False) -> list[DemoSweep]:
-    """The demo's sweeps: 2 trials on the correctness-bar datasets (DT: 1), 1 on the others.
+    """The demo's sweeps: one trial each, but 2 of BC on the pendulum expert data (:data:`P95`).
+
+    The p95 retrain ranks that pair's trials; every other sweep shows the pipeline with one
+    random-search trial (measured: the first BC trial clears the bar on PointMaze and Freeway,
+    1.014 and 0.814).
 
     ``quick`` (the test suite's smoke run) keeps BC's sweeps on the bar datasets (Freeway's
     included) as they are and cuts every other sweep to one trial of 5 gradient steps (and the
@@ -135,7 +141,7 @@ def demo_sweeps(quick: bool = False) -> list[DemoSweep]:
     out = []
     for ds in CONTINUOUS:
         for algo, (steps, batch) in CONTINUOUS_BUDGET.items():
-            trials = 2 if ds in BAR_DATASETS and algo != "dt" else 1
+            trials = 2 if (algo, ds) == P95 else 1
             if "pointmaze" in ds:
                 steps = POINTMAZE_STEPS.get(algo, steps)
             if quick and not (algo == "bc" and ds in BAR_DATASETS):
@@ -146,7 +152,7 @@ def demo_sweeps(quick: bool = False) -> list[DemoSweep]:
             out.append(DemoSweep(algo, ds, 1, 5 if quick else steps, batch, "demo", "small",
                                  CHUNKED_INITIAL[algo]))
     for algo, (steps, batch) in ATARI_BUDGET.items():
-        trials = 2 if algo == "bc" else 1
+        trials = 1
         if quick and algo != "bc":
             trials, steps = 1, 5
         out.append(DemoSweep(algo, ATARI, trials, steps, batch, "demo-atari"))
@@ -222,23 +228,62 @@ def _pool(workers: int) -> ProcessPoolExecutor:
                                initializer=_init_worker)
 
 
-def _run_sweep(s: DemoSweep) -> tuple[float | None, int, float]:
-    """One demo sweep in a worker: ``(best score, failed trials, seconds)``."""
+def _run_sweep(s: DemoSweep) -> tuple[float | None, int, float, float]:
+    """One demo sweep in a worker: ``(best score, failed trials, seconds, CPU seconds)``."""
     from .train.sweep import sweep
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     report = sweep(s.algorithm, s.dataset, trials=s.trials, search="random", steps=s.steps,
                    d3rlpy_kwargs=s.fixed, protocol=s.protocol,
                    initial=[s.initial] if s.initial else None, progress=False)
-    return (report.best[1] if report.best else None), len(report.failed), time.perf_counter() - t0
+    return ((report.best[1] if report.best else None), len(report.failed),
+            time.perf_counter() - t0, time.process_time() - c0)
+
+
+def _run_seed(seed: int, steps: int) -> tuple[str, float, float]:
+    """One p95 seed in a worker (the p95 trial read from the zoo): ``(id, seconds, CPU seconds)``."""
+    from .train.baselines import p95_config, retrain_seed
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    study, fixed = p95_config(None, *P95)
+    pid = retrain_seed(*P95, seed, study=study, fixed=fixed, steps=steps, protocol="demo")
+    return pid, time.perf_counter() - t0, time.process_time() - c0
+
+
+#: CPU seconds one trial of a sweep took (a full ``jumpstart-zoo demo``, 2026-12-21, both workers
+#: busy), by algorithm and protocol: the order the sweeps start in, longest first, so that the
+#: last to finish is a short one (longest-processing-time-first scheduling). Unlisted pairs
+#: count 30 s.
+EXPECTED_TRIAL_S = {("diffusion", "demo"): 165.0, ("act", "demo"): 92.0, ("dt", "demo"): 73.0,
+                    ("cql", "demo"): 55.0, ("bcp", "demo"): 50.0, ("bc", "demo"): 45.0,
+                    ("vqbet", "demo"): 33.0, ("bcq", "demo"): 30.0, ("iql", "demo"): 30.0,
+                    ("rebrac", "demo"): 12.0, ("bc", "demo-atari"): 130.0,
+                    ("dt", "demo-atari"): 80.0, ("bcp", "demo-atari"): 76.0,
+                    ("cql", "demo-atari"): 62.0, ("bcq", "demo-atari"): 58.0}
+
+
+def start_order(sweeps: list[DemoSweep]) -> list[DemoSweep]:
+    """The sweeps in the order they start: the p95 pair first, then the longest first.
+
+    The p95 pair's seeds follow it into the pool; the rest are sorted by expected seconds
+    (:data:`EXPECTED_TRIAL_S` × trials × steps relative to the demo's budget).
+    """
+    full = {(s.algorithm, s.dataset): s.steps for s in demo_sweeps()}
+
+    def cost(s: DemoSweep) -> float:
+        per = EXPECTED_TRIAL_S.get((s.algorithm, s.protocol), 30.0)
+        return per * s.trials * s.steps / max(1, full.get((s.algorithm, s.dataset), s.steps))
+
+    return sorted(sweeps, key=lambda s: ((s.algorithm, s.dataset) != P95, -cost(s)))
 
 
 def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | None = None) -> None:
-    """Run the demo end to end (see module docstring); prints progress and a summary.
+    """Run the demo end to end (see module docstring); prints progress, a summary, phase times.
 
     Sweeps of different (algorithm, dataset) pairs run side by side in ``workers`` processes
-    (default: the CPU count), each with one torch thread; trials publish into the one zoo
-    (atomic, locked) and their Optuna studies share one SQLite file.
+    (default: the CPU count), each with one torch thread, longest first (:func:`start_order`);
+    the p95 seeds join the same pool as soon as their sweep has finished. Trials publish into
+    the one zoo (atomic, locked) and their Optuna studies share one SQLite file.
 
     Raises:
         CorrectnessBarFailed: the pipeline's correctness bar was missed.
@@ -246,64 +291,94 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
     from . import api, catalog
     from .datasets import demo as demo_data
     from .datasets.minari_io import content_sha256
-    from .train.baselines import retrain_p95
+    from .train.baselines import set_baseline_aliases
 
     if out is not None:
         os.environ["JUMPSTART_ZOO_HOME"] = str(Path(out).resolve())
     console = Console()
     t0 = time.perf_counter()
+    phases: list[tuple[str, float]] = []
     console.rule(f"JumpStart Zoo demo — home {zoo_home()}")
-    sweeps = demo_sweeps(quick)
+    sweeps = start_order(demo_sweeps(quick))
     workers = max(1, workers or os.cpu_count() or 1)
+    p95_steps = 5 if quick else next(s.steps for s in sweeps if (s.algorithm, s.dataset) == P95)
     hashes = {}
+    seeds: dict[int, str] = {}
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=console) as prog:
+        t = time.perf_counter()
         needed = sorted({s.dataset for s in sweeps})
         task = prog.add_task("generating demo datasets", total=len(needed))
         for name in needed:
             hashes[name] = content_sha256(demo_data.generate(name, seed=0))
             prog.advance(task)
-        task = prog.add_task(f"sweeps ({workers} worker processes)", total=sum(s.trials for s in sweeps))
+        phases.append((f"generate {len(needed)} demo datasets", time.perf_counter() - t))
+        t = time.perf_counter()
+        n_trials = sum(s.trials for s in sweeps)
+        task = prog.add_task(f"sweeps ({workers} worker processes)", total=n_trials)
+        seed_task = prog.add_task(f"retrain p95 {P95[0]}/{P95[1]} over 5 seeds", total=5)
         from .train.sweep import default_storage, open_storage
 
         open_storage(default_storage())  # create the schema once, before the workers race on it
         pool = _pool(workers)
         try:
-            futures = {pool.submit(_run_sweep, s): s for s in sweeps}
-            for fut in as_completed(futures):
-                s = futures[fut]
-                best, n_failed, seconds = fut.result()
-                text = f"best {best:.3f}" if best is not None else "no completed trial"
-                failed = f", {n_failed} failed" if n_failed else ""
-                prog.console.print(f"  {s.algorithm}/{s.dataset}: {s.trials} trial(s) of {s.steps} "
-                                   f"steps, {text}{failed} ({seconds:.0f} s)")
-                prog.advance(task, s.trials)
+            pending = {pool.submit(_run_sweep, s): s for s in sweeps}
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    job = pending.pop(fut)
+                    if isinstance(job, int):
+                        pid, seconds, cpu = fut.result()
+                        seeds[job] = pid
+                        prog.console.print(f"  {pid}: p95 configuration, seed {job} ({seconds:.0f} s, "
+                                           f"{cpu:.0f} s of CPU)")
+                        prog.advance(seed_task)
+                        continue
+                    best, n_failed, seconds, cpu = fut.result()
+                    text = f"best {best:.3f}" if best is not None else "no completed trial"
+                    failed = f", {n_failed} failed" if n_failed else ""
+                    prog.console.print(f"  {job.algorithm}/{job.dataset}: {job.trials} trial(s) of "
+                                       f"{job.steps} steps, {text}{failed} ({seconds:.0f} s, "
+                                       f"{cpu:.0f} s of CPU)")
+                    prog.advance(task, job.trials)
+                    if (job.algorithm, job.dataset) == P95:  # its trials are in: the seeds can start
+                        pending.update({pool.submit(_run_seed, k, p95_steps): k for k in range(5)})
                 prog.console.file.flush()
         except BaseException:
-            pool.shutdown(wait=True, cancel_futures=True)  # stop queued sweeps; running ones end
+            pool.shutdown(wait=True, cancel_futures=True)  # stop queued work; running jobs end
             raise
         pool.shutdown(wait=True)
-        task = prog.add_task(f"retrain p95 {P95[0]}/{P95[1]} over 5 seeds", total=1)
-        p95_steps = 5 if quick else next(s.steps for s in sweeps if (s.algorithm, s.dataset) == P95)
-        import torch
-
-        # One torch thread here as in the workers: on a loaded 2-core machine two threads made
-        # each 3000-step BC retrain ~10x slower (85 s against 9 s per 500 steps, measured).
-        torch.set_num_threads(1)
-        seeds = retrain_p95(*P95, seeds=5, steps=p95_steps, protocol="demo", show_progress=False)
-        prog.advance(task)
+        set_baseline_aliases(None, *P95, seeds[0])
+        phases.append((f"{len(sweeps)} sweeps ({n_trials} trials) and 5 p95 seeds, {workers} workers",
+                       time.perf_counter() - t))
     for name, digest in hashes.items():
         console.print(f"dataset {name}: content sha256 {digest[:16]}…")
     n = len(api.list_policies(top=None, sort=None))
-    console.print(f"zoo {default_zoo()}: {n} policies; p95 seeds {', '.join(seeds)}")
+    console.print(f"zoo {default_zoo()}: {n} policies; p95 seeds "
+                  f"{', '.join(seeds[k] for k in sorted(seeds))}")
+    t = time.perf_counter()
     _leaderboard_table(console)
     _check_bar(console)
+    phases.append(("leaderboard (1000 bootstrap draws) and correctness bar", time.perf_counter() - t))
 
     # --quick retrains p95 for 5 steps only: roll out the best trial there instead
+    t = time.perf_counter()
     pid = f"{P95[0]}/{P95[1]}/{'best' if quick else 'p95'}"
     policy = api.load(pid)
     entry = catalog.get(P95[1])
     ret, steps = _rollout(policy, entry.env_id, seed=12345)
     console.print(f"loaded {pid} → {policy!r}; one {entry.env_id} episode: return {ret:.1f} "
                   f"in {steps} steps")
-    console.print(f"demo finished in {time.perf_counter() - t0:.1f} s")
+    phases.append((f"load {pid} by id, one episode", time.perf_counter() - t))
+    _phase_table(console, phases, time.perf_counter() - t0)
+
+
+def _phase_table(console: Console, phases: list[tuple[str, float]], total: float) -> None:
+    table = Table(title="demo: time of each phase")
+    table.add_column("phase")
+    table.add_column("seconds", justify="right")
+    for name, seconds in phases:
+        table.add_row(name, f"{seconds:.1f}")
+    table.add_row("in all", f"{total:.1f}")
+    console.print(table)
+    console.print(f"demo finished in {total:.1f} s")

@@ -7,16 +7,19 @@ on the real envs and kept in a session folder pointed to by ``MINARI_DATASETS_PA
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-pytest_plugins = ["pg_server"]  # a real PostgreSQL server: postgres_server, postgres_url
+# a real PostgreSQL server (postgres_server, postgres_url); how `make test` spreads over the cores
+pytest_plugins = ["pg_server", "xdist_plan"]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -85,12 +88,15 @@ def run_dirs(trained: dict, tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 
 def run_python(code: str, args: list[str] | None = None, env: dict | None = None,
-               timeout: float = 600) -> subprocess.CompletedProcess:
-    """Run Python code in a fresh interpreter (same venv), returning the completed process."""
+               timeout: float = 600, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """Run Python code in a fresh interpreter (same venv), returning the completed process.
+
+    It runs in ``cwd`` (default: the repository root).
+    """
     full_env = dict(os.environ)
     full_env.update(env or {})
     return subprocess.run([sys.executable, "-c", code, *(args or [])], capture_output=True,
-                          text=True, env=full_env, timeout=timeout, cwd=ROOT)
+                          text=True, env=full_env, timeout=timeout, cwd=cwd or ROOT)
 
 
 def tree_snapshot(root: Path) -> dict[str, bytes]:
@@ -100,6 +106,110 @@ def tree_snapshot(root: Path) -> dict[str, bytes]:
         rel = str(p.relative_to(root))
         snap[rel] = p.read_bytes() if p.is_file() else b"<dir>"
     return snap
+
+
+#: Hostile inputs refused with their trees checked unchanged (:func:`leaves_unchanged`), per
+#: test file; printed at the end of the run ("hostile inputs tried / refused cleanly").
+CLEAN_REFUSALS: collections.Counter[str] = collections.Counter()
+#: Files above this size are compared by size, inode and mtime, not read (a sparse 3 GiB file).
+_HASHED_FILE_BYTES = 64 * 1024**2
+
+
+def tree_state(root: Path) -> dict[str, tuple]:
+    """``{relative path: state}`` of everything under ``root``, never following a symlink.
+
+    A regular file's state is its mode and sha256 (over 64 MiB: mode, size, inode and mtime);
+    a symlink's its target; a folder's its mode; a FIFO or device its type (never opened).
+    A missing ``root`` is ``{}``.
+    """
+    import hashlib
+    import stat
+
+    out: dict[str, tuple] = {}
+    if not os.path.lexists(root):
+        return out
+    for folder, dirs, files in os.walk(root):  # does not descend into symlinked folders
+        for name in sorted(dirs + files):
+            path = os.path.join(folder, name)
+            st = os.lstat(path)
+            rel, mode = os.path.relpath(path, root), stat.S_IMODE(st.st_mode)
+            if stat.S_ISLNK(st.st_mode):
+                out[rel] = ("link", os.readlink(path))
+            elif stat.S_ISDIR(st.st_mode):
+                out[rel] = ("dir", mode)
+            elif stat.S_ISREG(st.st_mode) and st.st_size > _HASHED_FILE_BYTES:
+                out[rel] = ("big file", mode, st.st_size, st.st_ino, st.st_mtime_ns)
+            elif stat.S_ISREG(st.st_mode):
+                with open(path, "rb") as f:
+                    out[rel] = ("file", mode, hashlib.file_digest(f, "sha256").hexdigest())
+            else:
+                out[rel] = ("other", stat.S_IFMT(st.st_mode), mode)
+    return out
+
+
+@contextlib.contextmanager
+def leaves_unchanged(*roots: Path):
+    """Assert the block leaves ``roots``, ``$JUMPSTART_ZOO_HOME`` and the working directory as
+    they were (:func:`tree_state`), and count it in :data:`CLEAN_REFUSALS`.
+
+    The block runs in a fresh, empty working directory (``<home>/../hostile_cwd``), so that
+    "the working directory is unchanged" is checked byte for byte; the previous one is restored
+    after. Wrap one crafted input's refusal (its ``pytest.raises``) in it. Yields that working
+    directory (a subprocess started inside should be given it as its ``cwd``).
+    """
+    home = Path(os.environ["JUMPSTART_ZOO_HOME"])
+    home.mkdir(parents=True, exist_ok=True)
+    cwd = home.parent / "hostile_cwd"
+    cwd.mkdir(exist_ok=True)
+    trees = [*(Path(r) for r in roots), home, cwd]
+    before = [tree_state(t) for t in trees]
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        yield cwd
+    finally:
+        os.chdir(old)
+    for tree, was in zip(trees, before, strict=True):
+        now = tree_state(tree)
+        changed = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
+        assert now == was, f"{tree} changed: {changed[:10]}"
+    test = os.environ.get("PYTEST_CURRENT_TEST", "?").split("::")[0]
+    CLEAN_REFUSALS[os.path.basename(test)] += 1
+
+
+#: What this process has already reported of :data:`CLEAN_REFUSALS`, and the totals of every
+#: report received (under pytest-xdist the counting happens in the workers; their test reports
+#: carry the counts to the controller, which prints them).
+_SENT: collections.Counter[str] = collections.Counter()
+_RECEIVED: collections.Counter[str] = collections.Counter()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
+    """Attach the refusals a test counted to its teardown report (``user_properties``)."""
+    outcome = yield
+    if call.when == "teardown":
+        delta = CLEAN_REFUSALS - _SENT
+        if delta:
+            outcome.get_result().user_properties.append(("clean_refusals", dict(delta)))
+            _SENT.update(delta)
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    for key, value in report.user_properties:
+        if key == "clean_refusals":
+            _RECEIVED.update(value)
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    """Print the clean refusals counted (the count BENCHMARKS.md's hostile-input table quotes)."""
+    if getattr(terminalreporter.config, "workerinput", None) is not None:
+        return  # an xdist worker: the controller prints the totals
+    if _RECEIVED:
+        terminalreporter.section("hostile inputs refused, zoo/home/cwd checked unchanged")
+        for name, n in sorted(_RECEIVED.items()):
+            terminalreporter.write_line(f"{name}: {n}")
+        terminalreporter.write_line(f"total: {sum(_RECEIVED.values())}")
 
 
 def artifact_folder(zoo: Path, policy_id: str) -> Path:

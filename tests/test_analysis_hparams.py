@@ -107,7 +107,7 @@ def test_defaults_cv_holds_datasets_out_and_the_config_trains(tmp_path):
     with pytest.raises(ScoresError, match="5 folds need"):
         defaults_cv(trials, "iql", np.random.default_rng(0), folds=5)
     path = write_config(cv["folds"][0]["config"], tmp_path / "iql.json")
-    from jumpstart_zoo.cli import _load_params
+    from jumpstart_zoo.cli.training import _load_params
 
     params = _load_params(path, None, "iql")
     assert validate("iql", "continuous", params) == params

@@ -341,3 +341,36 @@ def test_chunked_sampling_is_per_episode_whatever_num_envs(minari_dir, tmp_path)
     sampled = evaluate(pid, Protocol(episodes=3, seed=5, num_envs=2, deterministic=False), zoo=zoo, progress=False)
     assert sampled.stochastic == "not available: ACT decodes with the latent at the prior mean (0); it has no sampler"
     assert sampled.returns == evaluate(pid, Protocol(episodes=3, seed=5, num_envs=2), zoo=zoo, progress=False).returns
+
+
+def test_diffusion_samples_the_same_with_the_traced_unet():
+    """Sampling runs a TorchScript trace of the U-Net: the same chunks bit for bit as the module
+    itself, for every row count, and a trace made again once the weights change."""
+    import copy
+    import types
+
+    import torch
+
+    from jumpstart_zoo.chunked.diffusion import DiffusionModel
+
+    sizes = {"down_dims": [16, 32], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 16,
+             "diffusion_steps": 20, "inference_steps": 5}
+    traced = DiffusionModel(4, 2, 8, **sizes).eval()
+    eager = copy.deepcopy(traced)
+    eager._denoiser = types.MethodType(lambda self, x, obs: self, eager)  # the module, untraced
+
+    def sample(model, obs):
+        return model.predict(obs, generators=[torch.Generator().manual_seed(i) for i in range(len(obs))])
+
+    for b in (10, 3, 1, 10):
+        obs = torch.randn(b, 4)
+        assert torch.equal(sample(traced, obs), sample(eager, obs)), b
+    first = traced.__dict__["_traced"][1]
+    with torch.no_grad():
+        for model in (traced, eager):
+            for p in model.parameters():
+                p.mul_(1.5)
+    obs = torch.randn(4, 4)
+    assert torch.equal(sample(traced, obs), sample(eager, obs))
+    assert traced.__dict__["_traced"][1] is not first  # traced again on the new weights
+    assert "_traced" not in copy.deepcopy(traced).__dict__

@@ -98,3 +98,25 @@ def test_freeway_player_data_is_expert_and_deterministic(tmp_path, monkeypatch):
     assert frames.shape == (600, 4, 84, 84) and frames.dtype == np.uint8
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "b"))
     assert content_sha256(demo.generate("demo-atari-freeway", n_episodes=1, seed=0)) == content_sha256(ds)
+
+
+def test_content_hash_is_computed_once_per_unchanged_dataset(tmp_path, monkeypatch):
+    """A process hashes a dataset once; any change to its data files (here: the HDF5 file
+    rewritten with the same bytes) hashes it again."""
+    import os
+
+    from jumpstart_zoo.datasets import minari_io
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    ds = demo.generate("demo-cartpole-scripted", n_episodes=2, seed=3)
+    calls = []
+    real = minari_io._content_sha256
+    monkeypatch.setattr(minari_io, "_content_sha256", lambda d: calls.append(1) or real(d))
+    first = content_sha256(ds)
+    assert content_sha256(load_dataset("demo-cartpole-scripted")) == first and len(calls) == 1
+    data = next(p for p in (tmp_path / "minari").rglob("main_data.hdf5"))
+    raw = data.read_bytes()
+    data.unlink()
+    data.write_bytes(raw)  # a new inode and times, the same content
+    os.utime(data, ns=(1, 1))
+    assert content_sha256(load_dataset("demo-cartpole-scripted")) == first and len(calls) == 2

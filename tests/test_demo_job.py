@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 import jumpstart_zoo as jz
-from jumpstart_zoo.demo import BAR_DATASETS, DISCRETE_BAR, demo_sweeps
+from jumpstart_zoo.demo import BAR_DATASETS, DISCRETE_BAR, EXPECTED_TRIAL_S, P95, demo_sweeps, start_order
 
 EXE = str(Path(sys.executable).with_name("jumpstart-zoo"))
 EV = str(Path(sys.executable).with_name("jumpstart-eval"))
@@ -32,17 +32,74 @@ def test_demo_sweep_plan_covers_the_study_algorithms():
     quick = {(s.algorithm, s.dataset): (s.trials, s.steps) for s in demo_sweeps(quick=True)}
     real = {(s.algorithm, s.dataset): (s.trials, s.steps) for s in full}
     for ds in BAR_DATASETS + DISCRETE_BAR:
-        assert quick[("bc", ds)] == real[("bc", ds)] and real[("bc", ds)][0] == 2
+        assert quick[("bc", ds)] == real[("bc", ds)]
+    # one trial a sweep, but the p95 pair's two (its retrain ranks them)
+    assert {k: t for k, (t, _) in real.items() if t != 1} == {P95: 2}
     assert quick[("cql", DISCRETE_BAR[0])] == (1, 5)
 
 
-def test_demo_trains_bc_bcp_dt_at_a_constant_rate_and_the_rest_under_the_studys_schedule():
-    fixed = {(s.algorithm, s.dataset): s.fixed for s in demo_sweeps()}
-    for (algorithm, _), f in fixed.items():
+def test_demo_starts_the_p95_sweep_first_then_the_longest():
+    order = start_order(demo_sweeps())
+    assert (order[0].algorithm, order[0].dataset) == P95
+    costs = [EXPECTED_TRIAL_S.get((s.algorithm, s.protocol), 30.0) * s.trials for s in order[1:]]
+    assert costs == sorted(costs, reverse=True) and order[1].algorithm == "diffusion"
+    assert sorted(map(repr, order)) == sorted(map(repr, demo_sweeps()))
+
+
+def test_demo_trains_bc_bcp_dt_at_a_constant_rate_and_the_rest_under_the_studys_schedule(minari_dir):
+    """What the optimizers did, not only the plan. Each run is trained as a demo sweep's trial
+    trains it: the sweep's ``fixed`` settings and a configuration sampled from the study's space
+    (:func:`~jumpstart_zoo.train.sweep.suggest`), through ``train_run`` (what every trial's
+    ``train_and_export`` calls), a few steps on the tiny pendulum data. A torch step pre-hook
+    reads the rate of every optimizer step from the optimizer's ``param_groups``."""
+    import math
+
+    import optuna
+    from torch.optim.optimizer import register_optimizer_step_pre_hook
+
+    from jumpstart_zoo.train.pipeline import train_run
+    from jumpstart_zoo.train.sweep import suggest
+
+    sweeps = {(s.algorithm, s.dataset): s for s in demo_sweeps()}
+    for (algorithm, _), s in sweeps.items():  # the plan
         if algorithm in ("bc", "bcp", "dt"):
-            assert f["schedule"] == "constant"
+            assert s.fixed["schedule"] == "constant"
         else:  # the study file's schedule (value-based: constant; chunked: warmup + cosine)
-            assert "schedule" not in f
+            assert "schedule" not in s.fixed
+    dataset = "demo-invertedpendulum-expert"
+
+    def rates(algorithm: str, steps: int, drop_schedule: bool = False):
+        fixed = dict(sweeps[(algorithm, dataset)].fixed)
+        if drop_schedule:
+            fixed.pop("schedule")
+        trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
+        params = suggest(trial, algorithm, "continuous")
+        seen: dict[int, list[list[float]]] = {}
+        hook = register_optimizer_step_pre_hook(
+            lambda opt, args, kwargs: seen.setdefault(id(opt), []).append(
+                [g["lr"] for g in opt.param_groups]))
+        try:
+            train_run(algorithm, dataset, n_steps=steps, seed=0, d3rlpy_kwargs=fixed,
+                      hyperparameters=params, show_progress=False)
+        finally:
+            hook.remove()
+        assert seen and all(len(v) == steps for v in seen.values()), seen
+        return params["learning_rate"], list(seen.values())
+
+    def warmup_cosine(n: int, warmup: int) -> list[float]:  # the textbook multipliers
+        w = min(warmup, n - 1)
+        return [(t + 1) / w if t < w else 0.5 * (1 + math.cos(math.pi * (t - w) / (n - w)))
+                for t in range(n)]
+
+    for algorithm, steps in (("bc", 6), ("bcp", 4), ("dt", 3)):  # DT: ~1 s a step on 2 cores
+        base, [used] = rates(algorithm, steps)
+        assert used == [[base]] * steps, (algorithm, used)  # constant: every step at the sampled rate
+    # without the demo's override the same BC run warms up: the override is what made it constant
+    base, [used] = rates("bc", 6, drop_schedule=True)
+    assert [r[0] / base for r in used] == pytest.approx(warmup_cosine(6, 1000), rel=1e-9)
+    # a chunked sweep keeps the study's schedule: ACT's warmup (500 steps, clamped) + cosine
+    base, [used] = rates("act", 6)
+    assert [r[0] / base for r in used] == pytest.approx(warmup_cosine(6, 500), rel=1e-9)
 
 
 def _check_watchable(mp4, log):
@@ -97,6 +154,17 @@ def test_demo_builds_a_zoo_sweeps_retrains_and_audits(tmp_path, monkeypatch):
     _check_watchable(videos / "episode-0.mp4", log)
     r = subprocess.run([EV, "audit", str(log), "--replay"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0 and "audit passed" in r.stdout, r.stderr[-3000:]
+    # the Makefile's last step: PointMaze's best policy re-evaluated under the study's protocol
+    r = subprocess.run([EV, "run", "bc/demo-pointmaze-umaze/best", "--protocol", "jumpstart-study",
+                        "--episodes", "5", "--record", "--json"], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    from eval_harness.protocol import load_protocol
+
+    study = load_protocol("jumpstart-study").to_dict()
+    ran = json.loads(r.stdout)["protocol"]
+    assert {k: v for k, v in ran.items() if k not in ("episodes", "id", "name")} == \
+        {k: v for k, v in study.items() if k not in ("episodes", "id", "name")}
     r = subprocess.run([EXE, "analyze", "leaderboard", "--zoo", str(home / "zoo"), "--by", "action_space",
                         "--format", "json"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

@@ -186,9 +186,11 @@ def test_gpu_check_skips_without_cuda_or_passes_with_it(tmp_path):
         assert result["gpu_steps_per_s"] > 0 and result["cpu_steps_per_s"] > 0
 
 
-def test_ray_trials_train_on_their_assigned_gpu():
+def test_ray_trial_device_maps_a_cuda_job_to_cuda_0_and_the_rest_to_cpu():
+    """Only the mapping: Ray shows a GPU trial only its own GPU, as cuda:0, whatever the driver's
+    index was. No Ray trial trains on a GPU in this test (this machine has none); training on
+    CUDA itself is checked by benchmarks/gpu_check.py and the CUDA-only tests where CUDA exists."""
     from jumpstart_zoo.train.ray_sweep import _trial_device
 
-    # Ray shows a GPU trial only its own GPU, as cuda:0, whatever the driver's index was
     assert _trial_device({"device": "cuda:3"}) == "cuda:0"
     assert _trial_device({"device": "cpu:0"}) == "cpu:0" and _trial_device({}) == "cpu:0"

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import CONTINUOUS, stored_spec_edited, tree_snapshot
+from conftest import CONTINUOUS, leaves_unchanged, stored_spec_edited
 
 import jumpstart_zoo as jz
 from eval_harness import Protocol, evaluate
@@ -98,27 +98,21 @@ CASES = [
 @pytest.mark.parametrize(("make_edit", "field", "error"), CASES,
                          ids=[c[1].replace("\\", "") for c in CASES])
 def test_crafted_spec_is_refused_and_runs_nothing(make_edit, field, error, zoo, minari_dir,
-                                                  tmp_path, monkeypatch):
+                                                  tmp_path):
     marker = tmp_path / "pwned"
-    cwd = tmp_path / "cwd"
-    cwd.mkdir()
-    monkeypatch.chdir(cwd)
-    home = tmp_path / "zoo_home"
-    home.mkdir(exist_ok=True)
-    before = (tree_snapshot(zoo), tree_snapshot(home), tree_snapshot(Path.cwd()))
-    with crafted(minari_dir, make_edit(marker)):
+    with crafted(minari_dir, make_edit(marker)), leaves_unchanged(zoo) as cwd:
         with pytest.raises(error, match=field):
             evaluate(f"bc/{CONTINUOUS}/seed-0", Protocol(episodes=1), zoo=zoo, progress=False,
-                     mcap_path=Path.cwd() / "out.mcap")
+                     mcap_path=cwd / "out.mcap")
     assert not marker.exists()
-    assert (tree_snapshot(zoo), tree_snapshot(home), tree_snapshot(Path.cwd())) == before
 
 
 def test_eval_env_spec_is_checked_too(zoo, minari_dir, tmp_path):
     marker = tmp_path / "pwned"
     with crafted(minari_dir, _entry_point(marker), key="eval_env_spec"):
         env_info(CONTINUOUS, Protocol())  # the collection spec is untouched
-        with pytest.raises(UnsafeEnvSpecError, match="eval_env_spec.*entry_point"):
+        with leaves_unchanged(zoo), pytest.raises(UnsafeEnvSpecError,
+                                                  match="eval_env_spec.*entry_point"):
             env_info(CONTINUOUS, Protocol(env="eval"))
     assert not marker.exists()
 
@@ -129,7 +123,7 @@ def test_cli_refuses_in_one_line_exit_2(zoo, minari_dir, tmp_path):
     marker = tmp_path / "pwned"
     cwd = tmp_path / "cli_cwd"
     cwd.mkdir()
-    with crafted(minari_dir, _entry_point(marker)):
+    with crafted(minari_dir, _entry_point(marker)), leaves_unchanged(zoo, cwd):
         r = subprocess.run([EVAL_EXE, "run", f"bc/{CONTINUOUS}/seed-0", "--zoo", str(zoo),
                             "--episodes", "1", "--mcap", "out.mcap"], capture_output=True,
                            text=True, timeout=300, cwd=cwd, env=dict(os.environ))
@@ -154,16 +148,16 @@ def test_allowed_fields_apply_and_defaults_pass():
     assert doc["max_episode_steps"] == 1_000_000
     assert doc["entry_point"] == gym.spec("PointMaze_UMaze-v3").entry_point
     bad = dict(stored, kwargs={**stored["kwargs"], "maze_map": [[1, "x"]]})
-    with pytest.raises(UnsafeEnvSpecError, match="kwargs.maze_map"):
+    with leaves_unchanged(), pytest.raises(UnsafeEnvSpecError, match="kwargs.maze_map"):
         sanitize_spec(bad, "PointMaze_UMaze-v3", "PointMaze")
     pendulum = json.loads(gym.spec("InvertedPendulum-v5").to_json())
     pendulum["kwargs"]["continuing_task"] = True
-    with pytest.raises(UnsafeEnvSpecError, match="kwargs.continuing_task"):
+    with leaves_unchanged(), pytest.raises(UnsafeEnvSpecError, match="kwargs.continuing_task"):
         sanitize_spec(pendulum, "InvertedPendulum-v5", "MuJoCo")  # not a MuJoCo kwarg
     atari = json.loads(gym.spec("ALE/Breakout-v5").to_json())
     atari["kwargs"]["repeat_action_probability"] = 2.0
-    with pytest.raises(UnsafeEnvSpecError, match="repeat_action_probability"):
+    with leaves_unchanged(), pytest.raises(UnsafeEnvSpecError, match="repeat_action_probability"):
         sanitize_spec(atari, "ALE/Breakout-v5", "Atari")
     atari["kwargs"].update(repeat_action_probability=0.0, game="pong")
-    with pytest.raises(UnsafeEnvSpecError, match="kwargs.game"):
+    with leaves_unchanged(), pytest.raises(UnsafeEnvSpecError, match="kwargs.game"):
         sanitize_spec(atari, "ALE/Breakout-v5", "Atari")

@@ -170,7 +170,7 @@ def test_crafted_foxglove_channels_and_frames_are_refused_naming_the_problem(fil
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
     from mcap_protobuf.schema import build_file_descriptor_set
 
-    import eval_harness.mcap_log as mcap_log
+    import eval_harness.mcap_read as mcap_log  # the reader's limits live there
 
     _, _, lite_path, _, _ = filmed
     proto = ("foxglove.CompressedImage", "protobuf",
@@ -264,7 +264,7 @@ def test_step_messages_bypass_add_message_but_read_back_as_if_written_by_it(tmp_
     from mcap.writer import Writer
 
     import eval_harness.foxglove_channels as fc
-    import eval_harness.mcap_log as mcap_log
+    import eval_harness.mcap_writer as mcap_log  # the writer's clock
     from eval_harness.mcap_log import McapLogger
 
     assert fc._ChunkAppender(Writer(io.BytesIO())).available  # not silently off
@@ -368,7 +368,7 @@ def test_steps_chunk_text_is_the_json_of_the_step_dicts():
     """The ``/steps`` items are formatted in one pass; they parse to the dicts the JSON encoder
     wrote before (rewards exactly, numpy bools as JSON booleans); a non-finite reward falls back
     to the encoder (its NaN/Infinity)."""
-    from eval_harness.mcap_log import _steps_text
+    from eval_harness.mcap_writer import _steps_text
 
     rng = np.random.default_rng(3)
     rewards = [float(x) for x in rng.standard_normal(6) * 10.0 ** rng.integers(-30, 30, 6)]
@@ -397,3 +397,287 @@ def test_appender_keeps_the_index_entries_add_message_made_in_the_same_chunk(tmp
         _ChunkAppender(w).add(chan, 1, np.array([6, 7], np.int64), [b'{"a":1}', b'{"a":22}'])
         w.finish()
     assert _message_indexes_point_at_their_messages(path) == 3
+
+
+# --- the view is audited: every channel a viewer shows, against /steps and /episode ---------
+
+
+def _forge(src, dst, edit=None, channels=None):
+    """Copy a log message by message (metadata kept, every channel registered up front).
+
+    ``edit(topic, log_time, data)`` returns the ``(topic, log_time, data)`` messages to write
+    in its place (``[]`` drops it); ``channels`` adds topics: ``{topic: ((schema name,
+    encoding, data), message encoding)}``.
+    """
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        w = Writer(g)
+        w.start()
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, dict(m.metadata))
+        declared = {}
+        for c in summary.channels.values():
+            s = summary.schemas[c.schema_id]
+            declared[c.topic] = ((s.name, s.encoding, s.data), c.message_encoding)
+        declared.update(channels or {})
+        schema_ids, ids = {}, {}
+        for topic, (schema, encoding) in declared.items():
+            if schema not in schema_ids:
+                schema_ids[schema] = w.register_schema(*schema)
+            ids[topic] = w.register_channel(topic, encoding, schema_ids[schema])
+        seq = dict.fromkeys(ids, 0)
+        for _, c, m in reader.iter_messages(log_time_order=False):
+            out = ([(c.topic, m.log_time, m.data)] if edit is None
+                   else edit(c.topic, m.log_time, m.data))
+            for topic, when, data in out:
+                w.add_message(ids[topic], log_time=when, publish_time=when, sequence=seq[topic],
+                              data=data)
+                seq[topic] += 1
+        w.finish()
+
+
+def _on_reward(change, episode=None, t=None):
+    """An ``edit`` applying ``change(doc)`` to the /episode/reward messages of one episode/step."""
+    def edit(topic, when, data):
+        if topic == "/episode/reward":
+            doc = json.loads(data)
+            if episode in (None, doc["episode"]) and t in (None, doc["t"]):
+                change(doc)
+                return [(topic, when, json.dumps(doc).encode())]
+        return [(topic, when, data)]
+    return edit
+
+
+def _on_log(change):
+    def edit(topic, when, data):
+        if topic == "/episode/log":
+            doc = change(json.loads(data))
+            return [] if doc is None else [(topic, when, json.dumps(doc).encode())]
+        return [(topic, when, data)]
+    return edit
+
+
+def _camera_frames(path, result):
+    """Log times of the /camera frames, by episode (episode 0's first, as recorded)."""
+    _, msgs = _messages(path)
+    times = sorted(m.log_time for m in msgs["/camera"])
+    n0 = result.lengths[0] + 1
+    return times[:n0], times[n0:]
+
+
+def _view_cases(path, result):
+    frames0, frames1 = _camera_frames(path, result)
+    last1 = result.lengths[1]
+
+    def drop_step(topic, when, data):
+        doc = json.loads(data) if topic == "/episode/reward" else {}
+        return [] if (doc.get("episode"), doc.get("t")) == (2, 5) else [(topic, when, data)]
+
+    def retime(topic, when, data):
+        doc = json.loads(data) if topic == "/episode/reward" else {}
+        shift = 1_000_000 if (doc.get("episode"), doc.get("t")) == (1, 4) else 0
+        return [(topic, when + shift, data)]
+
+    def end_text(old, new):
+        def change(doc):
+            if doc["message"].startswith("episode 0 end"):
+                doc["message"] = doc["message"].replace(old, new)
+            return doc
+        return change
+
+    def drop_frame(at):
+        return lambda topic, when, data: ([] if topic == "/camera" and when == at
+                                          else [(topic, when, data)])
+
+    def move_frame(topic, when, data):
+        if topic == "/camera" and when == frames0[0]:
+            return [(topic, frames1[0] + (frames1[0] - frames0[0]), data)]  # into episode 2's slot
+        return [(topic, when, data)]
+
+    def extra_channel(topic, when, data):
+        out = [(topic, when, data)]
+        if topic == "/episode" and json.loads(data)["episode"] == 0:
+            out.append(("/episode/score", when, b'{"normalized_score": 99.0}'))
+        return out
+
+    score = {"/episode/score": (("jumpstart.Score", "jsonschema", b"{}"), "json")}
+    first_end = "end: return "
+    return {
+        "reward raised by 100": (_on_reward(lambda d: d.update(value=d["value"] + 100), 1, 3), None,
+                                 r"episode 1, step 3: /episode/reward shows value 101\.0, the "
+                                 r"logged reward is 1\.0"),
+        "returns raised by 100": (_on_reward(lambda d: d.update({"return": d["return"] + 100}), 2),
+                                  None, r"episode 2, step 0: /episode/reward shows return 101\.0, "
+                                        r"the return so far is 1\.0"),
+        "action": (_on_reward(lambda d: d["action"].__setitem__(0, d["action"][0] + 0.5), 0, 2),
+                   None, r"episode 0, step 2: /episode/reward shows action \[\S+\], the logged "
+                         r"action is"),
+        "observation": (_on_reward(lambda d: d["observation"].__setitem__(2, 9.0), 0, 1), None,
+                        "episode 0, step 1: /episode/reward shows an observation other than the "
+                        "logged one"),
+        "env": (_on_reward(lambda d: d.update(env=7), 1), None,
+                "episode 1, step 0: /episode/reward shows env 7, the step ran on env"),
+        "extra field": (_on_reward(lambda d: d.update(score=1.0), 0, 0), None,
+                        r"episode 0, step 0: /episode/reward shows fields \['score'\] the logger "
+                        "does not write"),
+        "dropped step": (drop_step, None, rf"episode 2: /episode/reward shows "
+                                          rf"{result.lengths[2] - 1} of its {result.lengths[2]} "
+                                          "logged steps"),
+        "retimed step": (retime, None, r"episode 1, step 4: /episode/reward: shown at \d+ ns, "
+                                       r"where its episode's other steps put it at \d+ ns"),
+        "end return": (_on_log(end_text(first_end, first_end + "1")), None,
+                       r"episode 0: /episode/log end shows \{'message': 'episode 0 end: return "
+                       r"1\d+"),
+        "end length": (_on_log(end_text(f"{result.lengths[0]} steps", "999 steps")), None,
+                       "episode 0: /episode/log end shows .*999 steps"),
+        "dropped start": (_on_log(lambda d: None if d["message"].startswith("episode 1 start")
+                                  else d), None, "episode 1: /episode/log shows no start"),
+        "dropped frame": (drop_frame(frames1[-1]), None,
+                          rf"episode 1: /camera shows {last1} frames; its {last1} logged steps "
+                          rf"make {last1 + 1}"),
+        "frame moved": (move_frame, None, r"episode 0: /camera shows \d+ frames"),
+        "unknown channel": (extra_channel, score, "channel /episode/score is not one the logger "
+                                                  "writes"),
+    }
+
+
+@pytest.mark.parametrize("case", ["reward raised by 100", "returns raised by 100", "action",
+                                  "observation", "env", "extra field", "dropped step",
+                                  "retimed step", "end return", "end length", "dropped start",
+                                  "dropped frame", "frame moved", "unknown channel"])
+def test_a_forged_view_fails_the_audit_naming_the_channel(filmed, tmp_path, case):
+    """/steps and /episode untouched, so only the Foxglove view lies: plain audit and replay
+    both fail, naming the channel, the episode (and step) and what differs."""
+    from eval_harness import AuditError
+
+    zoo, path, _, result, _ = filmed
+    # InvertedPendulum pays 1.0 a step until it falls: the matches below rely on it
+    steps = read_log(path).steps
+    assert steps[1][3]["reward"] == steps[2][0]["reward"] == 1.0 and min(result.lengths) > 5
+    edit, channels, match = _view_cases(path, result)[case]
+    bad = tmp_path / "forged.mcap"
+    _forge(path, bad, edit, channels)
+    for kwargs in ({}, {"replay": True, "zoo": zoo}):
+        with pytest.raises(AuditError, match=match) as ei:
+            audit(bad, **kwargs)
+        assert len(ei.value.problems) <= 3, ei.value.problems  # named, not a flood
+    if case == "reward raised by 100":  # at the CLI: one line, exit 2
+        import subprocess
+
+        from conftest import ROOT
+
+        done = subprocess.run([str(ROOT / ".venv/bin/jumpstart-eval"), "audit", str(bad)],
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 2 and "Traceback" not in done.stderr
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and "/episode/reward shows value 101.0" in lines[0]
+
+
+def test_an_honest_copy_of_the_view_passes(filmed, tmp_path):
+    """The forging helper itself changes nothing the audit reads: its plain copy passes."""
+    _, path, _, _, _ = filmed
+    copy = tmp_path / "copy.mcap"
+    _forge(path, copy)
+    assert audit(copy).episodes == 3
+
+
+@pytest.mark.parametrize("data, match", [
+    (b"not json", "/episode/reward message .* is not JSON"),
+    (b'{"value": 1.0, "return": 1.0, "t": 0, "env": 0}', "'episode' = None is not an integer"),
+    (b'{"value": true, "return": 1.0, "episode": 0, "t": 0, "env": 0}', "'value' = True has "
+                                                                       "the wrong type"),
+    (b'{"return": 1.0, "episode": 0, "t": 0, "env": 0}', "lacks 'value'"),
+])
+def test_a_malformed_view_message_is_a_format_error(filmed, tmp_path, data, match):
+    _, path, _, _, _ = filmed
+
+    def edit(topic, when, old):
+        if topic == "/episode/reward" and json.loads(old)["t"] == 3:
+            return [(topic, when, data)]
+        return [(topic, when, old)]
+
+    bad = tmp_path / "malformed.mcap"
+    _forge(path, bad, edit)
+    read_log(bad)  # the reader bounds the view; the audit decodes it
+    with pytest.raises(McapFormatError, match=match):
+        audit(bad)
+
+
+def test_a_log_that_changes_between_the_two_reads_is_refused(filmed):
+    from eval_harness.foxglove_audit import audit_view
+
+    _, path, _, _, _ = filmed
+    log = read_log(path)
+    assert audit_view(path, log) == []
+    log.sha256 = "0" * 64  # what a file rewritten after the first read would give
+    with pytest.raises(McapFormatError, match="changed while it was audited"):
+        audit_view(path, log)
+
+
+def _legacy(src, dst, forge=None):
+    """The log as written before 2026-12-18: /episode/reward without action and observation,
+    which were ``jumpstart.Vector`` messages on /episode/action and /episode/observation."""
+    vector = json.dumps({"title": "jumpstart.Vector", "type": "object",
+                         "properties": {"values": {"type": "array", "items": {"type": "number"}},
+                                        "episode": {"type": "integer"},
+                                        "t": {"type": "integer"}}}).encode()
+    channels = {t: (("jumpstart.Vector", "jsonschema", vector), "json")
+                for t in ("/episode/action", "/episode/observation")}
+
+    def edit(topic, when, data):
+        if topic != "/episode/reward":
+            return [(topic, when, data)]
+        doc = json.loads(data)
+        action, obs = doc.pop("action"), doc.pop("observation")
+        k, t = doc["episode"], doc["t"]
+        out = [(topic, when, json.dumps(doc).encode())]
+        for name, values in (("/episode/action", action), ("/episode/observation", obs)):
+            if forge is not None:
+                values = forge(name, k, t, values)
+            out.append((name, when, json.dumps({"values": values, "episode": k, "t": t}).encode()))
+        return out
+
+    _forge(src, dst, edit, channels)
+
+
+def test_older_logs_with_action_and_observation_channels_read_and_audit(filmed, tmp_path):
+    zoo, path, _, result, _ = filmed
+    old = tmp_path / "legacy.mcap"
+    _legacy(path, old)
+    log = read_log(old)
+    assert {"/episode/action", "/episode/observation"} <= set(log.topics)
+    assert audit(old).episodes == 3
+    for channel, match in (("/episode/action", r"episode 0, step 2: /episode/action shows values "
+                                                r"\[\S+\], the logged action is"),
+                           ("/episode/observation", r"episode 0, step 2: /episode/observation "
+                                                     r"shows values \[.*\], the logged observation")):
+        def forge(name, k, t, values, channel=channel):
+            return [v + 1 for v in values] if (name, k, t) == (channel, 0, 2) else values
+
+        bad = tmp_path / f"legacy-{channel.rsplit('/', 1)[1]}.mcap"
+        _legacy(path, bad, forge)
+        from eval_harness import AuditError
+
+        with pytest.raises(AuditError, match=match):
+            audit(bad, replay=True, zoo=zoo)
+
+
+def test_a_first_to_finish_run_with_video_passes_the_view_audit(filmed, tmp_path):
+    """Discarded episodes keep their frames (one after reset and after each logged step): an
+    honest view. Seeds are tried until a filmed episode is among the discarded ones."""
+    zoo, _, _, _, _ = filmed
+    for seed in range(6):
+        proto = Protocol(episodes=3, seed=seed, num_envs=4, episode_selection="first-to-finish")
+        path = tmp_path / f"ftf-{seed}.mcap"
+        evaluate(PID, proto, zoo=zoo, progress=False, mcap_path=path,
+                 video_dir=tmp_path / f"v{seed}", video_episodes=3)
+        log = read_log(path)
+        assert log.frames > 0 and audit(path).episodes == 3
+        if set(log.result["discarded_episodes"]) & {0, 1, 2}:
+            break
+    else:
+        pytest.fail("no seed of 0..5 discards a filmed episode")

@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import DISCRETE
+from conftest import DISCRETE, leaves_unchanged
 
 import jumpstart_zoo as jz
 from eval_harness import McapFormatError, Protocol, ProtocolError, evaluate
@@ -51,14 +51,15 @@ def zoo(run_dirs, tmp_path):
 ])
 def test_crafted_reference_scores_and_requirements_are_dataset_errors(meta_file, field, value, expected):
     _set_meta(meta_file, **{field: value})
-    with pytest.raises(DatasetError, match=rf"metadata field '{field}' = .* is not {expected}"):
+    with leaves_unchanged(meta_file.parent), \
+            pytest.raises(DatasetError, match=rf"metadata field '{field}' = .* is not {expected}"):
         env_info(DISCRETE, Protocol())
 
 
 def test_a_crafted_reference_score_leaves_no_partial_log(meta_file, zoo, tmp_path):
     _set_meta(meta_file, ref_min_score="abc")
     out = tmp_path / "out.mcap"
-    with pytest.raises(DatasetError, match="ref_min_score"):
+    with leaves_unchanged(tmp_path, meta_file.parent), pytest.raises(DatasetError, match="ref_min_score"):
         evaluate(PID, Protocol(episodes=2, num_envs=1), zoo=zoo, mcap_path=out, progress=False)
     assert list(tmp_path.glob("out.mcap*")) == []
 
@@ -73,7 +74,7 @@ def test_a_failure_after_the_episodes_aborts_the_log(zoo, tmp_path, monkeypatch)
 
     monkeypatch.setattr(ev, "normalized_score", boom)
     out = tmp_path / "out.mcap"
-    with pytest.raises(ValueError, match="scoring failed"):
+    with pytest.raises(ValueError, match="scoring failed"):  # a fault, not an input: not counted
         evaluate(PID, Protocol(episodes=2, num_envs=1), zoo=zoo, mcap_path=out, progress=False)
     assert list(tmp_path.glob("out.mcap*")) == []
 
@@ -92,7 +93,7 @@ def test_minari_assertions_and_recursion_are_dataset_errors(meta_file, name, tex
     else:
         doc = json.loads(meta_file.read_text())
         meta_file.write_text(json.dumps(doc)[:-1] + ', "deep": ' + text + "}")
-    with pytest.raises(DatasetError, match="Minari cannot open it"):
+    with leaves_unchanged(meta_file.parent), pytest.raises(DatasetError, match="Minari cannot open it"):
         load_dataset(DISCRETE)
 
 
@@ -101,17 +102,18 @@ def test_protocol_files_not_utf8_nested_too_deeply_or_with_a_bad_name(tmp_path):
 
     binary = tmp_path / "bin.json"
     binary.write_bytes(b"\xff\xfe\x00garbage")
-    with pytest.raises(ProtocolError, match="valid UTF-8 JSON"):
+    with leaves_unchanged(tmp_path), pytest.raises(ProtocolError, match="valid UTF-8 JSON"):
         load_protocol(binary)
     deep = tmp_path / "deep.json"
     deep.write_text("[" * 100_000 + "]" * 100_000)
-    with pytest.raises(ProtocolError, match="nested too deeply"):
+    with leaves_unchanged(tmp_path), pytest.raises(ProtocolError, match="nested too deeply"):
         load_protocol(deep)
     for name in ([1, 2], {"a": 1}, 3):
-        with pytest.raises(ProtocolError, match="field 'name'"):
-            Protocol(name=name)
-        with pytest.raises(ProtocolError, match="field 'name'"):
-            Protocol.from_dict({**Protocol().to_dict(), "name": name})
+        with leaves_unchanged(tmp_path):
+            with pytest.raises(ProtocolError, match="field 'name'"):
+                Protocol(name=name)
+            with pytest.raises(ProtocolError, match="field 'name'"):
+                Protocol.from_dict({**Protocol().to_dict(), "name": name})
 
 
 @pytest.mark.parametrize("content", [b"{", b"\xff\xfe", b"[1, 2]", b"[" * 100_000,
@@ -152,8 +154,9 @@ def test_the_logger_refuses_a_path_it_cannot_write_with_a_typed_error(tmp_path):
 
     afile = tmp_path / "afile"
     afile.write_text("x")
-    with pytest.raises(McapFormatError, match=r"cannot write the log at .*afile/x\.mcap"):
+    with leaves_unchanged(tmp_path), \
+            pytest.raises(McapFormatError, match=r"cannot write the log at .*afile/x\.mcap"):
         McapLogger(afile / "x.mcap", {}, {})
-    with pytest.raises(McapFormatError, match="cannot write the log at"):
+    with leaves_unchanged(tmp_path), pytest.raises(McapFormatError, match="cannot write the log at"):
         McapLogger(tmp_path, {}, {})
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "hostile_cwd", "zoo_home"]

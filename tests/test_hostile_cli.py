@@ -22,7 +22,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import CONTINUOUS, DISCRETE, artifact_folder, tree_snapshot
+from conftest import CLEAN_REFUSALS, CONTINUOUS, DISCRETE, artifact_folder, tree_snapshot
 from manifest_forge import forge, to_legacy, zoo_rows
 
 import jumpstart_zoo as jz
@@ -353,6 +353,7 @@ def test_hostile_input_is_one_line_exit_2_and_changes_nothing(case, template, ru
     assert after == before
     assert not (cwd / "PWNED").exists()
     assert not (scratch / "newzoo").exists() and not (scratch / "z").exists()  # no half-made zoo
+    CLEAN_REFUSALS[Path(__file__).name] += 1  # counted for BENCHMARKS.md once every check passed
 
 
 def test_the_table_is_large_enough():

@@ -1,27 +1,33 @@
 """Hostile release files, crafted here byte by byte, against the real importer.
 
-Every case asserts the typed error (ArtifactError / UnsafePickleError / ReleaseImportError) and
-that nothing was written: the zoo does not appear and the release folder is unchanged. Memory
-bombs also assert, with tracemalloc, that the bomb's allocation never happened.
+Every refusal asserts the typed error (ArtifactError / UnsafePickleError / ReleaseImportError)
+and that nothing was written: the zoo does not appear, and the release folder, the home folder
+and the working directory are unchanged (``conftest.leaves_unchanged``; a BUILD row found after
+row 1 was converted leaves the references cache in the home, and is checked without it). The
+``skip_bad`` and quoted-table-name cases import the good rows. Memory bombs also assert, with
+tracemalloc, that the bomb's allocation never happened.
 """
 
 import collections
+import contextlib
 import io
 import json
 import os
 import pickle
 import re
 import sqlite3
+import struct
 import subprocess
 import sys
 import tracemalloc
 import warnings
 import zipfile
+import zlib
 from pathlib import Path
 
 import pytest
 import torch
-from conftest import CONTINUOUS, run_python, tree_snapshot
+from conftest import CONTINUOUS, leaves_unchanged, run_python, tree_snapshot
 
 from jumpstart_zoo.errors import ArtifactError, ReleaseImportError, UnsafePickleError
 from jumpstart_zoo.importer import pickle_scan, safe_d3, torch_payload
@@ -101,13 +107,14 @@ def _torch_zip(state: object, record: bytes) -> bytes:
 
 
 def _assert_refused(path: Path, exc_type: type, match: str, *, max_peak: int | None = None):
-    tracemalloc.start()
-    try:
-        with pytest.raises(exc_type, match=match) as ei:
-            load_d3_algo(path)
-        peak = tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
+    with leaves_unchanged(path.parent):  # the crafted file's folder, home and cwd
+        tracemalloc.start()
+        try:
+            with pytest.raises(exc_type, match=match) as ei:
+                load_d3_algo(path)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
     if max_peak is not None:
         assert peak < max_peak, f"allocated {peak} bytes before refusing"
     assert str(path) in str(ei.value)
@@ -147,10 +154,8 @@ BOMB = b"\x80\x02cbuiltins\nbytes\nJ\x00\xca\x9a;\x85R."  # bytes(10**9)
 def test_code_opcodes_are_refused_unrun(tmp_path, data, match):
     path = tmp_path / "evil.d3"
     path.write_bytes(data)
-    before = tree_snapshot(tmp_path)
-    err = _assert_refused(path, UnsafePickleError, match, max_peak=1 << 20)
+    err = _assert_refused(path, UnsafePickleError, match, max_peak=1 << 20)  # tmp_path unchanged
     assert "the .d3 file" in err.global_name
-    assert tree_snapshot(tmp_path) == before
 
 
 def test_reduce_bomb_is_51_bytes_or_less_and_allocates_nothing(tmp_path):
@@ -199,11 +204,12 @@ def test_deep_nesting_is_refused_not_a_crash(tmp_path):
     outer, inner = tmp_path / "outer.d3", tmp_path / "inner.d3"
     outer.write_bytes(deep)
     inner.write_bytes(_outer(_zip({"archive/data.pkl": deep, "archive/version": b"3\n"})))
-    r = run_python(NEST_CODE, [str(outer), str(inner)], timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert r.stdout.splitlines() == [
-        "ArtifactError the .d3 file nests containers more than 64 deep (at byte 67)",
-        "ArtifactError torch payload nests containers more than 64 deep (at byte 67)"]
+    for path, what in ((outer, "the .d3 file"), (inner, "torch payload")):
+        with leaves_unchanged(tmp_path) as cwd:
+            r = run_python(NEST_CODE, [str(path)], timeout=300, cwd=cwd)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert r.stdout.splitlines() == [
+            f"ArtifactError {what} nests containers more than 64 deep (at byte 67)"]
 
 
 def test_memo_index_bomb(tmp_path):
@@ -261,6 +267,140 @@ def test_deflate_bomb_is_refused_before_inflating(tmp_path, real):
                                          "refused unread", max_peak=16 << 20)
 
 
+def _honest_bomb(content: bytes, zeros_mib: int = 1024) -> bytes:
+    """A raw deflate stream that inflates to ``content`` and then goes on with zeros_mib MiB of
+    zeros: ``content`` is flushed (full flush: byte-aligned, history reset), then one
+    independently compressed MiB of zeros (also full-flushed) is repeated, then a final empty
+    block. About 1 KB per MiB of zeros."""
+    head = zlib.compressobj(9, zlib.DEFLATED, -zlib.MAX_WBITS)
+    stream = head.compress(content) + head.flush(zlib.Z_FULL_FLUSH)
+    zeros = zlib.compressobj(9, zlib.DEFLATED, -zlib.MAX_WBITS)
+    piece = zeros.compress(bytes(1 << 20)) + zeros.flush(zlib.Z_FULL_FLUSH)
+    return stream + piece * zeros_mib + b"\x03\x00"  # 0b011: final fixed-Huffman block, EOB
+
+
+def _raw_zip(entries: list[tuple[str, int, bytes, int, int]]) -> bytes:
+    """A zip written by hand: ``(name, method, raw data, declared size, declared CRC)`` each,
+    the same sizes and CRC in the local header and the central directory."""
+    out, central = bytearray(), bytearray()
+    for name, method, data, size, crc in entries:
+        n, offset = name.encode(), len(out)
+        out += struct.pack("<4sHHHHHIIIHH", b"PK\x03\x04", 20, 0, method, 0, 0x21, crc,
+                           len(data), size, len(n), 0) + n + data
+        central += struct.pack("<4sHHHHHHIIIHHHHHII", b"PK\x01\x02", 20, 20, 0, method, 0, 0x21,
+                               crc, len(data), size, len(n), 0, 0, 0, 0, 0, offset) + n
+    end = struct.pack("<4sHHHHIIH", b"PK\x05\x06", 0, 0, len(entries), len(entries),
+                      len(central), len(out), 0)
+    return bytes(out + central + end)
+
+
+def _bombed_payload(payload: bytes, which: str) -> tuple[bytes, str]:
+    """The real payload with one entry (``data.pkl`` or the largest tensor record) re-written
+    as an honest-looking deflate bomb: its true compressed size, uncompressed size and CRC
+    declared, its stream going on to 1 GiB of zeros. Returns ``(zip, entry name)``."""
+    src = zipfile.ZipFile(io.BytesIO(payload))
+    contents = {n: src.read(n) for n in src.namelist()}  # our own real payload
+    records = [n for n in contents if "/data/" in n]
+    name = (next(n for n in contents if n.endswith("/data.pkl")) if which == "data.pkl"
+            else max(records, key=lambda n: len(contents[n])))
+    entries = []
+    for n, data in contents.items():
+        crc = zlib.crc32(data)
+        if n == name:
+            entries.append((n, zipfile.ZIP_DEFLATED, _honest_bomb(data), len(data), crc))
+        else:
+            entries.append((n, zipfile.ZIP_STORED, data, len(data), crc))
+    bombed = _raw_zip(entries)
+    # the directory is honest: zipfile reads the declared bytes back with the right CRC ...
+    info = zipfile.ZipFile(io.BytesIO(bombed)).getinfo(name)
+    assert (info.file_size, info.CRC) == (len(contents[name]), zlib.crc32(contents[name]))
+    assert info.file_size / info.compress_size < torch_payload.MAX_COMPRESSION_RATIO
+    # ... but the stream goes on past them (checked 1 MiB past, not all 1 GiB)
+    start = info.header_offset + 30 + len(name)
+    more = zlib.decompressobj(-zlib.MAX_WBITS).decompress(
+        bombed[start:start + info.compress_size], info.file_size + (1 << 20))
+    assert len(more) == info.file_size + (1 << 20) and more[:info.file_size] == contents[name]
+    return bombed, name
+
+
+_PEAK_CHILD = r"""
+import re, sys
+def hwm_kib():
+    return int(re.search(r"VmHWM:\s+(\d+)", open("/proc/self/status").read())[1])
+from jumpstart_zoo.env_packages import quiet_banners
+quiet_banners()  # as the CLI does first: gym's import banner on stderr is not our error line
+import d3rlpy, torch  # what both paths import anyway: loaded before the baseline
+from jumpstart_zoo.cli import main
+from jumpstart_zoo.importer import convert_row, release
+from jumpstart_zoo.importer.safe_d3 import load_d3_algo
+base = hwm_kib()
+if sys.argv[1] == "load_d3_algo":
+    try:
+        load_d3_algo(sys.argv[2])
+    except Exception as exc:
+        print("ERROR", type(exc).__name__, exc)
+else:
+    sys.argv = ["jumpstart-zoo", "import-jumpstart", *sys.argv[2:]]
+    try:
+        main()
+    except SystemExit as exc:
+        print("EXIT", exc.code)
+print("GROWTH_KIB", hwm_kib() - base)
+"""
+
+
+@pytest.mark.parametrize("which", ["data.pkl", "tensor record"])
+def test_deflate_bomb_behind_an_honest_directory_is_refused_in_bounded_memory(
+        tmp_path, trained, which):
+    """A 1.3 MB .d3 whose torch zip declares an entry's true sizes and CRC while its deflate
+    stream inflates on to 1 GiB: refused (typed error, exit 2, nothing written) by the importer
+    CLI and by load_d3_algo, each with peak RSS growth under 100 MB (VmHWM of a child)."""
+    db, files = _release(tmp_path, trained, [GOOD_ROW])
+    payload, config = _parts(files / "bc.d3")
+    bombed, name = _bombed_payload(payload, which)
+    (files / "bc.d3").write_bytes(_outer(bombed, config))
+    assert (files / "bc.d3").stat().st_size < 2 << 20
+    match = f"entry '{name}' inflates past its declared"
+    zoo = tmp_path / "zoo"
+    for how, args in [("load_d3_algo", [str(files / "bc.d3")]),
+                      ("cli", ["--db", str(db), "--files", str(files), "--zoo", str(zoo)])]:
+        with leaves_unchanged(tmp_path) as cwd:  # release, (absent) zoo, home, cwd
+            proc = run_python(_PEAK_CHILD, [how, *args], timeout=300, cwd=cwd)
+        out = proc.stdout.strip().splitlines()
+        assert out and out[-1].startswith("GROWTH_KIB"), proc.stdout + proc.stderr
+        growth = int(out[-1].split()[1])
+        print(f"{which} via {how}: peak RSS growth {growth} KiB")
+        assert growth < 100_000, f"{how}: peak RSS grew {growth} KiB"
+        if how == "load_d3_algo":
+            assert out[0].startswith("ERROR ArtifactError") and match in out[0], proc.stdout
+        else:
+            assert out[0] == "EXIT 2", proc.stdout + proc.stderr
+            lines = proc.stderr.strip().splitlines()
+            assert len(lines) == 1 and match in lines[0], proc.stderr
+            assert not zoo.exists()
+
+
+def test_bounded_inflate_refuses_cut_and_trailing_streams(tmp_path, real):
+    """The same reader refuses a stream that ends before its declared size and bytes after it."""
+    _, payload, config = real
+    src = zipfile.ZipFile(io.BytesIO(payload))
+    name = next(n for n in src.namelist() if n.endswith("/data.pkl"))
+    data = src.read(name)
+    deflated = zlib.compressobj(9, zlib.DEFLATED, -zlib.MAX_WBITS)
+    stream = deflated.compress(data) + deflated.flush()
+    for label, raw, size, match in [
+            ("short", stream[:-8], len(data), "deflate stream ends early"),
+            ("trailing", stream + b"junk", len(data), "bytes after its deflate stream"),
+            ("undersized", stream, len(data) + 5, f"inflates to {len(data)} bytes, not its "
+                                                  f"declared {len(data) + 5}")]:
+        entries = [(n, zipfile.ZIP_STORED, src.read(n), src.getinfo(n).file_size,
+                    src.getinfo(n).CRC) for n in src.namelist() if n != name]
+        entries.append((name, zipfile.ZIP_DEFLATED, raw, size, zlib.crc32(data)))
+        path = tmp_path / f"{label}.d3"
+        path.write_bytes(_outer(_raw_zip(entries), config))
+        _assert_refused(path, ArtifactError, match)
+
+
 @pytest.mark.parametrize("case", ["total", "directory"])
 def test_payload_caps(tmp_path, real, monkeypatch, case):
     if case == "total":
@@ -302,7 +442,7 @@ def test_malformed_zips(tmp_path, real):
         "bzip2": (_rezip(payload, method=zipfile.ZIP_BZIP2), "compression method 12"),
         "dupe": (_zip([("archive/data.pkl", b"x"), ("archive/data.pkl", b"y")]), "duplicate"),
         "no data.pkl": (_zip({"archive/x": b""}), "exactly one <root>/data.pkl"),
-        "crc": (payload.replace(b"little", b"LITTLE", 1), "unreadable torch payload: BadZipFile"),
+        "crc": (payload.replace(b"little", b"LITTLE", 1), "fails its CRC-32 check"),
         "truncated": (payload[: len(payload) // 2], "not a zip archive"),
     }
     for name, (data, match) in cases.items():
@@ -368,7 +508,10 @@ def test_bad_rows_are_skipped_or_named(trained, tmp_path, bad, match):
     zoo = tmp_path / "zoo"
     before = tree_snapshot(files), db.read_bytes()
     exc_type = UnsafePickleError if "BUILD" in match else ReleaseImportError
-    with pytest.raises(exc_type, match=match) as ei:
+    # the BUILD row is found while converting, after row 1 was converted: the zoo and the release
+    # stay unchanged but the home gains the references cache (counted apart in BENCHMARKS.md)
+    guard = leaves_unchanged(tmp_path) if exc_type is ReleaseImportError else contextlib.nullcontext()
+    with guard, pytest.raises(exc_type, match=match) as ei:
         import_release(db, files, zoo)
     if exc_type is ReleaseImportError:
         assert str(ei.value).startswith("table BC, rowid 2:")
@@ -404,7 +547,7 @@ def test_table_names_with_quotes_are_read_safely(trained, tmp_path, table):
 def test_two_tables_of_one_algorithm_are_refused(trained, tmp_path):
     db, files = _release(tmp_path, trained, [GOOD_ROW], table='B"C', extra_tables=[
         "CREATE TABLE BC (environment TEXT, score REAL, file_path TEXT)"])
-    with pytest.raises(ReleaseImportError, match="both hold algorithm bc"):
+    with leaves_unchanged(tmp_path), pytest.raises(ReleaseImportError, match="both hold algorithm bc"):
         import_release(db, files, tmp_path / "zoo")
     assert not (tmp_path / "zoo").exists()
 
@@ -419,7 +562,7 @@ def test_corrupt_database(tmp_path):
     data = bytearray(db.read_bytes())
     data[4096:] = b"\xff" * (len(data) - 4096)  # header and schema page intact, the rest garbage
     db.write_bytes(bytes(data))
-    with pytest.raises(ReleaseImportError, match="BC|not an SQLite"):
+    with leaves_unchanged(tmp_path), pytest.raises(ReleaseImportError, match="BC|not an SQLite"):
         import_release(db, tmp_path, tmp_path / "zoo")
     assert not (tmp_path / "zoo").exists()
 
@@ -437,8 +580,12 @@ def test_cli_one_line_no_traceback(trained, tmp_path, bad, skip, code, match):
     before = tree_snapshot(files), db.read_bytes()
     cmd = [EXE, "import-jumpstart", "--db", str(db), "--files", str(files),
            "--zoo", str(tmp_path / "zoo"), *(["--skip-bad", "--json"] if skip else [])]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, timeout=600,
-                       env={**os.environ, "JUMPSTART_ZOO_HOME": str(tmp_path / "home")})
+    # --skip-bad imports the good row (not a refusal); the BUILD row is found after row 1 was
+    # converted, which wrote the references cache in the home: neither is counted as clean
+    refusal = leaves_unchanged(tmp_path) if bad == "bc.d3" else contextlib.nullcontext()
+    with refusal:
+        r = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, timeout=600,
+                           env={**os.environ, "JUMPSTART_ZOO_HOME": str(tmp_path / "home")})
     assert r.returncode == code, r.stderr
     assert "Traceback" not in r.stderr + r.stdout
     if match:

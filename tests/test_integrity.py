@@ -1,6 +1,7 @@
 """Any changed byte in a published file → IntegrityError naming the file; nothing loads."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -83,3 +84,60 @@ def test_missing_file(zoo):
 
 def test_untampered_loads(zoo):
     assert jz.load(PID, zoo=zoo).act(np.zeros((2, 4))).shape == (2, 1)
+
+
+def test_info_verifies_every_listed_file_and_marks_the_one_that_fails(zoo):
+    """info() reads every listed file (bounded by its manifest size): a tampered, missing or
+    symlinked weights file does not hide behind the manifest's hash; info still returns."""
+    card = jz.info(PID, zoo=zoo)
+    assert [f["name"] for f in card.files] == ["model.safetensors", "config.json",
+                                               "provenance.json", "README.md"]
+    assert all(f["verified"] and f["problem"] is None for f in card.files)
+    model = _folder(zoo) / "model.safetensors"
+    good = model.read_bytes()
+    data = bytearray(good)
+    data[-1] ^= 0x01
+    outside = zoo.parent / "elsewhere.safetensors"
+    outside.write_bytes(good)
+    for how, change, problem in [
+            ("tampered", lambda: model.write_bytes(bytes(data)),
+             r"IntegrityError: integrity check failed for .*model\.safetensors: sha256 is "),
+            ("missing", model.unlink, r"ArtifactError: .*model\.safetensors.*missing"),
+            ("symlinked", lambda: (model.unlink(), model.symlink_to(outside)),
+             "ArtifactError: .*never symlinks")]:
+        if model.exists() or model.is_symlink():
+            model.unlink()
+        model.write_bytes(good)
+        change()
+        card = jz.info(PID, zoo=zoo)
+        status = {f["name"]: (f["verified"], f["problem"]) for f in card.files}
+        assert status["model.safetensors"][0] is False, how
+        assert re.search(problem, status["model.safetensors"][1]), (how, status)
+        assert all(ok for name, (ok, _) in status.items() if name != "model.safetensors"), how
+        with pytest.raises((IntegrityError, ArtifactError)):
+            jz.load(PID, zoo=zoo)
+
+
+def test_cli_info_shows_each_files_verification(zoo):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = str(Path(sys.executable).with_name("jumpstart-zoo"))
+    ok = subprocess.run([exe, "info", PID, "--zoo", str(zoo), "--json"], capture_output=True,
+                        text=True, timeout=120)
+    assert ok.returncode == 0 and all(f["verified"] for f in json.loads(ok.stdout)["files"])
+    card = _folder(zoo) / "README.md"
+    text = card.read_bytes()
+    assert b"#" in text
+    card.write_bytes(text.replace(b"#", b"!", 1))  # same size, other bytes
+    shown = subprocess.run([exe, "info", PID, "--zoo", str(zoo)], capture_output=True,
+                           text=True, timeout=120, env={**__import__("os").environ,
+                                                        "COLUMNS": "200"})
+    assert shown.returncode == 0, shown.stderr
+    assert "verified" in shown.stdout and "NO" in shown.stdout
+    assert re.search(r"warning: README\.md failed verification: IntegrityError", shown.stdout)
+    doc = json.loads(subprocess.run([exe, "info", PID, "--zoo", str(zoo), "--json"],
+                                    capture_output=True, text=True, timeout=120).stdout)
+    [readme] = [f for f in doc["files"] if f["name"] == "README.md"]
+    assert readme["verified"] is False and readme["problem"].startswith("IntegrityError")

@@ -3,6 +3,7 @@ crafted Delta logs and data files (each attack built here, then read through the
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +11,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import CONTINUOUS, DISCRETE, ROOT, tree_snapshot
+from conftest import CONTINUOUS, DISCRETE, ROOT, artifact_folder, tree_snapshot
 from manifest_forge import forge, to_legacy, zoo_rows
 
 import jumpstart_zoo as jz
@@ -123,7 +124,7 @@ def test_a_zoo_of_the_one_file_format_reads_refuses_writes_and_migrates_once(zoo
     first = subprocess.run([exe, "migrate", "--zoo", str(zoo), "--json"], capture_output=True,
                            text=True, timeout=120)
     assert first.returncode == 0 and json.loads(first.stdout) == {"migrated": True, "rows": 2,
-                                                                  "version": 1}, first.stderr
+                                                                  "version": 1, "moved": 0}, first.stderr
     again = subprocess.run([exe, "migrate", "--zoo", str(zoo), "--json"], capture_output=True,
                            text=True, timeout=120)
     assert json.loads(again.stdout)["migrated"] is False
@@ -224,11 +225,39 @@ def test_a_symlinked_log_folder_is_refused(zoo, tmp_path):
         jz.list_policies(zoo=zoo)
 
 
-def test_a_table_needing_reader_features_is_refused(zoo):
+@pytest.mark.parametrize("feature", ["deletionVectors", "columnMapping", "timestampNtz"])
+def test_a_table_needing_reader_features_is_refused(zoo, feature):
+    from deltalake import DeltaTable
+
     _commit(zoo, [{"protocol": {"minReaderVersion": 3, "minWriterVersion": 7,
-                                "readerFeatures": ["deletionVectors"],
-                                "writerFeatures": ["deletionVectors"]}}])
-    with pytest.raises(ManifestError, match="reader version|deletion|not a readable"):
+                                "readerFeatures": [feature], "writerFeatures": [feature]}}])
+    # delta-rs itself opens the table and lists its files: what refuses it is our own check
+    dt = DeltaTable(str(zoo / DELTA_RELPATH))
+    assert dt.protocol().reader_features == [feature] and len(dt.get_add_actions(flatten=True)) == 2
+    with pytest.raises(ManifestError, match=rf"needs Delta reader version 3 \(features \['{feature}'\]\); "
+                                            r"this jumpstart-zoo reads version 1 tables"):
+        jz.list_policies(zoo=zoo)
+
+
+def test_a_partitioned_table_is_refused(zoo):
+    """A real partitioned Delta table (``partitionColumns`` in its metadata), written by delta-rs
+    and readable by it, holding the zoo's own rows: refused by our check before any file is read."""
+    from deltalake import DeltaTable, write_deltalake
+
+    from jumpstart_zoo.manifest.delta import REVISION_COLUMN, SCHEMA_VERSION_COLUMN
+    from jumpstart_zoo.manifest.schema import SCHEMA_VERSION
+
+    rows = zoo_rows(zoo).replace_schema_metadata(None)
+    revision = log_for(zoo).latest_version() + 1
+    rows = rows.append_column(REVISION_COLUMN, pa.array([revision] * rows.num_rows, pa.int64()))
+    rows = rows.append_column(SCHEMA_VERSION_COLUMN,
+                              pa.array([SCHEMA_VERSION] * rows.num_rows, pa.int64()))
+    write_deltalake(str(zoo / DELTA_RELPATH), rows, mode="overwrite", schema_mode="overwrite",
+                    partition_by=["algorithm"])
+    dt = DeltaTable(str(zoo / DELTA_RELPATH))
+    assert list(dt.metadata().partition_columns) == ["algorithm"]
+    assert sorted(dt.to_pyarrow_dataset().to_table().column("policy_id").to_pylist()) == sorted([IQL, BC])
+    with pytest.raises(ManifestError, match=r"is partitioned by \['algorithm'\]; a zoo manifest is not"):
         jz.list_policies(zoo=zoo)
 
 
@@ -270,3 +299,160 @@ def test_a_publish_reads_only_the_data_files_that_may_hold_its_rows(zoo, run_dir
     assert fresh.rows_for([f"cql/{CONTINUOUS}/seed-0"], set()).num_rows == 0
     full, _ = fresh.read()
     assert full.num_rows == 2 and len(fresh._files) == 2  # a full read takes every file
+
+
+def _to_legacy_folder(zoo, policy_id):
+    """Copy a policy's files into the legacy ``policies/<id>`` folder (no digest); returns it."""
+    import shutil
+
+    from conftest import artifact_folder
+
+    addressed = artifact_folder(zoo, policy_id)
+    legacy = Path(zoo) / "policies" / policy_id
+    for f in addressed.iterdir():
+        if f.is_file():
+            shutil.copy2(f, legacy / f.name)
+    return f"policies/{policy_id}"
+
+
+def _with_path(table, policy_id, path):
+    paths = [path if pid == policy_id else p for pid, p in zip(
+        table.column("policy_id").to_pylist(), table.column("artifact_path").to_pylist(), strict=True)]
+    i = table.schema.get_field_index("artifact_path")
+    return table.set_column(i, table.schema.field(i), pa.array(paths, pa.string()))
+
+
+def test_a_delta_row_naming_a_legacy_folder_is_refused_on_every_read(zoo):
+    """A Delta zoo's rows name content-addressed folders: ``policies/<id>`` (mutable, no
+    digest) is refused, naming the row and the column, even with the files really there."""
+    legacy = _to_legacy_folder(zoo, IQL)
+    forge(zoo, _with_path(zoo_rows(zoo), IQL, legacy))
+    snap = tree_snapshot(zoo)
+    for call in (lambda: jz.list_policies(zoo=zoo), lambda: jz.info(IQL, zoo=zoo),
+                 lambda: jz.load(IQL, zoo=zoo), lambda: jz.info(BC, zoo=zoo)):
+        with pytest.raises(ManifestError, match=rf"row \d+ \('{IQL}'\): column artifact_path = "
+                                                rf"'{legacy}' is the legacy folder"):
+            call()
+    assert tree_snapshot(zoo) == snap
+
+
+def test_a_one_file_zoo_may_name_legacy_folders_and_migrates_them_to_content_addressed_ones(zoo):
+    """A zoo of the earlier one-file format keeps reading its ``policies/<id>`` folders; its
+    migration moves each into its content-addressed folder (hash-checked copies, committed, then
+    the legacy files deleted), and the migrated zoo loads the same bytes."""
+    addressed = artifact_folder(zoo, IQL)
+    legacy = _to_legacy_folder(zoo, IQL)
+    path = to_legacy(zoo)
+    pq.write_table(_with_path(pq.read_table(path), IQL, legacy), path)
+    card = jz.info(IQL, zoo=zoo)
+    assert card.row["artifact_path"] == legacy and all(f["verified"] for f in card.files)
+    model = jz.load(IQL, zoo=zoo)
+    shutil.rmtree(addressed)  # the legacy folder is the only copy now, as in an old zoo
+    done = subprocess.run([str(BIN_DIR / "jumpstart-zoo"), "migrate", "--zoo", str(zoo), "--json"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout)
+    assert report["migrated"] and report["moved"] == 1
+    row = jz.info(IQL, zoo=zoo).row
+    assert row["artifact_path"] == str(addressed.relative_to(zoo)) and (zoo / DELTA_RELPATH).is_dir()
+    assert not (zoo / legacy / "model.safetensors").exists()
+    assert jz.load(IQL, zoo=zoo).config == model.config
+
+
+def test_a_migration_refuses_a_legacy_file_that_is_not_the_listed_one(zoo):
+    """A legacy folder's file whose bytes differ from its row: one error, nothing committed."""
+    addressed = artifact_folder(zoo, IQL)
+    legacy = _to_legacy_folder(zoo, IQL)
+    path = to_legacy(zoo)
+    pq.write_table(_with_path(pq.read_table(path), IQL, legacy), path)
+    shutil.rmtree(addressed)
+    card = zoo / legacy / "README.md"
+    card.write_bytes(card.read_bytes().replace(b"a", b"b", 1))
+    snap = tree_snapshot(zoo)
+    done = subprocess.run([str(BIN_DIR / "jumpstart-zoo"), "migrate", "--zoo", str(zoo)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "README.md" in lines[0], lines
+    assert tree_snapshot(zoo) == snap and not (zoo / DELTA_RELPATH).exists()
+
+
+def _failed_rows_commit(zoo, n):
+    """One raw Delta commit adding ``n`` one-row data files (failed-run rows ``bc/<discrete>/
+    trial-<i>``, valid manifest rows written with pyarrow): ``n`` more data files in one step."""
+    import datetime as dt
+
+    from jumpstart_zoo import catalog
+    from jumpstart_zoo.manifest.delta import stamp
+    from jumpstart_zoo.manifest.schema import rows_to_table
+
+    entry = catalog.get(DISCRETE)
+    version = log_for(zoo).latest_version() + 1
+    rows = stamp(rows_to_table([
+        {"policy_id": f"bc/{DISCRETE}/trial-{i}", "algorithm": "bc", "dataset": DISCRETE,
+         "minari_id": entry.minari_id, "collection": entry.collection,
+         "expert_source": entry.expert_source, "action_space": entry.action_space,
+         "selector": f"trial-{i}", "selector_kind": "trial", "trial": i, "seed": None,
+         "aliases": [], "status": "failed", "backend": "d3rlpy", "hyperparameters": {},
+         "failure": "diverged", "search": None, "study": None,
+         "created_at": dt.datetime(2026, 1, 1, tzinfo=dt.UTC)} for i in range(n)]), version)
+    actions = []
+    for i in range(n):
+        name = f"part-forged-{i:05d}.parquet"
+        pq.write_table(rows.slice(i, 1), zoo / DELTA_RELPATH / name)
+        pid = f"bc/{DISCRETE}/trial-{i}"
+        action = _add(name, (zoo / DELTA_RELPATH / name).stat().st_size)
+        action["add"]["stats"] = json.dumps({"numRecords": 1, "nullCount": {},
+                                             "minValues": {"policy_id": pid},
+                                             "maxValues": {"policy_id": pid}})
+        actions.append(action)
+    _commit(zoo, actions)
+
+
+def test_a_publish_compacts_by_itself_when_the_table_reaches_256_data_files(zoo, run_dirs):
+    """The real threshold, no constant patched: 252 one-row data files (one raw commit) bring the
+    table to 254; the next publish makes 255 and does not compact; the one after makes 256 and
+    compacts in the same call: one data file, the Parquet snapshot refreshed, every row kept."""
+    from deltalake import DeltaTable
+
+    from jumpstart_zoo.manifest import delta
+
+    assert delta.COMPACT_EVERY == 256
+    _failed_rows_commit(zoo, 252)
+    log = log_for(zoo)
+    version = log.latest_version()
+    assert version == 2 and len(_data_files(zoo)) == 254
+    assert not (zoo / MANIFEST_RELPATH).exists()
+    jz.publish(run_dirs[("cql", CONTINUOUS)], zoo=zoo, verify=False)
+    assert len(_data_files(zoo)) == 255 and log.latest_version() == version + 1
+    assert not (zoo / MANIFEST_RELPATH).exists()  # 255 files: no compaction yet
+    before = log.read()[0]  # every row, the failed ones too
+    assert before.num_rows == 255
+    jz.publish(run_dirs[("bc", CONTINUOUS)], zoo=zoo, verify=False)
+    # in that one publish: its commit (version + 2), then the compaction (version + 3)
+    assert log.latest_version() == version + 3
+    dt = DeltaTable(str(zoo / DELTA_RELPATH))
+    assert len(dt.get_add_actions(flatten=True)) == 1  # the live table is one file again
+    snapshot = pq.read_table(zoo / MANIFEST_RELPATH)
+    assert snapshot.schema.metadata[b"jumpstart_zoo.delta_version"] == str(version + 3).encode()
+    after = log.read()[0]
+    ids = sorted([*before.column("policy_id").to_pylist(), f"bc/{CONTINUOUS}/seed-0"])
+    assert sorted(after.column("policy_id").to_pylist()) == ids
+    assert sorted(snapshot.column("policy_id").to_pylist()) == ids
+    by_id = {r["policy_id"]: r for r in after.to_pylist()}
+    assert all(by_id[r["policy_id"]] == r for r in before.to_pylist())  # rows kept exactly
+    assert jz.load(f"bc/{CONTINUOUS}/seed-0", zoo=zoo).act is not None
+
+
+def test_a_zoo_replaced_by_an_older_copy_is_read_afresh(zoo, run_dirs, tmp_path):
+    """A zoo folder deleted and replaced by a copy of its older state, under a process that
+    had read the newer one: the process reads the copy (its log is another one, even where the
+    filesystem gives the new folder the old inode number)."""
+    older = shutil.copytree(zoo, tmp_path / "older")
+    jz.publish(run_dirs[("cql", CONTINUOUS)], zoo=zoo, verify=False)
+    newer = set(jz.list_policies(zoo=zoo)["policy_id"])
+    shutil.rmtree(zoo)
+    shutil.copytree(older, zoo)
+    assert set(jz.list_policies(zoo=zoo)["policy_id"]) == newer - {f"cql/{CONTINUOUS}/seed-0"}
+    for pid in jz.list_policies(zoo=zoo)["policy_id"]:
+        jz.load(pid, zoo=zoo)

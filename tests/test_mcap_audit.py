@@ -5,7 +5,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import CONTINUOUS, DISCRETE, ROOT, artifact_folder
+from conftest import CONTINUOUS, DISCRETE, ROOT, artifact_folder, leaves_unchanged
 
 import jumpstart_zoo as jz
 from eval_harness import AuditError, McapFormatError, Protocol, evaluate
@@ -114,9 +114,12 @@ def test_editing_one_reward_fails_the_audit_naming_the_episode(logged, tmp_path)
                     s["reward"] = 7.0
 
     _rewrite(path, bad, edit)
-    with pytest.raises(AuditError, match=r"episode 3: logged rewards sum to") as ei:
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=r"episode 3: logged rewards sum to") as ei:
         audit(bad)
-    assert len(ei.value.problems) == 1
+    # and the Foxglove view, left alone, no longer shows what /steps holds
+    assert len(ei.value.problems) == 2
+    assert ei.value.problems[1].startswith("episode 3, step 2: /episode/reward shows value 1.0, "
+                                           "the logged reward is 7.0")
 
 
 def test_editing_a_weight_file_fails_the_replay_naming_the_file(logged):
@@ -125,7 +128,7 @@ def test_editing_a_weight_file_fails_the_replay_naming_the_file(logged):
     data = bytearray(weights.read_bytes())
     data[-3] ^= 0x10
     weights.write_bytes(bytes(data))
-    with pytest.raises(AuditError, match=r"model\.safetensors"):
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=r"model\.safetensors"):
         audit(path, replay=True, zoo=zoo)
 
 
@@ -133,13 +136,13 @@ def test_truncated_and_foreign_files(logged, tmp_path):
     _, path, _ = logged
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    with pytest.raises(McapFormatError, match="truncated or corrupt|lacks"):
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="truncated or corrupt|lacks"):
         audit(cut)
     junk = tmp_path / "junk.mcap"
     junk.write_text("not an mcap file")
-    with pytest.raises(McapFormatError, match="not an MCAP file"):
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="not an MCAP file"):
         audit(junk)
-    with pytest.raises(McapFormatError, match="does not exist"):
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="does not exist"):
         audit(tmp_path / "missing.mcap")
 
 
@@ -181,7 +184,7 @@ def test_lowered_r_expert_passes_consistency_but_fails_the_replay(logged, tmp_pa
 
     bad = _forged(path, tmp_path, "r_expert", meta=meta)
     audit(bad)  # self-consistent: plain audit is a consistency check only
-    with pytest.raises(AuditError, match=rf"r_expert: log claims {fake}, recomputed "
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=rf"r_expert: log claims {fake}, recomputed "
                                          rf"{result.r_expert}") as ei:
         audit(bad, replay=True, zoo=zoo)
     assert any(p.startswith("normalized_score") for p in ei.value.problems)
@@ -199,23 +202,33 @@ def test_removed_r_random_with_a_claimed_score_fails(logged, tmp_path):
         return record
 
     bad = _forged(path, tmp_path, "r_random", meta=meta)
-    for kwargs in ({}, {"replay": True, "zoo": zoo}):
-        with pytest.raises(AuditError, match=r"normalized_score 42\.0 is claimed but the result "
-                                             r"has no r_random"):
-            audit(bad, **kwargs)
+    with leaves_unchanged(tmp_path):  # one crafted log, refused with and without the replay
+        for kwargs in ({}, {"replay": True, "zoo": zoo}):
+            with pytest.raises(AuditError, match=r"normalized_score 42\.0 is claimed but the "
+                                                 r"result has no r_random"):
+                audit(bad, **kwargs)
 
 
 def test_zeroed_observations_fail_the_replay_naming_them(logged, tmp_path):
     zoo, path, _ = logged
 
-    def edit(topic, doc):
+    def steps_only(topic, doc):
         if topic == "/steps":
             obs = decode_array(doc["observations"])
             doc["observations"] = encode_array(np.zeros_like(obs))
 
+    def edit(topic, doc):  # a careful forger also zeroes what the Foxglove view shows
+        steps_only(topic, doc)
+        if topic == "/episode/reward":
+            doc["observation"] = [0.0] * len(doc["observation"])
+
+    steps_zeroed = _forged(path, tmp_path, "zeroed-steps", edit=steps_only)
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=r"episode 0, step 0: /episode/reward shows an "
+                                         r"observation other than the logged one"):
+        audit(steps_zeroed)
     bad = _forged(path, tmp_path, "zeroed", edit=edit)
     audit(bad)
-    with pytest.raises(AuditError, match=r"episode 0, step 0: replayed observation differs") as ei:
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=r"episode 0, step 0: replayed observation differs") as ei:
         audit(bad, replay=True, zoo=zoo)
     assert len(ei.value.problems) == 5  # one per episode
 
@@ -230,7 +243,7 @@ def test_a_chunk_whose_observations_do_not_match_their_hash_is_refused(logged, t
 
     stale = tmp_path / "stale-hash.mcap"
     _rewrite(path, stale, edit, rehash=False)
-    with pytest.raises(McapFormatError, match="do not match the chunk's obs_sha256"):
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="do not match the chunk's obs_sha256"):
         audit(stale)
 
 
@@ -244,7 +257,7 @@ def test_another_env_spec_fails_the_replay(logged, tmp_path):
 
     bad = _forged(path, tmp_path, "env_spec", meta=meta)
     audit(bad)
-    with pytest.raises(AuditError, match=r"env_spec max_episode_steps: log claims 17, "
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=r"env_spec max_episode_steps: log claims 17, "
                                          r"recomputed 60") as ei:  # the demo data's limit
         audit(bad, replay=True, zoo=zoo)
     assert len(ei.value.problems) == 1
@@ -260,7 +273,7 @@ def test_another_dataset_name_fails_the_replay(logged, tmp_path):
 
     bad = _forged(path, tmp_path, "dataset", meta=meta)
     audit(bad)
-    with pytest.raises(AuditError, match=rf"dataset: log claims {CONTINUOUS}, the policy's "
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=rf"dataset: log claims {CONTINUOUS}, the policy's "
                                          rf"provenance names {DISCRETE}"):
         audit(bad, replay=True, zoo=zoo)
 
@@ -269,7 +282,7 @@ def test_empty_artifacts_fail_the_replay_naming_the_files(logged, tmp_path):
     zoo, path, _ = logged
     bad = _forged(path, tmp_path, "artifacts", meta=lambda name, r: {} if name == "artifacts" else r)
     audit(bad)
-    with pytest.raises(AuditError, match=r"artifacts record lacks config\.json, model\.safetensors, "
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=r"artifacts record lacks config\.json, model\.safetensors, "
                                          r"provenance\.json, README\.md") as ei:
         audit(bad, replay=True, zoo=zoo)
     assert len(ei.value.problems) == 1
@@ -285,10 +298,12 @@ def test_an_edited_action_fails_the_replay_naming_episode_and_step(logged, tmp_p
                 if s["episode"] == 2 and s["t"] == 4:
                     actions[row] = 1 - actions[row]
             doc["actions"] = encode_array(actions)
+        if topic == "/episode/reward" and (doc["episode"], doc["t"]) == (2, 4):
+            doc["action"] = [1 - doc["action"][0]]  # and what the Foxglove view shows
 
     bad = _forged(path, tmp_path, "action", edit=edit)
     audit(bad)
-    with pytest.raises(AuditError, match=r"episode 2, step 4: replayed action \S+ != logged") as ei:
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=r"episode 2, step 4: replayed action \S+ != logged") as ei:
         audit(bad, replay=True, zoo=zoo)
     assert len(ei.value.problems) == 1
 
@@ -302,7 +317,7 @@ def test_a_result_without_lengths_is_a_format_error_at_the_api_and_the_cli(logge
         return record
 
     bad = _forged(path, tmp_path, "no-lengths", meta=meta)
-    with pytest.raises(McapFormatError, match="the result record lacks lengths"):
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="the result record lacks lengths"):
         audit(bad)
     done = _cli("audit", bad)
     assert done.returncode == 2, done.stderr
@@ -314,8 +329,9 @@ def test_a_result_without_lengths_is_a_format_error_at_the_api_and_the_cli(logge
             record["seeds"] = json.dumps(["0", 1])
         return record
 
-    with pytest.raises(McapFormatError, match="result 'seeds' is not a list of integers"):
-        audit(_forged(path, tmp_path, "bad-seeds", meta=wrong_type))
+    bad_seeds = _forged(path, tmp_path, "bad-seeds", meta=wrong_type)
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="result 'seeds' is not a list of integers"):
+        audit(bad_seeds)
 
 
 def test_array_sizes_are_bounded_by_their_declared_shape(logged, tmp_path):
@@ -325,14 +341,16 @@ def test_array_sizes_are_bounded_by_their_declared_shape(logged, tmp_path):
         if topic == "/steps":
             doc["actions"]["shape"] = [10**9, 10**9]
 
-    with pytest.raises(McapFormatError, match="over the .*-byte limit"):
-        audit(_forged(path, tmp_path, "huge", edit=edit))
+    huge = _forged(path, tmp_path, "huge", edit=edit)
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="over the .*-byte limit"):
+        audit(huge)
 
 
 def test_record_into_an_hf_zoo_is_refused_before_anything_runs(tmp_path):
     cwd = tmp_path / "cwd"
     cwd.mkdir()
-    done = _cli("run", f"bc/{DISCRETE}/seed-0", "--record", "--zoo", "hf://org/name", cwd=cwd)
+    with leaves_unchanged(cwd):
+        done = _cli("run", f"bc/{DISCRETE}/seed-0", "--record", "--zoo", "hf://org/name", cwd=cwd)
     assert done.returncode == 2, done.stderr
     assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1
     assert "hf://org/name" in done.stderr and "read-only" in done.stderr
@@ -351,16 +369,16 @@ def test_replay_recomputes_the_references_instead_of_trusting_the_cache(logged, 
     path = tmp_path / "poisoned.mcap"
     evaluate(PID, Protocol(episodes=5, num_envs=2), zoo=zoo, mcap_path=path, progress=False)
     audit(path)
-    with pytest.raises(AuditError, match=rf"r_expert: log claims 20\.0, recomputed {result.r_expert}"):
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=rf"r_expert: log claims 20\.0, recomputed {result.r_expert}"):
         audit(path, replay=True, zoo=zoo)
 
 
 def test_a_log_over_the_size_limit_is_refused_before_reading(logged, monkeypatch):
-    import eval_harness.mcap_log as mcap_log
+    import eval_harness.mcap_read as mcap_read  # where the reader's limits live
 
     _, path, _ = logged
-    monkeypatch.setattr(mcap_log, "MAX_LOG_BYTES", 1000)
-    with pytest.raises(McapFormatError, match="over the 1000-byte limit"):
+    monkeypatch.setattr(mcap_read, "MAX_LOG_BYTES", 1000)
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="over the 1000-byte limit"):
         audit(path)
 
 
@@ -406,13 +424,14 @@ def test_forged_protocol_id_env_id_and_return_std_fail_naming_each(logged, tmp_p
     bad = tmp_path / "lying.mcap"
     _rewrite(path, bad, meta=_result_meta(protocol_id="p-000000000000", env_id="Hopper-v4",
                                           return_std=12.5))
-    for replay in (False, True):
-        with pytest.raises(AuditError) as ei:
-            audit(bad, replay=replay, zoo=zoo)
-        text = "\n".join(ei.value.problems)
-        assert "result protocol_id" in text and "p-000000000000" in text
-        assert "result env_id" in text and "Hopper-v4" in text
-        assert "return_std 12.5" in text
+    with leaves_unchanged(tmp_path):  # one crafted log, refused with and without the replay
+        for replay in (False, True):
+            with pytest.raises(AuditError) as ei:
+                audit(bad, replay=replay, zoo=zoo)
+            text = "\n".join(ei.value.problems)
+            assert "result protocol_id" in text and "p-000000000000" in text
+            assert "result env_id" in text and "Hopper-v4" in text
+            assert "return_std 12.5" in text
 
 
 def test_a_result_protocol_other_than_the_logged_one_fails(logged, tmp_path):
@@ -422,7 +441,7 @@ def test_a_result_protocol_other_than_the_logged_one_fails(logged, tmp_path):
     bad = tmp_path / "study.mcap"
     study = STUDY_PROTOCOL.to_dict()
     _rewrite(path, bad, meta=_result_meta(protocol=study, protocol_id=study["id"]))
-    with pytest.raises(AuditError, match=r"result protocol episodes .*log claims 100, recomputed 5"):
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=r"result protocol episodes .*log claims 100, recomputed 5"):
         audit(bad, replay=True, zoo=zoo)
 
 
@@ -431,7 +450,7 @@ def test_replay_compares_every_result_key(logged, tmp_path):
     bad = tmp_path / "sampled.mcap"
     _rewrite(path, bad, meta=_result_meta(stochastic="sampled: a Gaussian"))
     audit(bad)  # consistent with itself
-    with pytest.raises(AuditError, match=r"result stochastic: log claims sampled: a Gaussian, "
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=r"result stochastic: log claims sampled: a Gaussian, "
                                          r"recomputed \(absent\)"):
         audit(bad, replay=True, zoo=zoo)
 
@@ -444,7 +463,7 @@ def test_unknown_result_keys_and_mistyped_result_fields_are_refused(logged, tmp_
                                   ("bigint", {"return_mean": 10**400}, r"'return_mean' = 1000")):
         bad = tmp_path / f"{name}.mcap"
         _rewrite(path, bad, meta=_result_meta(**fields))
-        with pytest.raises(McapFormatError, match=pattern):
+        with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match=pattern):
             audit(bad)
 
 
@@ -456,7 +475,7 @@ def test_mistyped_references_fields_are_format_errors(logged, tmp_path, field, v
     bad = tmp_path / "refs.mcap"
     _rewrite(path, bad, meta=lambda n, r: (_edit_json(r, "references", lambda d: d.update({field: value}))
                                           or r) if n == "evaluation" else r)
-    with pytest.raises(McapFormatError, match=rf"references '{field}' = .* is not"):
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match=rf"references '{field}' = .* is not"):
         audit(bad)
 
 
@@ -471,7 +490,7 @@ def test_deep_json_anywhere_in_the_log_is_a_format_error(logged, tmp_path):
     for name, kw in cases.items():
         bad = tmp_path / f"deep_{name}.mcap"
         _raw_rewrite(path, bad, **kw)
-        with pytest.raises(McapFormatError, match="nested too deeply"):
+        with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="nested too deeply"):
             audit(bad)
 
 
@@ -496,8 +515,9 @@ def test_a_decompression_bomb_is_refused_before_it_is_inflated(logged, tmp_path)
     code = ("import re, sys\nfrom eval_harness.mcap_log import read_log\n"
             "try:\n    read_log(sys.argv[1])\nexcept Exception as e:\n    print(type(e).__name__, e)\n"
             "print(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read())[1])\n")
-    proc = subprocess.run([sys.executable, "-c", code, str(bomb)], capture_output=True, text=True,
-                          timeout=120, cwd=ROOT)
+    with leaves_unchanged(tmp_path) as cwd:
+        proc = subprocess.run([sys.executable, "-c", code, str(bomb)], capture_output=True,
+                              text=True, timeout=120, cwd=cwd)
     lines = proc.stdout.strip().splitlines()
     assert lines[0].startswith("McapFormatError") and "limit per chunk" in lines[0], proc.stdout + proc.stderr
     assert int(lines[-1]) < 250_000, f"peak RSS {lines[-1]} KiB"  # one padded message: 136 MiB
@@ -516,24 +536,25 @@ def test_a_chunk_that_inflates_past_its_declared_size_is_refused(logged, tmp_pat
     assert int.from_bytes(raw[at:at + 8], "little") == index.uncompressed_size
     raw[at:at + 8] = (100).to_bytes(8, "little")
     copy.write_bytes(bytes(raw))
-    with pytest.raises(McapFormatError, match="decompresses to more than 100 bytes"):
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="decompresses to more than 100 bytes"):
         audit(copy)
 
 
 def test_padded_oversized_and_too_many_messages_are_refused(logged, tmp_path, monkeypatch):
-    from eval_harness import mcap_log
+    from eval_harness import mcap_read as mcap_log  # the reader's limits live there
 
     _, path, _ = logged
     padded = tmp_path / "padded.mcap"
     _raw_rewrite(path, padded, data=lambda t, i, d: d + b"    " if t == "/episode" else d)
-    with pytest.raises(McapFormatError, match="padded with whitespace"):
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="padded with whitespace"):
         audit(padded)
+    limit = mcap_log.MAX_MESSAGE_BYTES
     monkeypatch.setattr(mcap_log, "MAX_MESSAGE_BYTES", 64)
-    with pytest.raises(McapFormatError, match="over the 64-byte limit per message"):
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="over the 64-byte limit per message"):
         audit(path)
-    monkeypatch.undo()
+    monkeypatch.setattr(mcap_log, "MAX_MESSAGE_BYTES", limit)  # not undo(): that drops the test's home
     monkeypatch.setattr(mcap_log, "MAX_DECODED_BYTES", 1000)
-    with pytest.raises(McapFormatError, match="decompress to more than 1000 bytes in all"):
+    with leaves_unchanged(path.parent), pytest.raises(McapFormatError, match="decompress to more than 1000 bytes in all"):
         audit(path)
 
 
@@ -544,7 +565,7 @@ def test_replay_refuses_a_protocol_costlier_than_the_study_unless_allowed(run_di
     evaluate(PID, Protocol(episodes=2, num_envs=1, max_episode_steps=5000), zoo=zoo,
              mcap_path=path, progress=False)
     audit(path)
-    with pytest.raises(AuditError, match=r"max_episode_steps 5000, over the env's own limit"):
+    with leaves_unchanged(path.parent), pytest.raises(AuditError, match=r"max_episode_steps 5000, over the env's own limit"):
         audit(path, replay=True, zoo=zoo)
     proc = _cli("audit", path, "--replay", "--zoo", zoo)
     assert proc.returncode == 2 and "--allow-long" in proc.stderr

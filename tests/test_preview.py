@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import CONTINUOUS, artifact_folder, tree_snapshot
+from conftest import CONTINUOUS, artifact_folder, leaves_unchanged, reweighted_run, tree_snapshot
 
 import jumpstart_zoo as jz
 from jumpstart_zoo.artifacts.layout import artifact_path
@@ -81,6 +81,75 @@ def test_a_bad_preview_file_is_one_error_and_writes_nothing(zoo, run_dirs, tmp_p
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert tree_snapshot(zoo) == before
+
+
+def test_a_preview_over_32_mib_is_refused_unread_and_writes_nothing(zoo, run_dirs, tmp_path):
+    """A sparse MP4 (a valid ``ftyp`` box, then zeros) one byte over the cap: one ArtifactError at
+    the API and exit 2 at the CLI, the zoo unchanged; a file of exactly the cap passes the check."""
+    from jumpstart_zoo.registry.publish import MAX_PREVIEW_BYTES, check_preview
+
+    assert MAX_PREVIEW_BYTES == 32 * 1024**2
+    ftyp = (24).to_bytes(4, "big") + b"ftypisom" + (512).to_bytes(4, "big") + b"isomiso2"
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    for name, size in (("at_cap.mp4", MAX_PREVIEW_BYTES), ("over.mp4", MAX_PREVIEW_BYTES + 1)):
+        with open(clips / name, "wb") as f:
+            f.write(ftyp)
+            f.truncate(size)  # sparse: no disk used
+    assert check_preview(clips / "at_cap.mp4") == clips / "at_cap.mp4"
+    match = f"the preview is {MAX_PREVIEW_BYTES + 1} bytes; at most {MAX_PREVIEW_BYTES}"
+    with leaves_unchanged(zoo, clips), pytest.raises(ArtifactError, match=match):
+        jz.publish(run_dirs[("iql", CONTINUOUS)], zoo=zoo, preview=clips / "over.mp4", verify=False)
+    with leaves_unchanged(zoo, clips) as cwd:
+        proc = subprocess.run([str(BIN / "jumpstart-zoo"), "publish", str(run_dirs[("iql", CONTINUOUS)]),
+                               "--zoo", str(zoo), "--preview", str(clips / "over.mp4")],
+                              capture_output=True, text=True, timeout=300, cwd=cwd)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and match in lines[0], proc.stderr
+
+
+def _frames(clip):
+    """Every frame of an MP4, decoded to RGB arrays."""
+    import av
+
+    with av.open(str(clip)) as c:
+        return [f.to_ndarray(format="rgb24") for f in c.decode(c.streams.video[0])]
+
+
+def test_the_preview_shows_the_published_weights(zoo, run_dirs, tmp_path):
+    """The published preview is, frame for frame, the rollout of the policy loaded back from the
+    zoo (``jz.load``, its verified published bytes) rendered again through the harness, and it
+    differs from the same episode rolled out by the run's weights before they were changed."""
+    import numpy as np
+
+    from eval_harness.plugin import render_preview
+    from eval_harness.protocol import Protocol, save_protocol
+
+    protocol = str(save_protocol(Protocol(episodes=1, num_envs=1, max_episode_steps=40,
+                                          name="preview-check"), tmp_path / "p.json"))
+    original = run_dirs[("iql", CONTINUOUS)]
+    changed = reweighted_run(original, tmp_path / "reweighted", 1.3)  # other weights, same id
+    jz.publish(changed, zoo=zoo, with_video=True, protocol=protocol, verify=False)
+    published = _frames(artifact_folder(zoo, PID) / "preview.mp4")
+    again = _frames(render_preview(jz.load(PID, zoo=zoo), tmp_path / "again.mp4",
+                                   dataset=CONTINUOUS, protocol=protocol))
+    before = _frames(render_preview(_policy_of(original), tmp_path / "before.mp4",
+                                    dataset=CONTINUOUS, protocol=protocol))
+    assert len(published) >= 5 and len(again) == len(published)
+    assert all(np.array_equal(a, b) for a, b in zip(published, again, strict=True))
+    assert any(not np.array_equal(a, b) for a, b in zip(published, before, strict=False))
+
+
+def _policy_of(run_dir):
+    """The policy of a run directory's own files (what ``render_run_preview`` rebuilds)."""
+    from jumpstart_zoo.artifacts.files import read_run, read_tensors
+    from jumpstart_zoo.backends import get_backend
+
+    config, _ = read_run(run_dir)
+    tensors = read_tensors((run_dir / "model.safetensors").read_bytes(),
+                           (run_dir / "config.json").read_bytes(), str(run_dir / "model.safetensors"))
+    backend = get_backend(config["backend"])
+    return backend.policy(backend.build(config, tensors), config)
 
 
 def test_a_crafted_preview_row_is_a_row_error(zoo):

@@ -89,7 +89,13 @@ def cluster(minari_dir, tmp_path_factory):
 
     temp_dir = str(tmp_path_factory.mktemp("rayc"))
     home = tmp_path_factory.mktemp("ray_home")
-    saved = {k: os.environ.get(k) for k in ("JUMPSTART_ZOO_HOME", LOOPBACK)}
+    # Ray's default temp folder, which ``Cluster`` writes the cluster's address into whatever
+    # ``temp_dir`` says (``<RAY_TMPDIR>/ray/ray_current_cluster``) and which does not exist on a
+    # machine no Ray process has run on: a fresh one of the test session's, made here.
+    ray_tmp = tmp_path_factory.mktemp("raytmp")
+    (ray_tmp / "ray").mkdir()
+    saved = {k: os.environ.get(k) for k in ("JUMPSTART_ZOO_HOME", LOOPBACK, "RAY_TMPDIR")}
+    os.environ["RAY_TMPDIR"] = str(ray_tmp)
     os.environ["JUMPSTART_ZOO_HOME"] = str(home)  # the nodes' own environment (tests forward theirs)
     os.environ[LOOPBACK] = "0"  # every node and driver on 127.0.0.1 (the module's docstring)
     was_cluster, ray_constants.ENABLE_RAY_CLUSTER = ray_constants.ENABLE_RAY_CLUSTER, False

@@ -30,9 +30,35 @@ def _hostile_copy(run_dir: Path, dest: Path, trial: int = 99) -> Path:
     return write_run(dest, tensors, config, provenance)
 
 
-def publish_site_zoo(base: Path) -> Path:
+MEDIA_PID = f"bc/{CONTINUOUS}/trial-1"  # the pendulum's strongest baseline in publish_site_zoo
+
+
+def quick_protocol(folder: Path) -> Path:
+    """A 2-episode protocol file (for previews and rollouts recorded in tests)."""
+    from eval_harness.protocol import Protocol, save_protocol
+
+    return save_protocol(Protocol(episodes=2, num_envs=2, name="quick"), folder / "quick.json")
+
+
+def record_rollouts(zoo: Path, policy_id: str, protocol: Path, folder: str | None = None) -> object:
+    """``jumpstart-eval run ID --video <zoo>/videos/<folder or ID>`` in process: the harness
+    records episode 0 into the zoo (and an MCAP log under ``<zoo>/audit/``); the result."""
+    from eval_harness.evaluate import evaluate
+    from eval_harness.protocol import load_protocol
+
+    return evaluate(policy_id, load_protocol(protocol), zoo=zoo, progress=False, video_episodes=1,
+                    video_dir=zoo / "videos" / (folder or policy_id),
+                    mcap_path=zoo / "audit" / (policy_id.replace("/", "__") + ".mcap"))
+
+
+def publish_site_zoo(base: Path, media: bool = False) -> Path:
     """bc and iql trials on the pendulum, bc on CartPole, one hostile trial (10 policies, 9 scored,
-    scores set by hand), published to ``base/zoo``; the datasets must be available."""
+    scores set by hand), published to ``base/zoo``; the datasets must be available.
+
+    ``media``: :data:`MEDIA_PID` (the pendulum's strongest baseline) is published with a preview
+    rendered by the harness (``publish --with-video``), and the harness records a rollout of it
+    into the zoo's ``videos/`` (``run --video``).
+    """
     import jumpstart_zoo as jz
     from jumpstart_zoo.train.d3rlpy_run import export_run, train
 
@@ -47,7 +73,14 @@ def publish_site_zoo(base: Path) -> Path:
                                    evaluation=ev))
         if (algo, ds) == ("bc", CONTINUOUS):
             runs.append(_hostile_copy(runs[-1], base / "hostile"))
-    jz.publish(runs, zoo=base / "zoo", verify=False)
+    if not media:
+        jz.publish(runs, zoo=base / "zoo", verify=False)
+        return base / "zoo"
+    star = base / f"bc-{CONTINUOUS}-1"
+    jz.publish([r for r in runs if r != star], zoo=base / "zoo", verify=False)
+    protocol = quick_protocol(base)
+    jz.publish(star, zoo=base / "zoo", verify=False, with_video=True, protocol=str(protocol))
+    record_rollouts(base / "zoo", MEDIA_PID, protocol)
     return base / "zoo"
 
 

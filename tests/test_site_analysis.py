@@ -292,8 +292,18 @@ def test_mcap_logs_are_served_only_from_inside_the_zoo(client, logs, zoo):  # no
     page = client.get(f"/policies/{logs['pid']}")
     assert page.status_code == 200
     assert page.text.count(f"{base}?protocol=") == 2  # the two served logs, nothing else linked
-    assert "<code>/etc/passwd</code> <span class=\"note\">not served" in page.text
-    assert "../outside.mcap" in page.text
+    # names only: zoo-relative inside the zoo, the file name alone outside it; no server folder
+    assert mcap["p-inside"]["name"] == mcap["p-inside-abs"]["name"] == "audit/bc-study.mcap"
+    assert mcap["p-missing"]["name"] == "audit/none.mcap" and mcap["p-missing"]["inside_zoo"]
+    assert mcap["p-passwd"]["name"] == "passwd" and not mcap["p-passwd"]["inside_zoo"]
+    for p in ("p-outside-abs", "p-dotdot", "p-dotdot-deep"):
+        assert mcap[p]["name"] == "outside.mcap" and not mcap[p]["inside_zoo"], p
+    assert mcap["p-symlink"]["name"] == "link.mcap" and not mcap["p-symlink"]["inside_zoo"]
+    assert '<code>passwd</code> <span class="note">not served' in page.text
+    api_text = client.get(f"/api/policies/{logs['pid']}").text
+    for text in (page.text, api_text):
+        assert str(zoo.parent) not in text and "/etc/passwd" not in text and "../outside" not in text
+        assert "mcap_path" not in text
 
 
 def test_evaluation_text_is_escaped(client, logs):  # noqa: F811

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 from conftest import CONTINUOUS, artifact_folder
-from test_site import SCRIPT, publish_site_zoo
+from test_site import MEDIA_PID, SCRIPT, publish_site_zoo
 
 pytest_plugins = ["browser"]  # the fixtures browser, live_site (over site_zoo below) and tab
 pytestmark = pytest.mark.browser
@@ -22,8 +22,9 @@ HOSTILE = f"bc/{CONTINUOUS}/trial-99"
 
 @pytest.fixture(scope="module")
 def site_zoo(minari_dir, tmp_path_factory):
-    """bc and iql on the pendulum, bc on CartPole, one hostile trial (10 policies, 9 scored)."""
-    return publish_site_zoo(tmp_path_factory.mktemp("browser_zoo"))
+    """bc and iql on the pendulum, bc on CartPole, one hostile trial (10 policies, 9 scored); the
+    pendulum's strongest baseline with a preview and a rollout the harness recorded."""
+    return publish_site_zoo(tmp_path_factory.mktemp("browser_zoo"), media=True)
 
 
 def _cells(page, selector="main table"):
@@ -33,8 +34,8 @@ def _cells(page, selector="main table"):
 
 
 def _leaderboard(page):
-    header = page.locator("main table thead th").first.inner_text().strip()
-    return header, [tuple(row[:4]) for row in _cells(page)]
+    header = page.locator("#leaderboard thead th").first.inner_text().strip()
+    return header, [tuple(row[:4]) for row in _cells(page, "#leaderboard")]
 
 
 def _api(tab, path):
@@ -61,6 +62,9 @@ def test_home_shows_the_counts_and_the_leaderboard(tab):
     assert ("continuous", "bc", "1", "0.800") in rows
     assert rows == _api_board(_api(tab, "/api/home"))  # the page shows what /api says, in order
     assert page.locator("p >> b", has_text="action_space").count() == 1  # the current grouping, bold
+    datasets = [row[0] for row in _cells(page, "#datasets")]
+    assert datasets == sorted(d["dataset"] for d in _api(tab, "/api/home")["datasets"])
+    assert [row[0] for row in _cells(page, "#algorithms")] == ["bc", "iql"]
     plot = page.locator("img.plot")
     assert "group=action_space" in plot.get_attribute("src")
     assert plot.evaluate("i => i.complete && i.naturalWidth > 0"), "the leaderboard plot did not load"
@@ -224,4 +228,42 @@ def test_the_site_has_a_favicon(tab):
         r = page.request.get(tab.site(path))
         assert r.ok and r.headers["content-type"].startswith("image/svg+xml"), (path, r.status, r.headers)
         assert r.body().lstrip().startswith(b"<svg"), path
+    tab.assert_clean()
+
+
+_PLAYABLE = "v => v.readyState >= 1 && Number.isFinite(v.duration) && v.duration > 0"
+
+
+def test_a_researcher_walks_from_home_to_the_strongest_baseline_and_watches_it(tab):
+    """home → dataset → its best policy: the jz.load line, and both rollout videos play."""
+    page = tab.page
+    tab.goto("/")
+    row = page.locator("#datasets tbody tr", has=page.get_by_role("link", name=CONTINUOUS, exact=True))
+    strongest = row.locator("a.strongest")
+    assert strongest.inner_text() == MEDIA_PID  # also one click from home
+    href = strongest.get_attribute("href")
+    with page.expect_navigation():
+        row.get_by_role("link", name=CONTINUOUS, exact=True).click()  # click 1: the dataset
+    assert page.url == tab.site(f"/datasets/{CONTINUOUS}")
+    first = page.locator("#ranking tbody tr").first
+    assert first.locator("td").nth(1).inner_text() == "bc"
+    with page.expect_navigation():
+        first.get_by_role("link", name=MEDIA_PID, exact=True).first.click()  # click 2: its best policy
+    assert page.url == tab.site(f"/policies/{MEDIA_PID}") == tab.site(href)
+    assert page.locator("#load").inner_text() == f'import jumpstart_zoo as jz\npolicy = jz.load("{MEDIA_PID}")'
+    assert page.locator("#integrity-warning").count() == 0
+    videos = page.locator("video")
+    assert [v.get_attribute("data-kind") for v in videos.all()] == ["preview", "rollout"]
+    durations = []
+    for v in videos.all():
+        handle = v.element_handle()
+        page.wait_for_function(_PLAYABLE, arg=handle, timeout=20_000)
+        durations.append(v.evaluate("v => v.duration"))
+        assert v.evaluate("v => v.error") is None
+    assert all(0 < d < 120 for d in durations), durations
+    api = _api(tab, f"/api/policies/{MEDIA_PID}")
+    assert [v["url"] for v in api["videos"]] == [v.get_attribute("src") for v in videos.all()]
+    videos.first.evaluate("v => { v.currentTime = v.duration / 2; }")  # seeking: byte ranges
+    page.wait_for_function("v => !v.seeking && v.currentTime > 0", arg=videos.first.element_handle())
+    tab.screenshot("policy-videos")
     tab.assert_clean()

@@ -80,7 +80,7 @@ def _token(live_site, name: str) -> str:
 
 
 def _submissions(tab) -> list:
-    r = tab.page.request.get(tab.site("/api/submissions?limit=500"))
+    r = tab.page.request.get(tab.site("/api/submissions?per_page=200"))
     assert r.ok, (r.status, r.text())
     return r.json()["submissions"]
 

@@ -20,7 +20,7 @@ from jumpstart_site.store import Base, JobState, Tier, migrate, open_store
 from jumpstart_site.store.engine import current_revision
 from jumpstart_site.store.models import Job, Submission, Token, VerifiedResult
 
-TABLES = {"tokens", "submissions", "jobs", "verified_results", "flags"}
+TABLES = {"tokens", "submissions", "jobs", "verified_results", "flags", "claim_uploads"}
 SHA = {"model_sha256": "a" * 64, "config_sha256": "b" * 64, "provenance_sha256": "c" * 64}
 
 
@@ -63,7 +63,8 @@ def test_open_store_migrates_a_fresh_database_to_head(postgres_url):
     try:
         assert engine.dialect.name == "postgresql"
         assert current_revision(engine) == _head()
-        assert TABLES | {"alembic_version"} == set(inspect(engine).get_table_names())
+        assert TABLES <= set(Base.metadata.tables)  # the migrations make exactly the models' tables
+        assert set(Base.metadata.tables) | {"alembic_version"} == set(inspect(engine).get_table_names())
     finally:
         engine.dispose()
 

@@ -81,7 +81,7 @@ def _leftovers(data: Path) -> list[Path]:
 
 
 def _count_submissions(client) -> int:
-    return len(client.get("/api/submissions?limit=500").json()["submissions"])
+    return client.get("/api/submissions?per_page=1").json()["total"]
 
 
 def _refused(client, app_and_tokens, files, status, needle, token="user"):
@@ -279,7 +279,7 @@ def test_twenty_concurrent_submissions_none_lost_none_duplicated(app_and_tokens,
     ids = [r.json()["submission_id"] for r in results]
     assert len(set(ids[:20])) == 20 and set(ids[20:]) == {ids[0]}
     assert sum(not r.json()["duplicate"] for r in results) == 20
-    listed = {s["id"] for s in client.get("/api/submissions?limit=500").json()["submissions"]}
+    listed = {s["id"] for s in client.get("/api/submissions?per_page=200").json()["submissions"]}
     assert set(ids) <= listed
 
 
@@ -318,7 +318,13 @@ def test_a_claimed_scores_table_is_stored_as_claimed_only(client, tokens):
            f"Demo,{CONTINUOUS},otheralgo,0.91\n").encode()
     r = client.post("/api/claimed-scores", files={"scores.csv": ("scores.csv", csv, "text/csv")},
                     headers=_auth(tokens["user"]))
-    assert r.status_code == 201 and r.json() == {"stored": 2, "tier": "claimed"}
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert {k: body[k] for k in ("stored", "duplicates", "tier")} == {"stored": 2, "duplicates": 0,
+                                                                      "tier": "claimed"}
+    again = client.post("/api/claimed-scores", files={"scores.csv": ("scores.csv", csv, "text/csv")},
+                        headers=_auth(tokens["user"]))  # the same table: stored once, its ids returned
+    assert again.status_code == 200 and again.json()["stored"] == 0 and again.json()["ids"] == body["ids"]
     rows = client.get("/api/results?tier=claimed").json()["results"]
     assert {r["algorithm"] for r in rows} == {"newalgo", "otheralgo"} and all(r["tier"] == "claimed" for r in rows)
     assert client.get("/api/results?tier=verified").json()["results"] == [] or all(

@@ -154,16 +154,46 @@ def test_weights_that_do_not_fit_their_config_are_refused_before_storage(env, tm
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 500_000  # KiB: not 3 GB
 
 
-def test_the_child_runs_under_its_memory_limit(env, tmp_path):
+def _wide_run(base: Path, width: int) -> Path:
+    """A BC run of the submitted kind whose two hidden layers are ``width`` wide (its weights
+    alone take ``4 * width**2`` bytes, and its evaluation several times that)."""
+    import d3rlpy
+
+    from jumpstart_zoo.train.d3rlpy_run import export_run, train
+
+    run = train("bc", CONTINUOUS, n_steps=1, seed=0, d3rlpy_kwargs={
+        "batch_size": 8, "encoder_factory": d3rlpy.models.VectorEncoderFactory(hidden_units=[width, width])})
+    return export_run(run, base, trial=7, search="random")
+
+
+def test_an_evaluation_past_the_memory_limit_is_stopped_and_one_under_it_finishes(env, tmp_path):
+    """The address-space limit bounds the forked child's whole address space, the template's
+    pre-imported torch and d3rlpy included: 320 MiB beyond them lets the small policy's evaluation
+    finish, and stops the one whose 6000-wide layers (144 MB of weights) need several times that."""
     from jumpstart_site.worker import Limits
 
-    run = reweighted_run(env["run"], tmp_path / "mem", 1.2)
-    sub = _submit(env, run)
-    _worker(env, limits=Limits(address_space_bytes=200 * 2**20)).run_once()
-    job = _job(env, sub["job_id"])
-    assert job.state == "FAILED" and job.reason, job.reason
-    assert "Memory" in job.reason or "memory" in job.reason or "signal" in job.reason \
-        or "cannot allocate" in job.reason.lower() or "ImportError" in job.reason, job.reason
+    small = _submit(env, reweighted_run(env["run"], tmp_path / "small", 1.2))
+    wide = _submit(env, _wide_run(tmp_path / "wide", 6000))
+    worker = _worker(env)
+    worker.start()
+    assert worker.start_method == "fork" and worker.forkserver is not None
+    limit = worker.forkserver.vm_bytes + 320 * 2**20
+    worker.config.limits = Limits(address_space_bytes=limit)
+    assert worker.run_once() == small["job_id"]
+    job = _job(env, small["job_id"])
+    assert job.state == "FINISHED", job.reason
+    assert worker.run_once() == wide["job_id"]
+    job = _job(env, wide["job_id"])
+    assert job.state == "FAILED", job.reason
+    reason = job.reason.lower()
+    assert any(k in reason for k in ("memoryerror", "can't allocate memory", "cannot allocate memory",
+                                     "could not allocate memory", "(cpu-time or memory limit)")), job.reason
+    assert "importerror" not in reason and "modulenotfound" not in reason, job.reason
+    from jumpstart_site.errors import JobError
+
+    with pytest.raises(JobError, match="raise --memory-gb"):  # a limit the template alone exceeds
+        _worker(env, limits=Limits(address_space_bytes=worker.forkserver.vm_bytes)).start()
+    worker.close()
 
 
 def test_the_sandbox_has_no_network_where_the_kernel_allows(tmp_path):
@@ -192,6 +222,121 @@ def test_the_wall_clock_limit_kills_the_child(tmp_path):
     assert out.timed_out and out.wall_s < 10 and "wall-clock" in out.reason
 
 
+# ----------------------------------------------------------------- the fork server
+@pytest.fixture(scope="module")
+def probes():
+    """A fork server whose children run ``tests/sandbox_probes.py`` (after the real preload)."""
+    from jumpstart_site.worker.forkserver import ForkServer
+
+    here = str(Path(__file__).resolve().parent)
+    server = ForkServer({**os.environ, "PYTHONPATH": os.pathsep.join([here, os.environ.get("PYTHONPATH", "")])},
+                        entry="sandbox_probes:main")
+    server.start()
+    yield server
+    server.close()
+
+
+def _probe(server, folder: Path, limits, **args):
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "probe.json").write_text(json.dumps(args))
+    return server.run(folder, limits, tick_s=0.2)
+
+
+def test_a_forked_child_is_confined_before_it_touches_the_job(probes, tmp_path):
+    from jumpstart_site.worker.sandbox import Limits
+
+    limit = probes.vm_bytes + 512 * 2**20
+    out = _probe(probes, tmp_path / "job", Limits(address_space_bytes=limit, cpu_s=77, max_files=99),
+                 probe="inspect")
+    assert out.returncode == 0, out.stderr_tail
+    seen = json.loads((tmp_path / "job" / "probe-out.json").read_text())
+    assert seen["as"] == [limit, limit] and seen["cpu"] == [77, 82] and seen["core"] == [0, 0]
+    assert seen["nofile"] == [99, 99]
+    assert seen["sid"] == seen["pid"] == seen["pgid"], "a session of its own"
+    assert seen["ppid"] == probes.proc.pid, "forked from the template"
+    assert set(seen["fds"]) <= {0, 1, 2, 3}, seen["fds"]  # 3: the listing's own descriptor
+    assert seen["threads"] == 1 and seen["torch_imported"] and seen["cwd"] == str(tmp_path / "job")
+    assert probes.vm_bytes > 500 * 2**20, "torch and d3rlpy were imported before the fork"
+
+
+def test_the_forked_child_has_no_network_where_the_kernel_allows(probes, tmp_path):
+    from jumpstart_site.worker.sandbox import Limits
+
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen()
+        port = srv.getsockname()[1]
+        out = _probe(probes, tmp_path / "a", Limits(), probe="network", port=port)
+        if os.geteuid() == 0:
+            assert out.network_isolated
+        assert out.returncode == (7 if out.network_isolated else 0), out
+        free = _probe(probes, tmp_path / "b", Limits(isolate_network=False), probe="network", port=port)
+        assert free.returncode == 0 and not free.network_isolated
+
+
+def test_the_memory_limit_stops_a_forked_allocation_past_it(probes, tmp_path):
+    """RLIMIT_AS is set after the fork, absolute: the template's mappings count against it.
+    256 MiB beyond them: 64 MiB can be allocated, twice the whole limit cannot."""
+    from jumpstart_site.worker.sandbox import Limits
+
+    limits = Limits(address_space_bytes=probes.vm_bytes + 256 * 2**20)
+    ok = _probe(probes, tmp_path / "ok", limits, probe="allocate", bytes=64 * 2**20)
+    assert ok.returncode == 0, ok.stderr_tail
+    big = _probe(probes, tmp_path / "big", limits, probe="allocate", bytes=2 * limits.address_space_bytes)
+    assert big.returncode == 3, big.stderr_tail
+    assert json.loads((tmp_path / "big" / "error.json").read_text())["type"] == "MemoryError"
+    assert not (tmp_path / "big" / "probe-out.json").exists()
+
+
+def test_the_wall_clock_and_a_taken_job_kill_the_forked_child(probes, tmp_path):
+    from jumpstart_site.worker.sandbox import Limits
+
+    out = _probe(probes, tmp_path / "wall", Limits(wall_s=1.0), probe="sleep", seconds=60)
+    assert out.timed_out and out.wall_s < 15 and "wall-clock" in out.reason
+    pid = json.loads((tmp_path / "wall" / "probe-out.json").read_text())["pid"]
+    assert not _running(pid)
+    folder = tmp_path / "taken"
+    folder.mkdir()
+    (folder / "probe.json").write_text(json.dumps({"probe": "sleep", "seconds": 60}))
+    ticks = []
+    out = probes.run(folder, Limits(), tick=lambda: ticks.append(1) or len(ticks) < 3, tick_s=0.2)
+    assert not out.timed_out and out.returncode == -signal.SIGKILL and len(ticks) == 3
+    assert probes.alive, "the template serves the next job"
+
+
+def test_a_child_dies_with_its_template_and_a_new_template_serves_the_next(probes, tmp_path):
+    from jumpstart_site.worker.forkserver import ForkServerError
+    from jumpstart_site.worker.sandbox import Limits
+
+    folder = tmp_path / "orphan"
+    folder.mkdir()
+    (folder / "probe.json").write_text(json.dumps({"probe": "sleep", "seconds": 60}))
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            probes.run(folder, Limits(), tick_s=0.2)
+        except BaseException as exc:  # noqa: BLE001 - checked below
+            errors.append(exc)
+
+    t = threading.Thread(target=run)
+    t.start()
+    deadline = time.monotonic() + 60
+    while not (folder / "probe-out.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    pid = json.loads((folder / "probe-out.json").read_text())["pid"]
+    os.kill(probes.proc.pid, signal.SIGKILL)
+    t.join(timeout=30)
+    assert errors and isinstance(errors[0], ForkServerError), errors
+    deadline = time.monotonic() + 10
+    while _running(pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _running(pid), "the child outlived its template"
+    probes.start()
+    again = _probe(probes, tmp_path / "again", Limits(), probe="inspect")
+    assert again.returncode == 0
+
+
 # ----------------------------------------------------------------- a worker killed mid-job
 def _children_of(pid: int) -> list[int]:
     out = []
@@ -206,39 +351,65 @@ def _children_of(pid: int) -> list[int]:
     return out
 
 
-def test_a_job_whose_worker_was_killed_is_requeued_and_finished_by_another(env, tmp_path):
-    run = reweighted_run(env["run"], tmp_path / "killed", 1.3)
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        kids = _children_of(todo.pop())
+        out += kids
+        todo += kids
+    return out
+
+
+def _running(pid: int) -> bool:
+    try:
+        return "zombie" not in Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("start", ["fork", "spawn"])
+def test_a_job_whose_worker_was_killed_is_requeued_and_finished_by_another(env, tmp_path, start):
+    """SIGKILL to the worker alone: its template and the evaluation it forked die with it; the
+    job is re-queued once its heartbeat is stale, the dead attempt's folder is collected."""
+    run = reweighted_run(env["run"], tmp_path / "killed", 1.3 if start == "fork" else 1.31)
     sub = _submit(env, run)
     proc = subprocess.Popen([EXE, "worker", "--zoo", str(env["zoo"]), "--db", env["db"], "--data",
-                             str(env["data"]), "--protocol", "demo", "--heartbeat", "0.5"],
+                             str(env["data"]), "--protocol", "demo", "--heartbeat", "0.5", "--start", start],
                             env=env["env_vars"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
+    want = 2 if start == "fork" else 1  # worker → template → evaluation, or worker → evaluation
     try:
-        deadline = time.monotonic() + 120
-        child = []
+        deadline = time.monotonic() + 180
+        below: list[int] = []
         while time.monotonic() < deadline:
             job = _job(env, sub["job_id"])
-            child = _children_of(proc.pid)
-            if job.state == "RUNNING" and child:
+            below = _descendants(proc.pid)
+            if job.state == "RUNNING" and len(below) >= want and list((env["data"] / "jobs").glob(
+                    f"{sub['job_id']}-1-*/job.json")):
                 break
             assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
             time.sleep(0.2)
-        assert job.state == "RUNNING" and child, "the worker never started the job's child"
-        os.kill(proc.pid, signal.SIGKILL)  # the worker only: its child must die with it
+        assert job.state == "RUNNING" and len(below) >= want, "the worker never started the job's child"
+        os.kill(proc.pid, signal.SIGKILL)  # the worker only: what it started must die with it
         proc.wait()
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    time.sleep(1.0)
-    assert not any(Path(f"/proc/{c}").exists() and "zombie" not in Path(f"/proc/{c}/status").read_text()
-                   for c in child), "the evaluation child outlived its worker"
+    deadline = time.monotonic() + 10
+    while any(_running(c) for c in below) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_running(c) for c in below), "the template or the evaluation outlived its worker"
     assert _job(env, sub["job_id"]).state == "RUNNING"  # nobody knows yet
-    rescuer = _worker(env, stale_s=1.0)
+    assert list((env["data"] / "jobs").glob(f"{sub['job_id']}-1-*")), "the dead attempt's folder"
+    rescuer = _worker(env, stale_s=1.0, start_method=start)
     time.sleep(1.2)
     assert rescuer.run_once() == sub["job_id"]
     job = _job(env, sub["job_id"])
     assert job.state == "FINISHED" and job.attempts == 2, job.reason
-    assert job.worker_id == rescuer.id
+    assert job.worker_id == rescuer.id and job.worker_id.startswith("w-")
+    assert socket.gethostname() not in job.worker_id
+    assert not list((env["data"] / "jobs").glob(f"{sub['job_id']}-*")), "every attempt's folder is gone"
+    rescuer.close()
 
 
 # ----------------------------------------------------------------- the queue itself
@@ -337,10 +508,16 @@ def test_the_worker_and_token_commands_refuse_bad_input_in_one_line(tmp_path):
     for args, needle in ((("token", "revoke", token, "--db", db), "unknown or already revoked"),
                          (("token", "create", "--name", " ", "--db", db), "invalid name"),
                          (("worker", "--db", "bogus://x", "--once"), "cannot create an engine"),
-                         (("worker", "--db", db, "--protocol", "nope", "--once"), "jumpstart-study")):
+                         (("worker", "--db", db, "--protocol", "nope", "--once"), "jumpstart-study"),
+                         (("worker", "--db", db, "--start", "forks", "--once"), "not one of: fork, spawn"),
+                         (("worker", "--db", db, "--id", "myhost:1", "--once"), "12 lowercase hex digits")):
         out = run(*args)
         assert out.returncode == 2 and needle in out.stderr, (args, out.stderr)
         assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+    # known only once the template has imported everything: its log, then one line, exit 2
+    out = run("worker", "--db", db, "--memory-gb", "0.6", "--once")
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert "raise --memory-gb, or use --start spawn" in out.stderr.strip().splitlines()[-1]
     engine.dispose()
 
 

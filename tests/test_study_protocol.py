@@ -148,6 +148,58 @@ def test_expert_override_is_used_and_labelled(zoo, minari_dir, tmp_path):
     assert audit(log, replay=True, zoo=zoo).replayed
 
 
+def test_the_demo_medium_data_is_scored_against_its_expert_siblings_mean(minari_dir, tmp_path):
+    """``demo-invertedpendulum-medium``'s own mean return is a noisy controller's: R_expert is its
+    expert sibling's mean, named with its content hash in the log's references, replayed by the
+    audit; a protocol's override still wins."""
+    from conftest import MEDIUM
+
+    from eval_harness.mcap_log import read_log
+    from jumpstart_zoo.datasets.minari_io import content_sha256, episode_returns, load_dataset
+    from jumpstart_zoo.train.d3rlpy_run import export_run, train
+
+    zoo = tmp_path / "zoo"
+    run = export_run(train("bc", MEDIUM, n_steps=3, seed=0, d3rlpy_kwargs={"batch_size": 8}), tmp_path / "run")
+    (pid,) = jz.publish(run, zoo=zoo)
+    expert, medium = load_dataset(CONTINUOUS), load_dataset(MEDIUM)
+    log = tmp_path / "medium.mcap"
+    r = evaluate(pid, Protocol(episodes=2, num_envs=2), zoo=zoo, progress=False, mcap_path=log)
+    assert r.expert_reference == "expert_sibling"
+    assert r.r_expert == pytest.approx(float(np.mean(episode_returns(expert))))
+    assert r.r_expert != pytest.approx(float(np.mean(episode_returns(medium))))
+    refs = json.loads(read_log(log).evaluation["references"])
+    assert refs["expert_dataset"] == CONTINUOUS and refs["expert_dataset_sha256"] == content_sha256(expert)
+    assert refs["r_expert_dataset_mean"] == pytest.approx(float(np.mean(episode_returns(medium))))
+    assert audit(log, replay=True, zoo=zoo).replayed
+    proto = Protocol(episodes=2, num_envs=2, expert_overrides={catalog.get(MEDIUM).minari_id: 500.0})
+    over = evaluate(pid, proto, zoo=zoo, progress=False)
+    assert over.expert_reference == "override" and over.r_expert == 500.0
+
+
+@pytest.mark.parametrize("doc, match", [
+    ("[1, 2]", "not an expert-references document"),
+    ('{"schema_version": 1, "siblings": {"demo-invertedpendulum-medium": {"expert_dataset": "nope"}}}',
+     "'nope' is not a catalog dataset"),
+    ('{"schema_version": 1, "siblings": {"demo-invertedpendulum-medium": {}}}', "names no expert_dataset"),
+    ('{"schema_version": 2, "siblings": {}}', "schema_version 1"),
+])
+def test_a_crafted_expert_references_file_is_one_dataset_error(tmp_path, monkeypatch, doc, match):
+    import shutil
+
+    from eval_harness.references import expert_sibling
+    from jumpstart_zoo.errors import DatasetError
+
+    manifests = tmp_path / "manifests"
+    shutil.copytree(ROOT / "manifests", manifests)
+    (manifests / "expert_references.json").write_text(doc)
+    monkeypatch.setenv("JUMPSTART_ZOO_MANIFESTS", str(manifests))
+    with pytest.raises(DatasetError, match=match):
+        expert_sibling("demo-invertedpendulum-medium")
+    (manifests / "expert_references.json").write_bytes(b" " * (1024**2 + 1))
+    with pytest.raises(DatasetError, match="at most"):
+        expert_sibling("demo-invertedpendulum-medium")
+
+
 @pytest.mark.parametrize("fields,field,choices", [
     ({"episode_selection": "first"}, "episode_selection", "'seeded-fixed', 'first-to-finish'"),
     ({"seed": None}, "seed", "null, unseeded, only with episode_selection 'first-to-finish'"),

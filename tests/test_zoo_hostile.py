@@ -1,7 +1,8 @@
 """A zoo's manifest and folders are hostile until checked: crafted rows, symlinks, sizes, races.
 
 Each attack crafts the bad file itself, runs the public API, and checks the typed error and
-that nothing outside the zoo was read (no outside sha256 in any message) or changed.
+that nothing outside the zoo was read (no outside sha256 in any message) and that the zoo, the
+home folder and the working directory are unchanged (``conftest.leaves_unchanged``).
 """
 
 import json
@@ -12,7 +13,16 @@ import sys
 import numpy as np
 import pyarrow as pa
 import pytest
-from conftest import CONTINUOUS, DISCRETE, ROOT, artifact_folder, reweighted_run, run_python, tree_snapshot
+from conftest import (
+    CONTINUOUS,
+    DISCRETE,
+    ROOT,
+    artifact_folder,
+    leaves_unchanged,
+    reweighted_run,
+    run_python,
+    tree_snapshot,
+)
 from manifest_forge import forge, to_legacy, zoo_rows
 
 import jumpstart_zoo as jz
@@ -78,19 +88,18 @@ def test_crafted_manifest_row_is_refused_on_every_read(zoo, tmp_path, column, ma
     outside.mkdir(parents=True)
     (outside / "model.safetensors").write_bytes(b"outside secret bytes")
     _rewrite(zoo, column, make(_iql_index(zoo)))
-    before = tree_snapshot(zoo)
-    for call in _calls(zoo):
-        with pytest.raises(ManifestError, match=named) as ei:
-            call()
-        assert sha256_file(outside / "model.safetensors") not in str(ei.value)
-    assert tree_snapshot(zoo) == before
+    with leaves_unchanged(zoo, outside):
+        for call in _calls(zoo):
+            with pytest.raises(ManifestError, match=named) as ei:
+                call()
+            assert sha256_file(outside / "model.safetensors") not in str(ei.value)
 
 
 def test_well_shaped_path_with_a_wrong_digest_is_refused_before_reading(zoo):
     i = _iql_index(zoo)
     _rewrite(zoo, "artifact_path", lambda vs: [(f"policies/{PID}/{'0' * 32}" if k == i else v)
                                                for k, v in enumerate(vs)])
-    with pytest.raises(ManifestError, match="content-addressed folder"):
+    with leaves_unchanged(zoo), pytest.raises(ManifestError, match="content-addressed folder"):
         jz.load(PID, zoo=zoo)
     assert len(jz.list_policies(zoo=zoo)) == 2  # the shape is valid; only use is refused
 
@@ -99,7 +108,7 @@ def test_symlinked_model_to_dev_zero_is_refused_without_reading(zoo):
     model = artifact_folder(zoo, PID) / "model.safetensors"
     model.unlink()
     model.symlink_to("/dev/zero")
-    with pytest.raises(ArtifactError, match="symlink"):
+    with leaves_unchanged(zoo), pytest.raises(ArtifactError, match="symlink"):
         jz.load(PID, zoo=zoo)
 
 
@@ -111,7 +120,7 @@ def test_symlinked_folder_to_an_identical_copy_outside_is_refused(zoo, tmp_path)
     shutil.copytree(folder, copy)
     shutil.rmtree(folder)
     folder.symlink_to(copy, target_is_directory=True)
-    with pytest.raises(ArtifactError, match="never cross a symlink"):
+    with leaves_unchanged(zoo, copy), pytest.raises(ArtifactError, match="never cross a symlink"):
         jz.load(PID, zoo=zoo)
 
 
@@ -119,7 +128,7 @@ def test_grown_file_is_refused_by_size_before_hashing(zoo):
     model = artifact_folder(zoo, PID) / "model.safetensors"
     with open(model, "ab") as f:
         f.write(b"\0" * 4096)
-    with pytest.raises(IntegrityError, match="size is"):
+    with leaves_unchanged(zoo), pytest.raises(IntegrityError, match="size is"):
         jz.load(PID, zoo=zoo)
 
 
@@ -131,7 +140,8 @@ def test_malformed_schema_version_is_one_typed_error(zoo):
     meta = dict(table.schema.metadata)
     meta[b"jumpstart_zoo.schema_version"] = b"one"
     pq.write_table(table.replace_schema_metadata(meta), path)
-    with pytest.raises(ManifestError, match="malformed manifest schema_version 'one'"):
+    with leaves_unchanged(zoo), \
+            pytest.raises(ManifestError, match="malformed manifest schema_version 'one'"):
         jz.list_policies(zoo=zoo)
 
 
@@ -149,7 +159,8 @@ def test_hf_snapshot_link_outside_blobs_is_refused(zoo, tmp_path):
     # huggingface_hub reads HF_HUB_CACHE once, at import: load in a fresh interpreter
     code = (f"import jumpstart_zoo as jz\ntry:\n    jz.load({PID!r}, zoo='hf://jumpstart/evil')\n"
             "except jz.JumpStartZooError as e:\n    print(type(e).__name__, e)\n")
-    proc = run_python(code, env={"HF_HUB_CACHE": str(cache), "HF_HUB_OFFLINE": "1"})
+    with leaves_unchanged(zoo, cache, secret) as cwd:
+        proc = run_python(code, env={"HF_HUB_CACHE": str(cache), "HF_HUB_OFFLINE": "1"}, cwd=cwd)
     assert proc.stdout.startswith("ArtifactError") and "outside the snapshot's blobs" in proc.stdout, \
         (proc.stdout, proc.stderr[-2000:])
 
@@ -189,35 +200,92 @@ def test_failed_staging_leaves_nothing(zoo, run_dirs, monkeypatch):
 
 
 _CRASH_AT = r"""
-import os, shutil, signal, sys
-n = int(sys.argv[1])
+import os, shutil, signal, sys, time
+mode, arg, zoo, run = sys.argv[1:5]
+parent = os.getpid()
+if mode != "op":  # a killer process, forked first; on the go byte (the Delta commit entered):
+    table = os.path.join(zoo, "manifests", "policies.delta")
+    log = os.path.join(table, "_delta_log")
+    go_r, go_w = os.pipe()
+    if os.fork() == 0:
+        os.close(go_w)
+        target = f"{max(int(f[:20]) for f in os.listdir(log) if f[:20].isdigit()) + 1:020d}.json"
+        data = {f for f in os.listdir(table) if f.endswith(".parquet")}
+        if os.read(go_r, 1):
+            if mode == "delay":  # after a fixed delay
+                time.sleep(float(arg))
+            deadline = time.monotonic() + 60
+            while mode != "delay" and time.monotonic() < deadline:  # or as soon as delta-rs has
+                if mode == "on-log" and os.path.exists(os.path.join(log, target)):
+                    break  # ... written the commit's log entry (the commit point)
+                if mode == "on-data" and any(f.endswith(".parquet") and f not in data
+                                             for f in os.listdir(table)):
+                    break  # ... written the new data file (before the log entry)
+            if os.getppid() == parent:  # not a reused pid: the publisher is still running
+                os.kill(parent, signal.SIGKILL)
+        os._exit(0)
+    os.close(go_r)
 count = [0]
+def point():
+    count[0] += 1
+    if mode == "op" and count[0] == int(arg):
+        os.kill(os.getpid(), signal.SIGKILL)
 def killing(fn):
     def wrapped(*a, **k):
-        count[0] += 1
-        if count[0] == n:
-            os.kill(os.getpid(), signal.SIGKILL)
+        point()
         return fn(*a, **k)
     return wrapped
+import deltalake
+real_write = deltalake.write_deltalake
+def write(*a, **k):  # the Delta commit: delta-rs writes the data file and the log entry in Rust
+    point()  # just before it
+    if mode != "op":
+        os.write(go_w, b"x")
+    t0 = time.perf_counter()
+    out = real_write(*a, **k)
+    os.write(1, f"returned {time.perf_counter() - t0:.6f}\n".encode())  # unbuffered: kept if killed
+    point()  # just after it
+    return out
+deltalake.write_deltalake = write
 import jumpstart_zoo as jz
 for mod, name in ((os, "replace"), (os, "rename"), (os, "rmdir"), (os, "unlink"), (os, "mkdir"),
                   (os, "fsync"), (shutil, "rmtree"), (shutil, "copyfile")):
     setattr(mod, name, killing(getattr(mod, name)))
-jz.publish(sys.argv[3], zoo=sys.argv[2], overwrite=True, verify=False)
-print("steps", count[0])
-sys.stdout.flush()
+jz.publish(run, zoo=zoo, overwrite=True, verify=False)
+os.write(1, f"steps {count[0]}\n".encode())
 os._exit(0)  # as _READER: no interpreter teardown after the work is done
 """
+
+#: Kill times after delta-rs's write is entered, as fractions of the commit's measured duration.
+_KILL_FRACTIONS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2, 1.5)
 
 
 @pytest.mark.slow
 def test_sigkill_at_every_step_of_an_overwrite_keeps_a_loadable_policy(zoo, run_dirs, tmp_path):
+    """An overwrite publish in a subprocess, SIGKILLed (1) at each Python-level file operation
+    (os.replace, rename, rmdir, unlink, mkdir, fsync, shutil.rmtree, copyfile) and just before
+    and just after the Delta commit (``deltalake.write_deltalake``), and (2) inside that commit,
+    while delta-rs writes in Rust, by a killer process forked beforehand: at delays swept over
+    the commit's measured duration, the moment the new data file appears and the moment the
+    commit's log entry appears. Each attempt starts from the same copy of the zoo; after each
+    kill the id loads, verified, with the old bytes or the new, the next publish works, and no
+    folder is left that the manifest does not list."""
+    import shutil
+
+    from jumpstart_zoo.registry.publish import collect_garbage
+
     old = jz.info(PID, zoo=zoo).row
     new_dir = reweighted_run(run_dirs[("iql", CONTINUOUS)], tmp_path / "new", 1.3)
     new_model = sha256_file(new_dir / "model.safetensors")
-    n, outcomes = 1, []
-    while True:
-        proc = subprocess.run([sys.executable, "-c", _CRASH_AT, str(n), str(zoo), str(new_dir)],
+    pristine = tmp_path / "pristine"
+    shutil.copytree(zoo, pristine, symlinks=True)
+
+    tries = iter(range(1000))
+
+    def attempt(mode, arg):
+        zoo = tmp_path / f"try-{next(tries)}"  # a fresh copy (and path) for every attempt
+        shutil.copytree(pristine, zoo, symlinks=True)
+        proc = subprocess.run([sys.executable, "-c", _CRASH_AT, mode, str(arg), str(zoo), str(new_dir)],
                               capture_output=True, text=True, timeout=300, cwd=ROOT)
         assert proc.returncode in (0, -9), proc.stderr[-2000:]
         row = jz.info(PID, zoo=zoo).row   # loads, verified, after every kill
@@ -225,21 +293,37 @@ def test_sigkill_at_every_step_of_an_overwrite_keeps_a_loadable_policy(zoo, run_
         assert row["model_sha256"] in (old["model_sha256"], new_model)
         if row["model_sha256"] == old["model_sha256"]:
             assert row["artifact_path"] == old["artifact_path"]
-        outcomes.append(row["model_sha256"] == new_model)
-        if proc.returncode == 0:
+        committed = row["model_sha256"] == new_model
+        jz.publish(new_dir, zoo=zoo, overwrite=True, verify=False)  # the next publish works
+        assert jz.info(PID, zoo=zoo).row["model_sha256"] == new_model
+        collect_garbage(zoo)
+        listed = set(zoo_rows(zoo).column("artifact_path").to_pylist())
+        on_disk = {str(p.relative_to(zoo)) for p in (zoo / "policies").glob("*/*/*/*")}
+        assert on_disk == listed and not (zoo / ".staging").exists()
+        returned = [float(w.split()[1]) for w in proc.stdout.splitlines() if w.startswith("returned")]
+        return proc.returncode, committed, returned
+
+    n, outcomes = 1, []
+    while True:  # kill point n of the same publish from the same zoo, until a run completes
+        rc, committed, returned = attempt("op", n)
+        outcomes.append(committed)
+        if rc == 0:
             break
-        # undo a completed commit so the next kill point also starts from the old version
-        if outcomes[-1]:
-            jz.publish(run_dirs[("iql", CONTINUOUS)], zoo=zoo, overwrite=True)
         n += 1
     assert n > 5 and not outcomes[0] and outcomes[-1]  # early kills keep old, the full run commits
-    print(f"kill points: {n - 1}, of which {sum(outcomes[:-1])} after the commit")
-    from jumpstart_zoo.registry.publish import collect_garbage
-
-    collect_garbage(zoo)
-    listed = {r for r in zoo_rows(zoo).column("artifact_path").to_pylist()}
-    on_disk = {str(p.relative_to(zoo)) for p in (zoo / "policies").glob("*/*/*/*")}
-    assert on_disk == listed and not (zoo / ".staging").exists()
+    commit_s = returned[0]
+    timed = [("delay", round(f * commit_s, 6)) for f in _KILL_FRACTIONS]
+    timed += [("on-data", 0)] * 3 + [("on-log", 0)] * 3
+    inside = []  # (how, committed) of the kills that landed before write_deltalake returned
+    for mode, arg in timed:
+        rc, committed, returned = attempt(mode, arg)
+        if rc == -9 and not returned:
+            inside.append((f"{mode} {arg}" if mode == "delay" else mode, committed))
+    print(f"kill points: {n - 1} (file operations and either side of the Delta commit), "
+          f"{sum(outcomes[:-1])} of them after the commit; commit {commit_s * 1000:.1f} ms; "
+          f"{len(timed)} kills timed from the commit's start, {len(inside)} inside delta-rs's "
+          f"write, {sum(c for _, c in inside)} of those after its commit landed: {inside}")
+    assert len(inside) >= 3  # the timed kills did reach inside the commit
 
 
 _READER = r"""
@@ -248,7 +332,7 @@ import jumpstart_zoo as jz
 zoo, pid, stop, mode = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4]
 import os
 n, errors = 0, []
-target = 600 if mode == "manifest" else 50
+target = 600 if mode == "manifest" else 500
 while not os.path.exists(stop) or n < target:
     try:
         if mode == "info":
@@ -284,20 +368,23 @@ def _collect_readers(procs):
 
 
 @pytest.mark.slow
-def test_readers_during_twenty_overwrites_see_no_error(zoo, run_dirs, tmp_path):
+def test_readers_during_repeated_overwrites_see_no_error(zoo, run_dirs, tmp_path):
+    """Two reader processes call ``info`` (verified reads of the files) 500 times each while the
+    id is overwritten in a loop, for as long as they read (and at least 20 times): 0 errors."""
+    import time
+
     versions = [reweighted_run(run_dirs[("iql", CONTINUOUS)], tmp_path / f"v{i}", 1 + 0.1 * i)
                 for i in range(2)]
     stop = tmp_path / "stop"
+    stop.touch()  # readers stop by count (500 each), not by signal
     procs = _readers(zoo, "info", stop)
-    import time
-
-    time.sleep(3)  # let the readers import and start reading
-    for i in range(20):
-        jz.publish(versions[i % 2], zoo=zoo, overwrite=True, verify=False)
-    stop.touch()
+    deadline, writes = time.time() + 600, 0
+    while time.time() < deadline and (writes < 20 or any(p.poll() is None for p in procs)):
+        jz.publish(versions[writes % 2], zoo=zoo, overwrite=True, verify=False)
+        writes += 1
     total, errors = _collect_readers(procs)
-    print(f"reads during 20 overwrites: {total}, errors: {len(errors)}")
-    assert errors == [] and total >= 1000, (total, errors)
+    print(f"info reads: {total} during {writes} overwrites, errors: {len(errors)}")
+    assert errors == [] and total >= 1000 and writes >= 20, (total, writes, errors)
 
 
 def test_manifest_replaced_in_a_loop_is_never_read_torn(zoo, tmp_path):
@@ -374,7 +461,7 @@ def _json_file(zoo, pid, name, edit):
 def test_forged_json_with_consistent_hashes_is_refused(zoo, name, edit, match):
     _json_file(zoo, PID, name, edit)
     call = jz.info if name == "provenance.json" else jz.load
-    with pytest.raises(ArtifactError, match=match):
+    with leaves_unchanged(zoo), pytest.raises(ArtifactError, match=match):
         call(PID, zoo=zoo)
 
 
@@ -398,9 +485,10 @@ def test_config_asking_for_a_huge_network_allocates_nothing(zoo):
     _forge(zoo, PID, "model.safetensors", data)
     import resource
 
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    with pytest.raises(ArtifactError, match="nothing was allocated"):
-        jz.load(PID, zoo=zoo)
+    with leaves_unchanged(zoo):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        with pytest.raises(ArtifactError, match="nothing was allocated"):
+            jz.load(PID, zoo=zoo)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 500_000  # < 500 MB
 
 
@@ -409,7 +497,7 @@ def test_sparse_giant_file_is_refused_by_its_listed_size(zoo):
     with open(path, "r+b") as f:
         f.truncate(3 << 30)  # 3 GiB, sparse: nothing on disk
     _forge(zoo, PID, "config.json", None, size=3 << 30)
-    with pytest.raises(ArtifactError, match="at most"):
+    with leaves_unchanged(zoo), pytest.raises(ArtifactError, match="at most"):
         jz.info(PID, zoo=zoo)
 
 
@@ -426,7 +514,7 @@ def test_manifest_dictionary_bomb_is_refused_before_it_expands(zoo):
     pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), zoo / MANIFEST_RELPATH,
                    compression="zstd", use_dictionary=True)
     assert (zoo / MANIFEST_RELPATH).stat().st_size < 200_000  # 100 × 5 MiB inside
-    with pytest.raises(ManifestError, match="column failure holds a value of"):
+    with leaves_unchanged(zoo), pytest.raises(ManifestError, match="column failure holds a value of"):
         jz.list_policies(zoo=zoo)
 
 
@@ -439,8 +527,9 @@ def test_fifo_planted_as_a_file_does_not_hang(zoo, what):
     os.mkfifo(target)
     code = (f"import jumpstart_zoo as jz\ntry:\n    jz.info({PID!r}, zoo={str(zoo)!r})\n"
             "except jz.JumpStartZooError as e:\n    print(type(e).__name__)\n")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                          cwd=ROOT)
+    with leaves_unchanged(zoo) as cwd:
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              timeout=120, cwd=cwd)
     assert proc.stdout.strip() in ("ManifestError", "ArtifactError"), proc.stderr[-2000:]
 
 
@@ -452,7 +541,7 @@ def test_out_of_range_timestamp_and_nulls_are_row_errors(zoo):
     bad = table.set_column(table.column_names.index("created_at"), table.schema.field("created_at"),
                            pa.array(col, pa.int64()).cast(pa.timestamp("us", tz="UTC")))
     forge(zoo, bad)
-    with pytest.raises(ManifestError, match="created_at"):
+    with leaves_unchanged(zoo), pytest.raises(ManifestError, match="created_at"):
         jz.list_policies(zoo=zoo)
     loose = pa.schema([f.with_nullable(True) for f in table.schema], metadata=table.schema.metadata)
     values = table.column("backend").to_pylist()
@@ -460,7 +549,7 @@ def test_out_of_range_timestamp_and_nulls_are_row_errors(zoo):
     nulled = pa.Table.from_arrays([pa.array(values) if n == "backend" else table.column(n)
                                    for n in table.column_names], schema=loose)
     forge(zoo, nulled)
-    with pytest.raises(ManifestError, match="backend = None is null"):
+    with leaves_unchanged(zoo), pytest.raises(ManifestError, match="backend = None is null"):
         jz.list_policies(zoo=zoo)
 
 
@@ -470,7 +559,7 @@ def test_symlinked_manifests_folder_is_not_followed(zoo, tmp_path):
     outside = tmp_path / "outside_manifests"
     shutil.move(zoo / "manifests", outside)
     (zoo / "manifests").symlink_to(outside, target_is_directory=True)
-    with pytest.raises(ManifestError, match="is a symlink"):
+    with leaves_unchanged(zoo, outside), pytest.raises(ManifestError, match="is a symlink"):
         jz.list_policies(zoo=zoo)
 
 
@@ -495,10 +584,11 @@ def test_crafted_evaluations_rows_are_refused(zoo):
            "seeds": [0], "created_at": dt.datetime(2026, 1, 1, tzinfo=dt.UTC)}
     table = pa.Table.from_pylist([row], schema=evaluations_schema())
     write_manifest_atomic(table, zoo / EVALUATIONS_RELPATH)
-    with pytest.raises(ManifestError, match="normalized_score is not a finite number"):
+    with leaves_unchanged(zoo), \
+            pytest.raises(ManifestError, match="normalized_score is not a finite number"):
         jz.list_policies(zoo=zoo, protocol="p")
     ok = {**row, "normalized_score": 0.5}
     write_manifest_atomic(pa.Table.from_pylist([ok, ok], schema=evaluations_schema()),
                           zoo / EVALUATIONS_RELPATH)
-    with pytest.raises(ManifestError, match="appears twice"):
+    with leaves_unchanged(zoo), pytest.raises(ManifestError, match="appears twice"):
         jz.list_policies(zoo=zoo, protocol="p")

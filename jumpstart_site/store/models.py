@@ -30,7 +30,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-__all__ = ["Base", "JobState", "Tier", "Token", "Submission", "Job", "VerifiedResult", "Flag"]
+__all__ = ["Base", "JobState", "Tier", "Token", "Submission", "Job", "VerifiedResult", "Flag", "ClaimUpload",
+           "WorkerState", "WorkerRecord"]
 
 _SHA = 64  # hex characters of a sha256
 _ID = 200  # a policy id's length bound
@@ -53,6 +54,24 @@ class Tier(enum.StrEnum):
     CLAIMED = "claimed"
 
 
+class WorkerState(enum.StrEnum):
+    """An evaluation worker's state, as it (or its supervisor, ``serve --workers``) last wrote it.
+
+    ``starting`` (spawned, not yet heartbeating), ``idle``/``busy`` (heartbeating; busy: a job
+    runs), ``restarting`` (died; its supervisor starts it again at ``retry_at``), ``crashing``
+    (died again and again within seconds of starting; retried with the longest back-off),
+    ``stopped`` (exited on request). A live state whose heartbeat is older than the worker's
+    ``stale_s`` means the worker is gone without a word (killed, or its machine died).
+    """
+
+    STARTING = "starting"
+    IDLE = "idle"
+    BUSY = "busy"
+    RESTARTING = "restarting"
+    CRASHING = "crashing"
+    STOPPED = "stopped"
+
+
 def _enum(kind: type[enum.Enum], name: str) -> Enum:
     return Enum(kind, name=name, native_enum=False, create_constraint=True, validate_strings=True,
                 length=16, values_callable=lambda k: [m.value for m in k])
@@ -67,7 +86,13 @@ class Base(DeclarativeBase):
 
 
 class Token(Base):
-    """An API token: only its sha256 is stored; compared in constant time."""
+    """An API token: only its sha256 is stored; compared in constant time.
+
+    ``last_used_at`` is written as the first statement of every transaction that stores what
+    the token sent (a submission, a claimed-scores table): that write locks the token's row on
+    PostgreSQL and takes SQLite's one write lock, so the hourly-limit count that follows and the
+    insert are one atomic step (:func:`jumpstart_site.auth.hold_quota`).
+    """
 
     __tablename__ = "tokens"
 
@@ -78,6 +103,7 @@ class Token(Base):
     rate_per_hour: Mapped[int] = mapped_column(Integer, default=20)
     created_at: Mapped[dt.datetime] = _created_at()
     revoked_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    last_used_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
 
 
 class Submission(Base):
@@ -100,6 +126,7 @@ class Submission(Base):
     __table_args__ = (
         UniqueConstraint("model_sha256", "config_sha256", "provenance_sha256", name="uq_submission_parts"),
         Index("ix_submissions_algorithm_dataset", "algorithm", "dataset"),
+        Index("ix_submissions_token_created", "token_id", "created_at"),
     )
 
 
@@ -166,3 +193,48 @@ class Flag(Base):
     cleared_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
 
     __table_args__ = (Index("ix_flags_result", "result_id"),)
+
+
+class ClaimUpload(Base):
+    """A claimed-scores table a token posted that stored at least one new row.
+
+    Counted with the token's submissions against its hourly limit; ``rows`` is how many new
+    ``claimed`` results it stored, ``sha256`` the digest of the CSV as received.
+    """
+
+    __tablename__ = "claim_uploads"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    token_id: Mapped[int | None] = mapped_column(ForeignKey("tokens.id", ondelete="SET NULL"))
+    rows: Mapped[int] = mapped_column(Integer)
+    sha256: Mapped[str] = mapped_column(String(_SHA))
+    created_at: Mapped[dt.datetime] = _created_at()
+
+    __table_args__ = (Index("ix_claim_uploads_token_created", "token_id", "created_at"),)
+
+
+class WorkerRecord(Base):
+    """An evaluation worker's health: written by the worker (heartbeats) and by ``serve``'s supervisor.
+
+    ``id`` is random (``w-`` and 12 hex digits): it is what pages, the API and ``jobs.worker_id``
+    show. ``host`` (the machine's name) is kept for the operator and never served.
+    """
+
+    __tablename__ = "workers"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    host: Mapped[str] = mapped_column(String(255), default="")
+    pid: Mapped[int | None] = mapped_column(Integer)
+    state: Mapped[WorkerState] = mapped_column(_enum(WorkerState, "worker_state"))
+    start_method: Mapped[str] = mapped_column(String(16), default="")
+    supervised: Mapped[bool] = mapped_column(default=False)
+    job_id: Mapped[int | None] = mapped_column(Integer)
+    started_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    heartbeat_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    stale_s: Mapped[float] = mapped_column(Float, default=60.0)
+    restarts: Mapped[int] = mapped_column(Integer, default=0)
+    last_exit: Mapped[str] = mapped_column(Text, default="")
+    retry_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    created_at: Mapped[dt.datetime] = _created_at()
+
+    __table_args__ = (Index("ix_workers_heartbeat", "heartbeat_at"),)

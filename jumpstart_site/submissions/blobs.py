@@ -48,20 +48,31 @@ class BlobStore:
         """Whether the blob is stored."""
         return self.path(sha256).is_file()
 
-    def put_file(self, src: Path, sha256: str) -> Path:
+    def check_file(self, src: Path, sha256: str) -> None:
+        """Hash the file at ``src`` again and compare it with the digest computed while receiving it.
+
+        Raises:
+            IntegrityError: ``src`` does not hash to ``sha256`` (``src`` is removed).
+        """
+        self.path(sha256)  # the digest is validated first
+        actual = _sha256_file(src)
+        if actual != sha256:
+            src.unlink(missing_ok=True)
+            raise IntegrityError(str(src.name), sha256, actual, detail="the upload changed while stored")
+
+    def put_file(self, src: Path, sha256: str, *, checked: bool = False) -> Path:
         """Store the file at ``src`` whose sha256 the caller computed while receiving it.
 
-        The file is hashed again here; on a mismatch nothing is stored. ``src`` is consumed
-        (moved or removed).
+        The file is hashed again here (unless ``checked``: the caller ran :meth:`check_file`
+        already, e.g. outside a lock it now holds); on a mismatch nothing is stored. ``src`` is
+        consumed (moved or removed).
 
         Raises:
             IntegrityError: ``src`` does not hash to ``sha256``.
         """
         dest = self.path(sha256)
-        actual = _sha256_file(src)
-        if actual != sha256:
-            src.unlink(missing_ok=True)
-            raise IntegrityError(str(src.name), sha256, actual, detail="the upload changed while stored")
+        if not checked:
+            self.check_file(src, sha256)
         if dest.is_file():
             src.unlink(missing_ok=True)
             return dest

@@ -6,6 +6,12 @@ they arrive, so an oversized part is refused after at most its cap plus one chun
 buffered whole. Parts are named by the server's table (:class:`PartSpec`): an unknown or repeated
 name, a client filename with a path in it, or a missing required part is refused. File parts go
 to a temporary file under the caller's folder (removed on any error); text parts stay in memory.
+
+A caller that authenticates from the body itself (the HTML form's ``token`` field) passes
+``before_files``: it is called with the text parts received so far when the first file part's
+headers arrive, before a byte of that part is kept (and at the end of a body without file
+parts). A refusal it raises ends the read there: nothing was written to disk, and the server
+has read at most the chunk that held those headers.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ import hashlib
 import os
 import re
 import tempfile
-from collections.abc import AsyncIterator, Mapping
+from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -80,8 +86,10 @@ class Upload:
 class _Reader:
     """python-multipart callbacks that fill an :class:`Upload`, enforcing the specs."""
 
-    def __init__(self, specs: Mapping[str, PartSpec], tmp_dir: Path):
+    def __init__(self, specs: Mapping[str, PartSpec], tmp_dir: Path,
+                 before_files: Callable[[Upload], None] | None = None):
         self.specs, self.tmp_dir = specs, tmp_dir
+        self.before_files = before_files
         self.upload = Upload()
         self._headers: dict[str, str] = {}
         self._field = b""
@@ -121,6 +129,8 @@ class _Reader:
             raise InvalidSubmission(name, f"client filename {fname[:80]!r} holds a path or control "
                                           "characters; send a plain file name")
         spec = self.specs[name]
+        if spec.is_file:
+            self.gate()
         self._spec, self._hash = spec, hashlib.sha256()
         self._part = Received(name=name, filename=fname)
         self.upload.parts[name] = self._part
@@ -152,6 +162,12 @@ class _Reader:
         else:
             self._part.data = bytes(self._buffer)
 
+    def gate(self) -> None:
+        """Run ``before_files`` once, before the first file part is kept (it may raise)."""
+        check, self.before_files = self.before_files, None
+        if check is not None:
+            check(self.upload)
+
     def close(self) -> None:
         if self._file is not None:
             self._file.close()
@@ -159,7 +175,8 @@ class _Reader:
 
 
 async def read_multipart(content_type: str, content_length: str | None, stream: AsyncIterator[bytes],
-                         specs: Mapping[str, PartSpec], tmp_dir: Path, max_total: int) -> Upload:
+                         specs: Mapping[str, PartSpec], tmp_dir: Path, max_total: int,
+                         before_files: Callable[[Upload], None] | None = None) -> Upload:
     """Read a multipart body part by part, each part within its cap.
 
     Args:
@@ -169,6 +186,8 @@ async def read_multipart(content_type: str, content_length: str | None, stream: 
         specs: ``{part name: PartSpec}``: the only names accepted.
         tmp_dir: where file parts are written (created if missing).
         max_total: cap of the whole body in bytes.
+        before_files: called with the text parts read so far when the first file part begins
+            (or once the body ends, if it has none); whatever it raises ends the read, nothing kept.
 
     Returns:
         The parts; the caller must call :meth:`Upload.cleanup` when done with the files.
@@ -176,6 +195,7 @@ async def read_multipart(content_type: str, content_length: str | None, stream: 
     Raises:
         UploadTooLarge: the body or a part is over its cap (nothing is kept).
         InvalidSubmission: not multipart, an unknown/repeated/missing part, a path in a filename.
+        Exception: what ``before_files`` raised (nothing is kept).
     """
     kind, options = parse_options_header(content_type or "")
     if kind != b"multipart/form-data" or not options.get(b"boundary"):
@@ -187,7 +207,7 @@ async def read_multipart(content_type: str, content_length: str | None, stream: 
         if int(content_length) > max_total:
             raise UploadTooLarge("request", max_total)
     tmp_dir.mkdir(parents=True, exist_ok=True)
-    reader = _Reader(specs, tmp_dir)
+    reader = _Reader(specs, tmp_dir, before_files)
     callbacks = {k: getattr(reader, k) for k in (
         "on_part_begin", "on_header_field", "on_header_value", "on_header_end",
         "on_headers_finished", "on_part_data", "on_part_end")}
@@ -200,6 +220,7 @@ async def read_multipart(content_type: str, content_length: str | None, stream: 
                 raise UploadTooLarge("request", max_total)
             parser.write(chunk)
         parser.finalize()
+        reader.gate()
         missing = sorted(n for n, s in specs.items() if s.required and n not in reader.upload.parts)
         if missing:
             required = sorted(n for n, s in specs.items() if s.required)

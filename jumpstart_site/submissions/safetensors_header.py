@@ -10,7 +10,10 @@ buffer. The header maps tensor names to ``{"dtype", "shape", "data_offsets": [be
 - a header that is not a JSON object (a pickle renamed ``model.safetensors`` fails here);
 - more than :data:`MAX_TENSORS` tensors, or a name longer than :data:`MAX_NAME` characters;
 - a dtype not in :data:`DTYPES`, a shape that is not a list of at most 8 non-negative ints;
-- ``end - begin`` that is not ``prod(shape) * itemsize``;
+- a shape whose dimensions, a zero counted as one, multiply to more than :data:`MAX_ELEMENTS`
+  (so no stride torch computes from it can overflow, even for a tensor with no elements:
+  ``[0, 2**39 - 1, 2**39 - 1]`` is refused here);
+- ``end - begin`` that is not ``prod(shape) * itemsize``, or an ``end`` past the data buffer;
 - offsets that overlap, leave gaps, do not start at 0 or do not end at the buffer's end.
 """
 
@@ -24,7 +27,7 @@ from typing import Any
 
 from ..errors import InvalidSubmission
 
-__all__ = ["DTYPES", "MAX_HEADER_BYTES", "MAX_TENSORS", "TensorInfo", "check_header"]
+__all__ = ["DTYPES", "MAX_HEADER_BYTES", "MAX_TENSORS", "MAX_ELEMENTS", "TensorInfo", "check_header"]
 
 #: dtype → bytes per element; the floating and integer types our backends write.
 DTYPES: dict[str, int] = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2,
@@ -33,6 +36,9 @@ MAX_HEADER_BYTES = 4 * 2**20   # a 10,000-tensor header is well under 1 MiB
 MAX_TENSORS = 10_000           # the study's largest policies have a few hundred
 MAX_NAME = 300
 MAX_DIMS = 8
+#: Bound of a tensor's dimensions multiplied together, a zero dimension counted as one: 2**36
+#: (far above the 2**28 elements a 256 MiB file can hold, far below the 2**63 of torch's strides).
+MAX_ELEMENTS = 2**36
 _PART = "model.safetensors"
 
 
@@ -55,7 +61,7 @@ def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _tensor(name: str, doc: Any) -> TensorInfo:
+def _tensor(name: str, doc: Any, buffer: int) -> TensorInfo:
     if len(name) > MAX_NAME:
         raise _fail(f"tensor name of {len(name)} characters (at most {MAX_NAME})")
     if not isinstance(doc, dict) or set(doc) != {"dtype", "shape", "data_offsets"}:
@@ -64,11 +70,15 @@ def _tensor(name: str, doc: Any) -> TensorInfo:
     if dtype not in DTYPES:
         raise InvalidSubmission(_PART, f"tensor {name[:80]!r} has dtype {str(dtype)[:20]!r}", list(DTYPES))
     if (not isinstance(shape, list) or len(shape) > MAX_DIMS
-            or not all(_is_int(d) and 0 <= d < 2**40 for d in shape)):
-        raise _fail(f"tensor {name[:80]!r} shape must be at most {MAX_DIMS} non-negative ints")
+            or not all(_is_int(d) and 0 <= d <= MAX_ELEMENTS for d in shape)):
+        raise _fail(f"tensor {name[:80]!r} shape must be at most {MAX_DIMS} ints in 0..{MAX_ELEMENTS}")
+    if math.prod(max(d, 1) for d in shape) > MAX_ELEMENTS:
+        raise _fail(f"tensor {name[:80]!r} shape {str(shape)[:80]} is too large: its dimensions "
+                    f"(a zero counted as one) multiply to more than {MAX_ELEMENTS}")
     if not (isinstance(offsets, list) and len(offsets) == 2 and all(_is_int(o) for o in offsets)
-            and 0 <= offsets[0] <= offsets[1]):
-        raise _fail(f"tensor {name[:80]!r} data_offsets must be [begin, end] with 0 <= begin <= end")
+            and 0 <= offsets[0] <= offsets[1] <= buffer):
+        raise _fail(f"tensor {name[:80]!r} data_offsets {str(offsets)[:80]} must be [begin, end] with "
+                    f"0 <= begin <= end <= {buffer}: the data buffer has {buffer} bytes")
     want = math.prod(shape) * DTYPES[dtype]
     if offsets[1] - offsets[0] != want:
         raise _fail(f"tensor {name[:80]!r} spans {offsets[1] - offsets[0]} bytes but {dtype} "
@@ -115,9 +125,9 @@ def check_header(path: str | Path, size: int | None = None) -> tuple[list[Tensor
         raise _fail(f"{len(header)} tensors (at most {MAX_TENSORS})")
     if not header:
         raise _fail("no tensors")
-    tensors = sorted((_tensor(name, doc) for name, doc in header.items()),
-                     key=lambda t: (t.begin, t.end))
     buffer = size - 8 - n
+    tensors = sorted((_tensor(name, doc, buffer) for name, doc in header.items()),
+                     key=lambda t: (t.begin, t.end))
     at = 0
     for t in tensors:
         if t.begin != at:

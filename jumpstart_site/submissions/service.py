@@ -15,10 +15,12 @@ results the submitter claims) and a ``title``. Before anything is stored:
   config asks for) and compares (:meth:`~jumpstart_zoo.backends.base.Backend.check_shapes`);
 - ``claimed.json`` is ``{"normalized_score": number, ...}`` with only the keys of :data:`CLAIM_KEYS`.
 
-The weights' bytes are loaded only in the worker's sandboxed child. Then the three blobs go to the
-content-addressed store and one transaction inserts the submission and its PENDING job. The same
-three parts submitted again return the first submission (``duplicate``), also under concurrency
-(the parts' hashes are a unique key).
+The weights' bytes are loaded only in the worker's sandboxed child. Then one transaction takes a
+use of the token's hourly limit (its row locked: :func:`~jumpstart_site.auth.hold_quota`), inserts
+the submission and its PENDING job and moves the three parts into the content-addressed store; a
+refusal (limit used up, token revoked meanwhile) stores nothing. The same three parts submitted
+again return the first submission (``duplicate``, not counted), also under concurrency (the parts'
+hashes are a unique key).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from jumpstart_zoo.artifacts.files import parse_json, validate_config, validate_
 from jumpstart_zoo.errors import ArtifactError, JumpStartZooError
 from jumpstart_zoo.hashing import sha256_bytes
 
-from ..auth import TokenInfo, check_rate
+from ..auth import TokenInfo, check_rate, hold_quota
 from ..errors import InvalidSubmission
 from ..store.models import Job, JobState, Submission
 from .blobs import BlobStore
@@ -120,16 +122,30 @@ _TORCH_DTYPES = {"F64": "float64", "F32": "float32", "F16": "float16", "BF16": "
 
 
 def _check_shapes(config: dict[str, Any], tensors: list[Any]) -> None:
+    """The header's tensors against the networks the config describes, built on torch's meta device.
+
+    The header check bounded every dimension and element count first
+    (:data:`~.safetensors_header.MAX_ELEMENTS`), so no stride computation can overflow; any
+    failure here is still the submission's fault (a config whose networks cannot be built, shapes
+    torch refuses) and is refused as 422, never a server error.
+
+    Raises:
+        InvalidSubmission: names what did not match or could not be built.
+    """
     import torch
 
     from jumpstart_zoo.backends import get_backend
 
-    meta = {t.name: torch.empty(t.shape, dtype=getattr(torch, _TORCH_DTYPES[t.dtype]), device="meta")
-            for t in tensors}
     try:
+        meta = {t.name: torch.empty(t.shape, dtype=getattr(torch, _TORCH_DTYPES[t.dtype]), device="meta")
+                for t in tensors}
         get_backend(config["backend"]).check_shapes(config, meta)
     except ArtifactError as exc:
         raise InvalidSubmission("model.safetensors", str(exc).split(": ", 1)[-1]) from None
+    except Exception as exc:  # noqa: BLE001 - torch's refusals, a config the backend cannot build
+        why = " ".join(str(exc).split())[:200] or type(exc).__name__
+        raise InvalidSubmission("model.safetensors", f"its tensor shapes could not be checked against "
+                                                     f"config.json ({type(exc).__name__}: {why})") from None
 
 
 def validate(upload: Upload) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any] | None, str]:
@@ -172,7 +188,13 @@ def validate(upload: Upload) -> tuple[dict[str, Any], dict[str, Any], dict[str, 
 
 def accept(session_factory: Any, blobs: BlobStore, upload: Upload, token: TokenInfo,
            protocol_id: str) -> Accepted:
-    """Validate, store the blobs, insert the submission and its PENDING job (one transaction).
+    """Validate; then, in one transaction, take a use of the token's limit, insert, store the blobs.
+
+    The same three parts sent before return the first submission (not counted against the
+    limit). Otherwise the inserting transaction starts with :func:`~jumpstart_site.auth.hold_quota`
+    (the token's row locked: the hourly count and the insert are one step, however many
+    requests of the token arrive at once), inserts the submission and its PENDING job, moves the
+    already re-hashed parts into the blob store and commits; a refusal rolls it all back.
 
     Args:
         session_factory: a callable returning a new SQLAlchemy Session (``sessionmaker``).
@@ -182,7 +204,7 @@ def accept(session_factory: Any, blobs: BlobStore, upload: Upload, token: TokenI
         protocol_id: the site's official protocol the job evaluates under.
 
     Raises:
-        InvalidSubmission, RateLimited: nothing is stored.
+        InvalidSubmission, RateLimited, Unauthorized (revoked meanwhile): nothing is stored.
     """
     config, provenance, claimed, title = validate(upload)
     ds = catalog.get(provenance["dataset"]["name"]).dataset
@@ -192,26 +214,31 @@ def accept(session_factory: Any, blobs: BlobStore, upload: Upload, token: TokenI
         existing = _existing(s, shas)
         if existing is not None:
             return existing
-        check_rate(s, token)
+        check_rate(s, token)  # cheap refusal before hashing; hold_quota below decides
+    paths = {}
     try:
-        for name, sha in shas.items():  # content-addressed: a blob already there is kept
+        for name, sha in shas.items():  # outside the lock: hashing 256 MiB takes a while
             path = upload.parts[name].path
             assert path is not None
-            blobs.put_file(path, sha)
+            blobs.check_file(path, sha)
+            paths[name] = path
     except JumpStartZooError:
         raise InvalidSubmission("request", "an uploaded part changed while it was stored") from None
     try:
         with session_factory() as s, s.begin():
+            now = hold_quota(s, token)
             sub = Submission(token_id=token.id, algorithm=config["algorithm"], dataset=ds, title=title,
                              model_sha256=shas["model.safetensors"],
                              model_size=upload.parts["model.safetensors"].size,
                              config_sha256=shas["config.json"], provenance_sha256=shas["provenance.json"],
-                             claimed=claimed or _provenance_claim(provenance))
+                             claimed=claimed or _provenance_claim(provenance), created_at=now)
             s.add(sub)
-            s.flush()
+            s.flush()  # the parts' unique key: a concurrent copy of these parts fails here
             job = Job(submission_id=sub.id, protocol_id=protocol_id, state=JobState.PENDING)
             s.add(job)
             s.flush()
+            for name, sha in shas.items():  # content-addressed: a blob already there is kept
+                blobs.put_file(paths[name], sha, checked=True)
             return Accepted(sub.id, job.id, False, sub.algorithm, ds)
     except DbIntegrityError:  # the same parts arrived concurrently: the other insert won
         with session_factory() as s:

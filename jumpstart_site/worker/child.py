@@ -24,7 +24,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "RESULT_FILE", "ERROR_FILE", "JOB_FILE", "LOG_FILE"]
+__all__ = ["main", "preload", "PRELOAD", "RESULT_FILE", "ERROR_FILE", "JOB_FILE", "LOG_FILE"]
 
 JOB_FILE = "job.json"
 RESULT_FILE = "result.json"
@@ -37,6 +37,75 @@ def _write(path: Path, doc: dict[str, Any]) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(doc, sort_keys=True))
     os.replace(tmp, path)
+
+
+#: What a job imports, imported once by the fork server's template (:func:`preload`).
+PRELOAD = (
+    "numpy", "torch", "torch._dynamo", "torch._decomp.decompositions", "torch._refs", "torch._prims",
+    "d3rlpy", "gymnasium", "minari", "mujoco", "safetensors.torch", "mcap", "mcap_protobuf",
+    "zstandard", "PIL.Image",
+    "gymnasium.envs.mujoco", "gymnasium.envs.classic_control", "gymnasium.wrappers",
+    "eval_harness", "eval_harness.evaluate", "eval_harness.batch", "eval_harness.protocol",
+    "eval_harness.envs", "eval_harness.runner", "eval_harness.scoring", "eval_harness.references",
+    "eval_harness.mcap_log", "eval_harness.foxglove_channels", "eval_harness.video",
+    "jumpstart_zoo.artifacts.files", "jumpstart_zoo.backends", "jumpstart_zoo.backends.d3rlpy_backend",
+    "jumpstart_zoo.chunked.backend", "jumpstart_zoo.hashing", "jumpstart_zoo.train.schedules",
+    "jumpstart_zoo.datasets.minari_io", "jumpstart_zoo.preprocessing", "jumpstart_zoo.policy",
+    "jumpstart_zoo.versions", "jumpstart_zoo.devices", "jumpstart_zoo.backends.d3rlpy_policy",
+    "filelock", "google.protobuf.descriptor_pb2", "mcap.writer", "mcap_protobuf.schema",
+    "minari.dataset._storages.hdf5_storage",
+)
+
+
+def preload() -> None:
+    """Import what a job needs and fill the process-wide caches that hold no job data.
+
+    Run once by the fork server's template before it forks any child: module imports, the
+    backends, the d3rlpy factories, the env registrations (ALE, Gymnasium-Robotics) and the
+    installed library versions. No torch operation runs (its thread pools stay unstarted) and
+    nothing is read from a job folder, a dataset or the store.
+    """
+    import importlib
+
+    for name in PRELOAD:
+        importlib.import_module(name)
+    import torch
+
+    from jumpstart_zoo.backends import backend_names, get_backend
+    from jumpstart_zoo.env_packages import register_env_packages
+    from jumpstart_zoo.train.schedules import register_d3rlpy_factories
+    from jumpstart_zoo.versions import library_versions
+
+    torch.set_num_threads(1)
+    register_d3rlpy_factories()
+    register_env_packages()
+    for name in backend_names():
+        get_backend(name)
+    library_versions()
+    _import_env_modules()
+
+
+def _import_env_modules() -> None:
+    """Import the module of every catalog env's entry point (``gymnasium.make`` would, per job)."""
+    import importlib
+
+    import gymnasium as gym
+
+    from jumpstart_zoo import catalog
+
+    modules = set()
+    for env_id in {e.env_id for e in catalog.entries()}:
+        try:
+            point = gym.spec(env_id).entry_point
+        except gym.error.Error:
+            continue
+        if isinstance(point, str) and ":" in point:
+            modules.add(point.split(":", 1)[0])
+    for name in sorted(modules):
+        try:
+            importlib.import_module(name)
+        except ImportError:  # an optional env package: its jobs import it themselves
+            pass
 
 
 def run(folder: Path) -> dict[str, Any]:

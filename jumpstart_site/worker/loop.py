@@ -4,10 +4,18 @@ One worker runs one job at a time; start as many as the machines allow (``jumpst
 or ``jumpstart-zoo serve --workers N``), all on the same store (``--db``), blob folder
 (``--data``) and zoo (``--zoo``). For a job the worker:
 
-1. re-queues jobs whose worker stopped heartbeating, then claims the oldest PENDING one;
+0. when it starts: records itself in the store (:mod:`.health`: random id, heartbeats; the
+   site shows them), re-queues any job still held under its id, removes abandoned job folders
+   (:mod:`.folders`), and starts its fork server (:mod:`.forkserver`: a template process that
+   imported torch, d3rlpy, gymnasium, Minari and the harness once; ``start_method="spawn"``, or
+   a template that cannot start, runs each child as a fresh interpreter instead);
+1. re-queues jobs whose worker stopped heartbeating (removing their dead attempts' folders),
+   then claims the oldest PENDING one;
 2. copies the submission's verified blobs into a fresh job folder and writes ``job.json``;
-3. runs :mod:`jumpstart_site.worker.child` under :func:`~.sandbox.run_sandboxed`, heartbeating
-   every tick; a job taken from it meanwhile (presumed dead) kills the child and is left alone;
+3. runs :mod:`jumpstart_site.worker.child` in a fresh sandboxed child — forked from the template
+   (:meth:`.forkserver.ForkServer.run`) or spawned (:func:`~.sandbox.run_sandboxed`), the same
+   limits either way — heartbeating every tick; a job taken from it meanwhile (presumed dead)
+   kills the child and is left alone;
 4. on a result: publishes the policy into the zoo as ``<algorithm>/<dataset>/sub-<n>`` whose
    provenance's ``evaluation`` is the one the harness measured (the submitter's claims never
    reach the manifest), moves the MCAP log into the zoo, records the row in the zoo's
@@ -21,10 +29,8 @@ import json
 import math
 import os
 import shutil
-import socket
 import sys
 import threading
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,15 +45,20 @@ from jumpstart_zoo.ids import format_policy_id
 from .. import queue
 from ..errors import JobError
 from ..store import open_store
-from ..store.models import Submission, Tier, VerifiedResult
+from ..store.models import Submission, Tier, VerifiedResult, WorkerState
 from ..submissions.blobs import BlobStore
 from ..submissions.service import JSON_MAX_BYTES, MODEL_MAX_BYTES
-from . import child
+from . import child, folders, health
+from .forkserver import ForkServer, ForkServerError
 from .sandbox import Limits, Outcome, run_sandboxed
 
-__all__ = ["WorkerConfig", "Worker", "submission_policy_id"]
+__all__ = ["WorkerConfig", "Worker", "submission_policy_id", "START_METHODS"]
 
 _RESULT_MAX_BYTES = 8 * 2**20
+#: ``fork``: children forked from a pre-imported template; ``spawn``: a fresh interpreter each.
+START_METHODS = ("fork", "spawn")
+#: Address space a forked child needs beyond the template's to run a small evaluation.
+_MIN_HEADROOM_BYTES = 256 * 2**20
 
 
 def submission_policy_id(algorithm: str, dataset: str, submission_id: int) -> str:
@@ -66,8 +77,11 @@ class WorkerConfig:
         protocol: the site's official protocol (jobs name it by id).
         heartbeat_s: seconds between heartbeats while a job runs.
         stale_s: a RUNNING job without a heartbeat for this long is re-queued.
-        poll_s: seconds between looks at an empty queue.
-        limits: the child's resource limits.
+        poll_s: seconds between looks at an empty queue (and between idle heartbeats).
+        limits: the child's resource limits (``address_space_bytes`` bounds the child's whole
+            address space: with ``fork`` the template's pre-imported libraries count, and the
+            worker refuses to start when the limit leaves the child under 256 MiB beyond them).
+        start_method: ``fork`` (default) or ``spawn`` (see :data:`START_METHODS`).
     """
 
     zoo: Path
@@ -78,46 +92,159 @@ class WorkerConfig:
     stale_s: float = 60.0
     poll_s: float = 2.0
     limits: Limits = field(default_factory=Limits)
+    start_method: str = "fork"
 
 
 class Worker:
-    """Claims and runs jobs until stopped (see the module docstring)."""
+    """Claims and runs jobs until stopped (see the module docstring).
 
-    def __init__(self, config: WorkerConfig, console: Console | None = None):
+    Args:
+        config: where it reads and writes, and how it runs jobs.
+        console: where it logs (default stderr).
+        worker_id: its id (``w-`` + 12 hex digits; default a new random one). ``serve``'s
+            supervisor passes the same id to each restart of one worker.
+        supervised: started by ``serve --workers`` (shown in its health row).
+
+    Raises:
+        JobError: an unknown ``start_method`` or a malformed ``worker_id``.
+    """
+
+    def __init__(self, config: WorkerConfig, console: Console | None = None, *,
+                 worker_id: str | None = None, supervised: bool = False):
+        if config.start_method not in START_METHODS:
+            raise JobError(f"start method {config.start_method!r} is not one of: {', '.join(START_METHODS)}")
         self.config = config
         self.engine: Engine = open_store(config.db_url)
         self.blobs = BlobStore(config.data_dir)
-        self.id = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.id = health.check_worker_id(worker_id) if worker_id is not None else health.new_worker_id()
+        self.supervised = supervised
         self.console = console or Console(stderr=True)
         self.protocols = {p.id: p for p in list_protocols().values()}
         self.protocols[config.protocol.id] = config.protocol
+        self.forkserver: ForkServer | None = None
+        self.start_method = config.start_method
+        #: True from just before a claim until its job is concluded (a stop request waits for it).
+        self.busy = False
+        self._started = False
+
+    def start(self) -> None:
+        """Register, release what this id held, collect abandoned folders, start the fork server.
+
+        Idempotent (:meth:`run_once` calls it).
+
+        Raises:
+            JobError: with ``fork``, the address-space limit leaves a child under 256 MiB beyond
+                what the template already maps.
+        """
+        if self._started:
+            return
+        self._started = True
+        health.register(self.engine, self.id, stale_s=self.config.stale_s, state=WorkerState.STARTING,
+                        start_method=self.config.start_method, supervised=self.supervised)
+        for job_id, attempt in queue.release_worker(self.engine, self.id,
+                                                    f"its worker {self.id} started again"):
+            self._drop_attempts(job_id, attempt, "re-queued: its worker started again")
+        removed = folders.collect_abandoned(self.engine, self.config.data_dir, self.config.stale_s)
+        if removed:
+            self.console.log(f"removed {len(removed)} abandoned job folder(s): "
+                             + ", ".join(sorted(removed)[:10]))
+        health.prune(self.engine)
+        if self.config.start_method == "fork":
+            try:
+                self._start_forkserver()
+            except JobError as exc:
+                health.mark(self.engine, self.id, WorkerState.STOPPED, last_exit=str(exc))
+                raise
+        health.beat(self.engine, self.id, WorkerState.IDLE, start_method=self.start_method)
+
+    def _start_forkserver(self) -> None:
+        server = ForkServer(_child_env())
+        try:
+            server.start()
+        except ForkServerError as exc:
+            self.console.log(f"worker {self.id}: fork server unavailable ({exc}); each job starts a "
+                             "fresh interpreter instead")
+            self.forkserver, self.start_method = None, "spawn"
+            return
+        limit = self.config.limits.address_space_bytes
+        if server.vm_bytes + _MIN_HEADROOM_BYTES > limit:
+            server.close()
+            raise JobError(f"the evaluation child's address-space limit ({limit / 2**30:.2f} GiB) leaves "
+                           f"under {_MIN_HEADROOM_BYTES // 2**20} MiB beyond what the pre-imported template "
+                           f"already maps ({server.vm_bytes / 2**30:.2f} GiB): raise --memory-gb, or use "
+                           "--start spawn")
+        self.console.log(f"worker {self.id}: fork server ready (imports {server.import_s:.1f} s, "
+                         f"{server.vm_bytes / 2**30:.2f} GiB mapped)")
+        self.forkserver, self.start_method = server, "fork"
+
+    def close(self) -> None:
+        """Stop the fork server and record this worker as stopped."""
+        if self.forkserver is not None:
+            self.forkserver.close()
+            self.forkserver = None
+        if self._started:
+            health.mark(self.engine, self.id, WorkerState.STOPPED, last_exit="stopped on request")
+
+    def _drop_attempts(self, job_id: int, attempt: int, what: str) -> None:
+        gone = folders.remove_attempts(self.config.data_dir, job_id, attempt)
+        self.console.log(f"job {job_id}: {what}" + (f"; removed {', '.join(gone)}" if gone else ""))
 
     def run_once(self) -> int | None:
         """Re-queue stale jobs, then claim and run one; its id (None: the queue was empty)."""
-        for job_id in queue.requeue_stale(self.engine, self.config.stale_s):
-            self.console.log(f"job {job_id}: re-queued (its worker stopped heartbeating)")
-        claimed = queue.claim(self.engine, self.id)
-        if claimed is None:
-            return None
-        self.console.log(f"job {claimed.job_id}: claimed (submission {claimed.submission_id}, "
-                         f"attempt {claimed.attempt})")
-        self._run(claimed)
-        return claimed.job_id
+        self.start()
+        health.beat(self.engine, self.id, WorkerState.IDLE)
+        for job_id, attempt in queue.requeue_stale_attempts(self.engine, self.config.stale_s):
+            self._drop_attempts(job_id, attempt, "re-queued (its worker stopped heartbeating)")
+        self.busy = True
+        try:
+            claimed = queue.claim(self.engine, self.id)
+            if claimed is None:
+                return None
+            health.beat(self.engine, self.id, WorkerState.BUSY, claimed.job_id)
+            self.console.log(f"job {claimed.job_id}: claimed (submission {claimed.submission_id}, "
+                             f"attempt {claimed.attempt})")
+            try:
+                self._run(claimed)
+            finally:
+                health.beat(self.engine, self.id, WorkerState.IDLE)
+            return claimed.job_id
+        finally:
+            self.busy = False
 
     def run_forever(self, stop: threading.Event | None = None, max_jobs: int | None = None) -> int:
-        """Run jobs until ``stop`` is set or ``max_jobs`` ran; return how many ran."""
+        """Run jobs until ``stop`` is set or ``max_jobs`` ran; return how many ran (then :meth:`close`)."""
         stop = stop or threading.Event()
         done = 0
-        while not stop.is_set() and (max_jobs is None or done < max_jobs):
-            if self.run_once() is None:
-                stop.wait(self.config.poll_s)
-            else:
-                done += 1
+        try:
+            while not stop.is_set() and (max_jobs is None or done < max_jobs):
+                if self.run_once() is None:
+                    stop.wait(self.config.poll_s)
+                else:
+                    done += 1
+        finally:
+            self.close()
         return done
 
     # ------------------------------------------------------------------ one job
+    def _sandboxed(self, folder: Path, tick: Any) -> Outcome:
+        """Run the child on ``folder``: forked from the template, or spawned."""
+        limits, tick_s = self.config.limits, self.config.heartbeat_s
+        if self.start_method == "fork" and (self.forkserver is None or not self.forkserver.alive):
+            self.console.log(f"worker {self.id}: the fork server is gone; starting it again")
+            self._start_forkserver()
+            health.beat(self.engine, self.id, WorkerState.BUSY, start_method=self.start_method)
+        if self.forkserver is not None:
+            try:
+                return self.forkserver.run(folder, limits, tick=tick, tick_s=tick_s)
+            except ForkServerError as exc:
+                self.forkserver.close()
+                raise JobError(f"the evaluation's template process failed ({exc}); the worker starts "
+                               "a new one") from None
+        return run_sandboxed([sys.executable, "-m", "jumpstart_site.worker.child", str(folder)],
+                             limits, cwd=folder, env=_child_env(), tick=tick, tick_s=tick_s)
+
     def _run(self, c: queue.Claimed) -> None:
-        folder = self.config.data_dir / "jobs" / f"{c.job_id}-{c.attempt}-{uuid.uuid4().hex[:6]}"
+        folder = folders.new_folder(self.config.data_dir, c.job_id, c.attempt)
         try:
             with Session(self.engine) as s:
                 sub = s.get(Submission, c.submission_id)
@@ -135,11 +262,10 @@ class Worker:
             def tick() -> bool:
                 nonlocal alive
                 alive = queue.heartbeat(self.engine, c.job_id, self.id)
+                health.beat(self.engine, self.id, WorkerState.BUSY, c.job_id)
                 return alive
 
-            outcome = run_sandboxed([sys.executable, "-m", "jumpstart_site.worker.child", str(folder)],
-                                    self.config.limits, cwd=folder, env=_child_env(),
-                                    tick=tick, tick_s=self.config.heartbeat_s)
+            outcome = self._sandboxed(folder, tick)
             if not alive:
                 self.console.log(f"job {c.job_id}: taken from this worker; left to the new run")
                 return
@@ -150,6 +276,7 @@ class Worker:
             self.console.log(f"job {c.job_id}: FAILED ({reason[:200]})")
         finally:
             shutil.rmtree(folder, ignore_errors=True)
+            folders.remove_attempts(self.config.data_dir, c.job_id, c.attempt - 1)  # earlier, dead ones
 
     def _prepare(self, folder: Path, sub: Submission, pid: str, protocol: Protocol) -> None:
         run_dir = folder / "run"
@@ -213,8 +340,15 @@ class Worker:
 
 
 def _child_env() -> dict[str, str]:
+    """The worker's environment with one BLAS / OpenMP thread, and no Rust backtraces.
+
+    ``RUST_BACKTRACE`` is off: a Rust extension (safetensors) that panics at the address-space
+    limit deadlocks symbolizing its backtrace (the allocation-error hook waits on the lock the
+    panic hook holds); without it the child aborts and the job fails at once.
+    """
     env = dict(os.environ)
-    env.update({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"})
+    env.update({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1",
+                "RUST_BACKTRACE": "0"})
     return env
 
 

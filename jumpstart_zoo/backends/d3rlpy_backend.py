@@ -18,7 +18,7 @@ from ..policy import Policy
 from .base import Backend, Exported
 from .shape_check import check_planned_shapes
 
-__all__ = ["D3RLPY_CONFIG_TYPES", "D3rlpyBackend", "d3rlpy_config_type"]
+__all__ = ["D3RLPY_CONFIG_TYPES", "D3rlpyBackend", "d3rlpy_config_class", "d3rlpy_config_type"]
 
 #: (study algorithm, action-space kind) -> d3rlpy config type name.
 D3RLPY_CONFIG_TYPES: dict[tuple[str, str], str] = {
@@ -51,6 +51,21 @@ def d3rlpy_config_type(algorithm: str, action_kind: str) -> str:
         raise UnknownAlgorithm(algorithm, valid,
                                reason=f"d3rlpy has no {action_kind}-action variant of")
     return D3RLPY_CONFIG_TYPES[key]
+
+
+def d3rlpy_config_class(config_type: str) -> Any:
+    """The d3rlpy config class of a d3rlpy config type name (``"iql"``, ``"discrete_bc"``, ...)."""
+    import d3rlpy
+
+    classes = {
+        "bc": d3rlpy.algos.BCConfig, "bcq": d3rlpy.algos.BCQConfig, "cql": d3rlpy.algos.CQLConfig,
+        "decision_transformer": d3rlpy.algos.DecisionTransformerConfig,
+        "iql": d3rlpy.algos.IQLConfig, "rebrac": d3rlpy.algos.ReBRACConfig,
+        "discrete_bc": d3rlpy.algos.DiscreteBCConfig, "discrete_bcq": d3rlpy.algos.DiscreteBCQConfig,
+        "discrete_cql": d3rlpy.algos.DiscreteCQLConfig,
+        "discrete_decision_transformer": d3rlpy.algos.DiscreteDecisionTransformerConfig,
+    }
+    return classes[config_type]
 
 
 def _action_kind(space: dict[str, Any]) -> str:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -182,6 +183,40 @@ class DiffusionModel(nn.Module):
         mse = (((self(noisy, t, obs) - noise) ** 2) * m).sum() / (m.sum() * chunk.shape[-1]).clamp_min(1.0)
         return mse, {"mse": float(mse.detach())}
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Copies and pickles leave the traced U-Net behind (it is remade from the weights)."""
+        state = self.__dict__.copy()
+        state.pop("_traced", None)
+        return state
+
+    def _denoiser(self, x: torch.Tensor, obs: torch.Tensor) -> Any:
+        """The U-Net for sampling: a TorchScript trace of :meth:`forward` in eval mode.
+
+        The trace runs the same aten kernels on the same weights as :meth:`forward` (bit for
+        bit: ``tests/test_chunked.py::test_diffusion_samples_the_same_with_the_traced_unet``)
+        without Python's per-module overhead, which dominates at this size on a CPU: a
+        ``small`` U-Net step on 10 rows took 8.3 against 13.6 ms of CPU. It is made once per
+        weights, device and (row count, observation size) and made again when any parameter
+        changed (``Tensor._version``), so a model trained further never samples with stale
+        weights. In training mode (dropout-free, but a subclass could differ) the module itself
+        is used.
+        """
+        if self.training:
+            return self
+        key = (x.device, tuple(x.shape[1:]), tuple(obs.shape[1:]),
+               tuple(p._version for p in self.parameters()))
+        cached = self.__dict__.get("_traced")
+        if cached is None or cached[0] != key:
+            t = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+            with torch.no_grad(), warnings.catch_warnings():
+                # torch 2.13 (pinned) marks TorchScript deprecated; the trace is still exact, and
+                # the test above would catch a release where it is not
+                warnings.simplefilter("ignore", DeprecationWarning)
+                traced = torch.jit.trace(self, (x, t, obs), check_trace=False)
+            self.__dict__["_traced"] = (key, traced)  # not a submodule: never in the state dict
+            cached = self.__dict__["_traced"]
+        return cached[1]
+
     @torch.no_grad()
     def predict(self, obs: torch.Tensor,
                 generators: Sequence[torch.Generator | None] | None = None) -> torch.Tensor:
@@ -204,8 +239,9 @@ class DiffusionModel(nn.Module):
             x = torch.stack([torch.zeros(shape) if g is None else torch.randn(shape, generator=g)
                              for g in generators])
         x = x.to(obs.device)
+        denoise = self._denoiser(x, obs)
         for i, t in enumerate(steps):
-            eps = self(x, torch.full((b,), t, dtype=torch.long, device=obs.device), obs)
+            eps = denoise(x, torch.full((b,), t, dtype=torch.long, device=obs.device), obs)
             ab = self.alphas_cumprod[t]
             prev = steps[i + 1] if i + 1 < len(steps) else -1
             ab_prev = self.alphas_cumprod[prev] if prev >= 0 else torch.tensor(1.0, device=obs.device)

@@ -31,7 +31,7 @@ def progress(description: str, *, console: Console | None = None,
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     if console is None:
-        from . import err_console as console
+        from .app import err_console as console
     if console.is_terminal:
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), console=console, transient=True) as bar:

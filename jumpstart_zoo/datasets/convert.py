@@ -18,7 +18,7 @@ class ConvertedDataset:
     """A d3rlpy dataset with what training records about it.
 
     Attributes:
-        mdp: the ``d3rlpy.dataset.MDPDataset``.
+        mdp: the ``d3rlpy.dataset.MDPDataset`` (an :class:`ArrayReplayBuffer`: same batches, vectorized).
         episode_indices: which Minari episodes it holds (after any filter).
         episode_returns: ``(n_kept,)`` undiscounted returns of those episodes.
         action_space: the action-space document (``{"type": "box", ...}`` / ``{"type": "discrete", "n"}``).
@@ -82,7 +82,8 @@ def to_mdp_dataset(dataset: Any, episode_indices: Sequence[int] | None = None,
         recipe: the preprocessing recipe (default: identity for Box observations).
     """
     from d3rlpy.constants import ActionSpace
-    from d3rlpy.dataset import MDPDataset
+
+    from jumpstart_zoo.datasets.array_buffer import ArrayReplayBuffer
 
     recipe = recipe or Identity()
     space = action_space_doc(dataset.action_space)
@@ -105,7 +106,7 @@ def to_mdp_dataset(dataset: Any, episode_indices: Sequence[int] | None = None,
     observations = np.concatenate(obs)
     if observations.dtype != np.uint8:
         observations = observations.astype(np.float32)
-    mdp = MDPDataset(
+    mdp = ArrayReplayBuffer(
         observations=observations,
         actions=np.concatenate(act).astype(np.int64 if discrete else np.float32),
         rewards=np.concatenate(rew),

@@ -115,13 +115,45 @@ def _update_array(h: Any, arr: Any) -> None:
     h.update(a.tobytes())
 
 
+#: ``{(data folder, its files' (name, size, mtime_ns, inode, ctime_ns)): content sha256}`` of
+#: the datasets this process has hashed (a trial hashes its dataset for provenance, then the
+#: harness again for the references: 9 s of an Atari trial's 89 s before this cache).
+_HASHED: dict[tuple[str, tuple[tuple[Any, ...], ...]], str] = {}
+
+
+def _files_state(dataset: Any) -> tuple[str, tuple[tuple[Any, ...], ...]] | None:
+    """The data folder of a local dataset and the stat of every file in it; None if unknown."""
+    folder = getattr(getattr(dataset, "storage", None), "data_path", None)
+    if folder is None:
+        return None
+    try:
+        stats = tuple(sorted((e.name, st.st_size, st.st_mtime_ns, st.st_ino, st.st_ctime_ns)
+                             for e in Path(folder).iterdir() for st in (e.lstat(),)))
+    except OSError:
+        return None
+    return str(Path(folder).resolve()), stats
+
+
 def content_sha256(dataset: Any) -> str:
     """sha256 over every episode's arrays, in episode order, with dtypes and shapes.
 
     The arrays are observations, actions, rewards, terminations and truncations.
 
-    Independent of file format and timestamps: the same data gives the same hash.
+    Independent of file format and timestamps: the same data gives the same hash. A process
+    hashes a local dataset once: the result is kept under its data files' names, sizes, inodes
+    and modification and change times (as ``make`` and git's index trust a file's stat), so a
+    rewritten or regenerated dataset is hashed again.
     """
+    key = _files_state(dataset)
+    if key is not None and key in _HASHED:
+        return _HASHED[key]
+    digest = _content_sha256(dataset)
+    if key is not None and _files_state(dataset) == key:  # unchanged while it was read
+        _HASHED[key] = digest
+    return digest
+
+
+def _content_sha256(dataset: Any) -> str:
     h = hashlib.sha256()
     for ep in dataset.iterate_episodes():
         for field in ("observations", "actions", "rewards", "terminations", "truncations"):

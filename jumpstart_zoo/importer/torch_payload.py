@@ -8,7 +8,11 @@ storage). Before torch reads it, :func:`load_checkpoint`:
 2. checks every entry: stored or deflated only, the sum of declared sizes at most
    :data:`MAX_TORCH_BYTES`, and no entry inflating more than :data:`MAX_COMPRESSION_RATIO`
    times (``torch.save`` writes stored entries: ratio 1), so a deflate bomb is refused
-   before a byte of it is inflated;
+   before a byte of it is inflated; every entry is then inflated by
+   :func:`~.zip_inflate.copy_entry` (never ``ZipFile.read``, which inflates up to 2 GiB before
+   cutting to the declared size), which stops one chunk past the declared size, so a bomb
+   behind an honest-looking directory (true sizes and CRC, a stream that goes on) is refused
+   having produced at most its declared size plus 64 KiB;
 3. scans ``data.pkl``'s opcodes (:func:`~.pickle_scan.scan_pickle`) admitting only the few
    globals a state dict needs (:data:`TORCH_GLOBALS`: not torch's wider ``weights_only``
    list, which calls ``bytearray(n)`` for any ``n``);
@@ -32,6 +36,7 @@ from typing import Any
 
 from ..errors import ArtifactError, JumpStartZooError, UnsafePickleError
 from .pickle_scan import scan_pickle
+from .zip_inflate import copy_entry
 
 __all__ = ["MAX_TORCH_BYTES", "MAX_COMPRESSION_RATIO", "MAX_ZIP_DIRECTORY_BYTES",
            "TORCH_GLOBALS", "STORAGE_ITEMSIZE", "load_checkpoint"]
@@ -168,26 +173,36 @@ class _DryRun(pickle.Unpickler):
 
 
 def _validated_copy(payload: bytes, path: str) -> bytes:
-    """Steps 1-4 of the module docstring; returns the checked entries as a fresh stored zip."""
+    """Steps 1-4 of the module docstring; returns the checked entries as a fresh stored zip.
+
+    Memory: the payload, ``data.pkl`` once and the clean copy (declared sizes, at most
+    :data:`MAX_TORCH_BYTES`); no entry's inflate is ever buffered beyond its declared size.
+    """
     _directory_size(payload, path)
-    with zipfile.ZipFile(io.BytesIO(payload)) as zf:
+    with zipfile.ZipFile(io.BytesIO(payload)) as zf:  # parses the directory; inflates nothing
         root, infos = _entries(zf, path)
-        pkl = zf.read(f"{root}/data.pkl")
-        scan_pickle(pkl, path, what="torch payload", allowed_opcodes=_TORCH_OPCODES,
-                    allowed_globals=TORCH_GLOBALS)
-        dry = _DryRun(pkl, path)
-        dry.load()
-        sizes = {i.filename: i.file_size for i in infos}
-        for st in dry.storages.values():
-            record = sizes.get(f"{root}/data/{st.key}")
-            if record is None or record < st.nbytes:
-                raise ArtifactError(path, f"torch payload storage {st.key!r} ({st.numel} x "
-                                          f"{st.kind}) needs {st.nbytes} bytes; its record "
-                                          f"has {'none' if record is None else record}")
-        clean = io.BytesIO()
-        with zipfile.ZipFile(clean, "w", zipfile.ZIP_STORED) as out:
-            for info in infos:
-                out.writestr(info.filename, zf.read(info))
+    by_name = {i.filename: i for i in infos}
+    pieces: list[bytes] = []
+    copy_entry(payload, by_name[f"{root}/data.pkl"], pieces.append, what="torch payload",
+               path=path)
+    pkl = b"".join(pieces)
+    del pieces
+    scan_pickle(pkl, path, what="torch payload", allowed_opcodes=_TORCH_OPCODES,
+                allowed_globals=TORCH_GLOBALS)
+    dry = _DryRun(pkl, path)
+    dry.load()
+    sizes = {i.filename: i.file_size for i in infos}
+    for st in dry.storages.values():
+        record = sizes.get(f"{root}/data/{st.key}")
+        if record is None or record < st.nbytes:
+            raise ArtifactError(path, f"torch payload storage {st.key!r} ({st.numel} x "
+                                      f"{st.kind}) needs {st.nbytes} bytes; its record "
+                                      f"has {'none' if record is None else record}")
+    clean = io.BytesIO()
+    with zipfile.ZipFile(clean, "w", zipfile.ZIP_STORED) as out:
+        for info in infos:  # every entry inflated by us, bounded by its declared size
+            with out.open(zipfile.ZipInfo(info.filename), "w") as dst:
+                copy_entry(payload, info, dst.write, what="torch payload", path=path)
     return clean.getvalue()
 
 

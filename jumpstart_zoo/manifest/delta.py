@@ -145,7 +145,7 @@ class ManifestLog:
         self._files: dict[str, _File] = {}
         self._log_checked: dict[str, int] = {}
         self._state: _State | None = None
-        self._log_identity: tuple[int, int] | None = None
+        self._log_identity: tuple[Any, ...] | None = None
 
     # ---- reading -------------------------------------------------------------------------
     def _check_dirs(self) -> None:
@@ -163,8 +163,17 @@ class ManifestLog:
             entries = list(os.scandir(log))
         except FileNotFoundError:
             raise ManifestError(f"{self.path} has no _delta_log folder") from None
-        identity = (st.st_dev, st.st_ino)
-        if identity != self._log_identity:  # a table removed and made anew: forget the old one
+        # The log folder and its oldest entry: a table removed and made anew (or a copy put in
+        # its place) is forgotten, even where the filesystem reuses the folder's inode number; a
+        # file's ctime cannot be set from user space, so a new file never matches an old one.
+        names = sorted(e.name for e in entries if _LOG_NAME_RE.match(e.name))
+        try:
+            first = os.lstat(log / names[0]) if names else None
+        except FileNotFoundError:  # cleaned up since the listing (a vacuum's log cleanup)
+            first = None
+        identity = (st.st_dev, st.st_ino, names[0] if names else None,
+                    first.st_ino if first else None, first.st_ctime_ns if first else None)
+        if identity != self._log_identity:
             self._dt, self._files, self._state, self._log_checked = None, {}, None, {}
             self._log_identity = identity
         for entry in entries:

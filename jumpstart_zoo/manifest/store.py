@@ -1,4 +1,8 @@
-"""Reading and atomically replacing a manifest file (Parquet).
+"""Reading and atomically replacing one Parquet file of a zoo's manifests, and the zoo lock.
+
+The files: ``manifests/policies.parquet`` (the Delta table's snapshot, or the whole manifest of a
+zoo in the one-file format of earlier versions), ``manifests/evaluations.parquet``, and each data
+file of the Delta table (:mod:`.delta` reads them through :func:`read_table_bytes`).
 
 Readers never see a torn file: the file is opened once, its identity taken from that open
 handle (``fstat``: device, inode, mtime, size), its bytes read into memory through the same
@@ -184,8 +188,8 @@ def read_manifest_keyed(path: str | Path, *, missing_ok: bool = True) -> tuple[p
         if missing_ok:
             return empty_table(), None
         raise ManifestError(f"no manifest at {path}")
-    table, key = read
-    return validate_table(check_schema(table, str(path)), str(path)), key
+    table, key = read  # a one-file manifest: a zoo of an earlier version may name legacy folders
+    return validate_table(check_schema(table, str(path)), str(path), legacy_paths=True), key
 
 
 def read_manifest(path: str | Path, *, missing_ok: bool = True) -> pa.Table:

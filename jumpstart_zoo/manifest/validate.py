@@ -9,10 +9,11 @@ study's 162,864 rows) before any row is used:
 - ``status`` is ``published`` or ``failed``; ``aliases`` are known aliases; scores, returns and
   wall times are finite (or null);
 - a published row has every file's sha256 (64 lower-case hex) and a non-negative size, and an
-  ``artifact_path`` of the canonical shape for its id (``policies/<id>/<32 hex>``, or the legacy
-  ``policies/<id>``): no ``..``, no absolute path, nothing outside ``policies/<id>``. Whether the
-  digest matches the row's hashes is checked when the row is used
-  (:func:`check_row_path`), as are the files themselves;
+  ``artifact_path`` of the canonical shape for its id (``policies/<id>/<32 hex>``; the legacy
+  ``policies/<id>`` of zoos written before content addressing only where the caller allows it:
+  a one-file Parquet manifest, never a Delta zoo's rows): no ``..``, no absolute path, nothing
+  outside ``policies/<id>``. Whether the digest matches the row's hashes is checked when the
+  row is used (:func:`check_row_path`), as are the files themselves;
 - a failed row names no files.
 
 The first bad row raises :class:`~jumpstart_zoo.errors.ManifestError` naming the row (its
@@ -63,8 +64,15 @@ def _fail(table: pa.Table, bad: pa.ChunkedArray | pa.Array, column: str, source:
                         f"{why}")
 
 
-def validate_table(table: pa.Table, source: str) -> pa.Table:
+def validate_table(table: pa.Table, source: str, *, legacy_paths: bool = False) -> pa.Table:
     """Check every row of a manifest table (already of the manifest schema); return it.
+
+    Args:
+        table: the rows.
+        source: where they come from (for messages).
+        legacy_paths: admit the legacy ``policies/<id>`` folder (no digest) as a published
+            row's ``artifact_path``: only for a one-file Parquet manifest (a zoo of an earlier
+            version, an ``hf://`` snapshot); a Delta zoo's rows name content-addressed folders.
 
     Raises:
         ManifestError: the first bad row, naming it and its column.
@@ -136,7 +144,12 @@ def validate_table(table: pa.Table, source: str) -> pa.Table:
     legacy = pc.binary_join_element_wise(pa.scalar(POLICIES_DIR), pid, "/")
     stem = pc.utf8_slice_codeunits(path, 0, -(DIGEST_CHARS + 1))
     addressed = pc.and_(pc.equal(stem, legacy), pc.match_substring_regex(path, _DIGEST_RE))
-    shaped = pc.fill_null(pc.or_(pc.equal(path, legacy), addressed), False)
+    is_legacy = pc.fill_null(pc.equal(path, legacy), False)
+    if not legacy_paths:
+        _fail(table, pc.and_(published, is_legacy), "artifact_path", source,
+              "is the legacy folder policies/<id> (no digest), which only a zoo of the one-file "
+              "format of earlier versions may name; this zoo's rows name policies/<id>/<digest>")
+    shaped = pc.fill_null(pc.or_(is_legacy, addressed), False)
     _fail(table, pc.and_(published, pc.invert(shaped)), "artifact_path", source,
           "is not the canonical folder of its id (policies/<id>/<digest>)")
     _fail(table, pc.and_(pc.invert(published), pc.is_valid(path)), "artifact_path", source,
@@ -144,19 +157,24 @@ def validate_table(table: pa.Table, source: str) -> pa.Table:
     return table
 
 
-def check_row_path(row: Mapping[str, Any], source: str) -> str:
+def check_row_path(row: Mapping[str, Any], source: str, *, legacy_paths: bool = True) -> str:
     """The row's ``artifact_path``, once it is shown to be the one its id and hashes give.
 
+    ``legacy_paths`` admits the legacy ``policies/<id>`` too; :func:`validate_table` already
+    refused it in every row of a Delta zoo, and a caller that knows its zoo is one passes False
+    (the registry does).
+
     Raises:
-        ManifestError: the path is not ``policies/<id>/<digest of the row's hashes>`` (or the
-            legacy ``policies/<id>``).
+        ManifestError: the path is not ``policies/<id>/<digest of the row's hashes>`` (or,
+            where admitted, the legacy ``policies/<id>``).
     """
     hashes = {short: row.get(f"{short}_sha256") or "" for short in ARTIFACT_FILES}
     for short in OPTIONAL_FILES:
         if row.get(f"{short}_sha256"):
             hashes[short] = row[f"{short}_sha256"]
     path = row.get("artifact_path")
-    if path not in canonical_paths(str(row.get("policy_id")), hashes):
+    addressed, legacy = canonical_paths(str(row.get("policy_id")), hashes)
+    if path != addressed and not (legacy_paths and path == legacy):
         raise ManifestError(f"{source}: row {_shown(row.get('policy_id'))}: artifact_path "
                             f"{_shown(path)} is not the content-addressed folder of its files")
     return str(path)

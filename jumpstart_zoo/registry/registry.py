@@ -21,9 +21,10 @@ from ..artifacts.files import (
     validate_config,
     validate_provenance,
 )
-from ..errors import ArtifactError, IntegrityError, PolicyNotFound, close_matches
+from ..errors import ArtifactError, IntegrityError, PolicyNotFound, ZooNotFound, close_matches
 from ..hashing import sha256_bytes
 from ..ids import PolicyId, parse_policy_id
+from ..manifest.delta import is_delta_zoo
 from ..manifest.query import LIST_COLUMNS, filter_table, to_frame
 from ..manifest.schema import ARTIFACT_FILES, OPTIONAL_FILES
 from ..manifest.validate import check_row_path
@@ -52,7 +53,13 @@ class PolicyInfo:
         row: the manifest row (column → value).
         config: config.json (verified).
         provenance: provenance.json (verified).
-        files: ``[{"name", "path", "sha256", "size"}]`` of the artifact files.
+        files: ``[{"name", "path", "sha256", "size", "verified", "problem"}]``, one per file
+            the manifest lists (``config.json``, ``model.safetensors``, ``provenance.json``,
+            ``README.md``, and ``preview.mp4`` when published). ``sha256`` and ``size`` are the
+            manifest's; ``verified`` is True only when the file's bytes were read here (bounded
+            by that size) and their sha256 equals it; otherwise ``problem`` says why, as
+            ``"<ErrorType>: <message>"`` (``IntegrityError``: other bytes; ``ArtifactError``:
+            missing, not a regular file, a symlink, ...), else None.
     """
 
     policy_id: str
@@ -103,6 +110,10 @@ class Registry:
             if self._table is None or self.root.stat_key() != self._key:
                 self._table, self._key = self.root.read_manifest()
             return self._table
+
+    def _legacy_paths(self) -> bool:
+        """Whether rows may name legacy ``policies/<id>`` folders: not in a Delta zoo's manifest."""
+        return not (isinstance(self.root, LocalRoot) and is_delta_zoo(self.root.path))
 
     def _retrying(self, fn: Callable[[], _T]) -> _T:
         """Run ``fn``, again if a publish replaced the manifest under it.
@@ -202,7 +213,7 @@ class Registry:
         The row's ``artifact_path`` must be the canonical folder of its id and hashes
         (:func:`~jumpstart_zoo.manifest.validate.check_row_path`) before anything is read.
         """
-        path = check_row_path(row, self.url)
+        path = check_row_path(row, self.url, legacy_paths=self._legacy_paths())
         folder = f"{self.url}/{path}"
         out: dict[str, bytes] = {}
         lookup = {v: k for k, v in {**ARTIFACT_FILES, **OPTIONAL_FILES}.items()}
@@ -254,22 +265,62 @@ class Registry:
         return backend.policy(module, config, policy_id=row["policy_id"], files=files)
 
     def info(self, policy_id: str | PolicyId) -> PolicyInfo:
-        """Manifest row, verified config and provenance, and the file list of a policy.
+        """Manifest row, verified config and provenance, and every listed file, each verified.
+
+        ``config.json`` and ``provenance.json`` are read and verified (a failure raises: their
+        content is what info returns). Every other listed file is read too, streamed through
+        sha256 within :mod:`.safe_read`'s checks and at most its manifest size: a failure does
+        not raise but marks that file ``verified: False`` with its ``problem`` (see
+        :class:`PolicyInfo`), so a page can show the policy and warn about the file.
 
         Raises:
-            InvalidPolicyId, PolicyNotFound, IntegrityError, ArtifactError: as :meth:`load`.
+            InvalidPolicyId, PolicyNotFound, IntegrityError, ArtifactError: as :meth:`load`,
+                for the config and provenance.
         """
-        row, folder, data = self._read_policy(policy_id, (CONFIG_FILE, PROVENANCE_FILE))
+        read_here = (CONFIG_FILE, PROVENANCE_FILE)
+
+        def read() -> tuple[dict[str, Any], str, dict[str, bytes], list[dict[str, Any]]]:
+            key = self.root.stat_key()
+            row = self.resolve(policy_id)
+            folder, data = self._read_verified(row, read_here)
+            files = self._checked_files(row, folder, read_here)
+            if any(not f["verified"] for f in files) and self.root.stat_key() != key:
+                raise ArtifactError(folder, "the manifest changed while its files were checked")
+            return row, folder, data, files
+
+        row, folder, data, files = self._retrying(read)
         config = _parsed(validate_config, data, folder, CONFIG_FILE)
         provenance = _parsed(validate_provenance, data, folder, PROVENANCE_FILE)
         _agrees(row, config, provenance, folder)
-        local = self.root.fetch(row["artifact_path"]) if isinstance(self.root, LocalRoot) else None
-        files = [{"name": name, "path": str(local / name) if local else f"{folder}/{name}",
-                  "sha256": row[f"{short}_sha256"], "size": row[f"{short}_size"]}
-                 for short, name in {**ARTIFACT_FILES, **OPTIONAL_FILES}.items()
-                 if row.get(f"{short}_sha256")]
         return PolicyInfo(policy_id=row["policy_id"], requested=str(policy_id), zoo=self.url,
                           row=row, config=config, provenance=provenance, files=files)
+
+    def _checked_files(self, row: dict[str, Any], folder: str,
+                       verified: tuple[str, ...]) -> list[dict[str, Any]]:
+        """Every file the row lists, with ``verified`` and ``problem`` (:class:`PolicyInfo`).
+
+        ``verified`` names files already read and verified; the others are hashed here. The
+        row's path was checked by :meth:`_read_verified`.
+        """
+        path = row["artifact_path"]
+        local = self.root.fetch(path) if isinstance(self.root, LocalRoot) else None
+        files = []
+        for short, name in {**ARTIFACT_FILES, **OPTIONAL_FILES}.items():
+            expected = row.get(f"{short}_sha256")
+            if not expected:
+                continue
+            size, problem = int(row[f"{short}_size"]), None
+            if name not in verified:
+                try:
+                    actual = self.root.hash_file(path, name, size)
+                    if actual != expected:
+                        problem = f"IntegrityError: {IntegrityError(f'{folder}/{name}', expected, actual)}"
+                except (ArtifactError, IntegrityError, ZooNotFound) as exc:
+                    problem = f"{type(exc).__name__}: {exc}"
+            files.append({"name": name, "path": str(local / name) if local else f"{folder}/{name}",
+                          "sha256": expected, "size": size, "verified": problem is None,
+                          "problem": problem})
+        return files
 
     def preview(self, policy_id: str | PolicyId) -> bytes | None:
         """The verified rollout preview (``preview.mp4`` bytes) of a policy; None: it has none."""

@@ -26,7 +26,7 @@ from ..errors import RevisionNotFound, ZooNotFound
 from ..manifest.delta import is_delta_zoo, log_for
 from ..manifest.store import MANIFEST_RELPATH, read_manifest_keyed
 from ..paths import default_zoo
-from .safe_read import read_listed_file
+from .safe_read import hash_listed_file, read_listed_file
 
 __all__ = ["ZooRoot", "LocalRoot", "HfRoot", "open_root", "HF_PREFIX"]
 
@@ -52,6 +52,10 @@ class ZooRoot(ABC):
     @abstractmethod
     def read_file(self, artifact_path: str, name: str, size: int) -> bytes:
         """The bytes of one listed artifact file, read within the checks of :mod:`.safe_read`."""
+
+    @abstractmethod
+    def hash_file(self, artifact_path: str, name: str, size: int) -> str:
+        """The sha256 (hex) of one listed artifact file, streamed within the same checks."""
 
     def stat_key(self) -> Any:
         """A cheap fingerprint of the manifest: equal keys, same manifest (None: none yet).
@@ -117,6 +121,10 @@ class LocalRoot(ZooRoot):
     def read_file(self, artifact_path: str, name: str, size: int) -> bytes:
         """``<root>/<artifact_path>/<name>``: no symlink on the way, regular, of ``size`` bytes."""
         return read_listed_file(self.path, artifact_path, name, size)
+
+    def hash_file(self, artifact_path: str, name: str, size: int) -> str:
+        """sha256 of ``<root>/<artifact_path>/<name>``, checked as :meth:`read_file`, streamed."""
+        return hash_listed_file(self.path, artifact_path, name, size)
 
 
 class HfRoot(ZooRoot):
@@ -196,6 +204,12 @@ class HfRoot(ZooRoot):
         folder = self.fetch(artifact_path)
         snap = folder.parents[len(artifact_path.split("/")) - 1]
         return read_listed_file(snap, artifact_path, name, size, blobs=snap.parent.parent / "blobs")
+
+    def hash_file(self, artifact_path: str, name: str, size: int) -> str:
+        """sha256 of a file of the snapshot, checked as :meth:`read_file`, streamed."""
+        folder = self.fetch(artifact_path)
+        snap = folder.parents[len(artifact_path.split("/")) - 1]
+        return hash_listed_file(snap, artifact_path, name, size, blobs=snap.parent.parent / "blobs")
 
 
 def open_root(zoo: str | Path | ZooRoot | None = None, revision: str | None = None) -> ZooRoot:

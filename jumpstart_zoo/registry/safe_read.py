@@ -10,13 +10,16 @@ resolve into the repo's own ``blobs/`` folder.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import stat
 from pathlib import Path
 
 from ..errors import ArtifactError, IntegrityError
 
-__all__ = ["MAX_FILE_BYTES", "read_listed_file"]
+__all__ = ["MAX_FILE_BYTES", "read_listed_file", "hash_listed_file"]
+
+_CHUNK = 1 << 20
 
 #: Largest artifact file read, by name (bytes): the study's largest model (Diffusion Policy,
 #: about 16M parameters) is under 100 MB; JSON files and the card are small.
@@ -24,7 +27,8 @@ MAX_FILE_BYTES: dict[str, int] = {"model.safetensors": 2 << 30, "config.json": 1
                                   "provenance.json": 16 << 20, "README.md": 16 << 20}
 
 
-def _open_bounded(path: Path, size: int) -> bytes:
+def _open_checked(path: Path, size: int) -> int:
+    """An fd of ``path``: the size within its cap, no symlink, a regular file of ``size`` bytes."""
     cap = MAX_FILE_BYTES.get(path.name, 16 << 20)
     if not 0 <= size <= cap:
         raise ArtifactError(str(path), f"the manifest lists {size} bytes; a {path.name} may have "
@@ -43,6 +47,20 @@ def _open_bounded(path: Path, size: int) -> bytes:
         if st.st_size != size:
             raise IntegrityError(str(path), str(size), str(st.st_size),
                                  detail=f"size is {st.st_size} bytes, the manifest records {size}")
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def _short_read(path: Path, size: int, got: int) -> IntegrityError:
+    return IntegrityError(str(path), str(size), str(got),
+                          detail=f"{got} bytes could be read, the manifest records {size}")
+
+
+def _open_bounded(path: Path, size: int) -> bytes:
+    fd = _open_checked(path, size)
+    try:
         buf = bytearray(size)
         view, got = memoryview(buf), 0
         with os.fdopen(os.dup(fd), "rb", buffering=0) as f:
@@ -55,9 +73,30 @@ def _open_bounded(path: Path, size: int) -> bytes:
     finally:
         os.close(fd)
     if got != size:
-        raise IntegrityError(str(path), str(size), str(got),
-                             detail=f"{got} bytes could be read, the manifest records {size}")
+        raise _short_read(path, size, got)
     return bytes(buf)
+
+
+def _hash_bounded(path: Path, size: int) -> str:
+    """sha256 (hex) of the file's first ``size`` bytes, read 1 MiB at a time (checked as above)."""
+    fd = _open_checked(path, size)
+    h = hashlib.sha256()
+    try:
+        buf = bytearray(min(size, _CHUNK) or 1)
+        view, got = memoryview(buf), 0
+        with os.fdopen(os.dup(fd), "rb", buffering=0) as f:
+            while got < size:
+                n = f.readinto(view[:min(_CHUNK, size - got)])
+                if not n:
+                    break
+                h.update(view[:n])
+                got += n
+        view.release()
+    finally:
+        os.close(fd)
+    if got != size:
+        raise _short_read(path, size, got)
+    return h.hexdigest()
 
 
 def _check_dirs(base: Path, parts: list[str]) -> Path:
@@ -77,6 +116,18 @@ def _check_dirs(base: Path, parts: list[str]) -> Path:
     return cur
 
 
+def _listed_path(base: Path, artifact_path: str, name: str, blobs: Path | None) -> Path:
+    """The file to open: ``base/artifact_path/name``, or the blob its snapshot link points to."""
+    folder = _check_dirs(base, artifact_path.split("/"))
+    path = folder / name
+    if blobs is not None and path.is_symlink():
+        target = path.resolve()
+        if not target.is_relative_to(blobs.resolve()):
+            raise ArtifactError(str(path), "links outside the snapshot's blobs folder")
+        return target
+    return path
+
+
 def read_listed_file(base: Path, artifact_path: str, name: str, size: int, *,
                      blobs: Path | None = None) -> bytes:
     """The bytes of ``base/artifact_path/name``, read only if path and size are what they should be.
@@ -93,11 +144,14 @@ def read_listed_file(base: Path, artifact_path: str, name: str, size: int, *,
         ArtifactError: a missing file or folder, a symlink where none belongs, not a regular file.
         IntegrityError: the size differs from the manifest's.
     """
-    folder = _check_dirs(base, artifact_path.split("/"))
-    path = folder / name
-    if blobs is not None and path.is_symlink():
-        target = path.resolve()
-        if not target.is_relative_to(blobs.resolve()):
-            raise ArtifactError(str(path), "links outside the snapshot's blobs folder")
-        return _open_bounded(target, size)
-    return _open_bounded(path, size)
+    return _open_bounded(_listed_path(base, artifact_path, name, blobs), size)
+
+
+def hash_listed_file(base: Path, artifact_path: str, name: str, size: int, *,
+                     blobs: Path | None = None) -> str:
+    """The sha256 (hex) of ``base/artifact_path/name``, checked as :func:`read_listed_file`.
+
+    The file is streamed through the hash 1 MiB at a time (never held whole), at most
+    ``size`` bytes. Same arguments and errors as :func:`read_listed_file`.
+    """
+    return _hash_bounded(_listed_path(base, artifact_path, name, blobs), size)

@@ -17,7 +17,7 @@ from .. import catalog, search_spaces
 from ..errors import PolicyNotFound
 from ..ids import format_policy_id, parse_policy_id
 
-__all__ = ["p95_trial", "retrain_p95", "baseline"]
+__all__ = ["p95_trial", "p95_config", "retrain_seed", "set_baseline_aliases", "retrain_p95", "baseline"]
 
 
 def _trials(zoo: Any, algorithm: str, dataset: str) -> list[dict[str, Any]]:
@@ -52,6 +52,47 @@ def p95_trial(zoo: Any, algorithm: str, dataset: str) -> dict[str, Any]:
     return rows[rank - 1]
 
 
+def p95_config(zoo: Any, algorithm: str, dataset: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(study hyperparameters, fixed settings)`` of the p95 trial of ``algorithm`` on ``dataset``.
+
+    Raises:
+        PolicyNotFound: no evaluated trial of that pair in the zoo.
+    """
+    entry = catalog.get(dataset)
+    row = p95_trial(zoo, algorithm, entry.dataset)
+    return _split(algorithm, entry.action_space, json.loads(row["hyperparameters"]))
+
+
+def retrain_seed(algorithm: str, dataset: str, seed: int, *, study: dict[str, Any],
+                 fixed: dict[str, Any], steps: int | None = None, epochs: int | None = None,
+                 protocol: str | None = None, zoo: Any = None, show_progress: bool = False,
+                 device: str | None = "cpu", with_video: bool = False) -> str:
+    """Train one seed of a fixed configuration and publish it as ``seed-<seed>`` (replacing).
+
+    ``study``, ``fixed``: as :func:`p95_config` returns them. Returns the published id.
+    """
+    from .pipeline import train_and_publish
+
+    entry = catalog.get(dataset)
+    pid, _ = train_and_publish(algorithm, entry.dataset, hyperparameters=study,
+                               d3rlpy_kwargs=fixed or None, steps=steps, epochs=epochs, seed=seed,
+                               protocol=protocol, zoo=zoo,
+                               policy_id=format_policy_id(algorithm, entry.dataset, f"seed-{seed}"),
+                               overwrite=True, show_progress=show_progress, device=device,
+                               with_video=with_video)
+    return pid
+
+
+def set_baseline_aliases(zoo: Any, algorithm: str, dataset: str, seed0: str) -> None:
+    """``p95`` → ``seed0`` (the p95 configuration's seed 0); ``best`` → the top trial."""
+    from ..registry.publish import set_alias
+
+    set_alias(zoo, seed0, "p95")
+    entry = catalog.get(dataset)
+    best = max(_trials(zoo, algorithm, entry.dataset), key=lambda r: (r["normalized_score"], -r["trial"]))
+    set_alias(zoo, best["policy_id"], "best")
+
+
 def retrain_p95(algorithm: str, dataset: str, *, seeds: int = 5, steps: int | None = None,
                 epochs: int | None = None, protocol: str | None = None, zoo: Any = None,
                 show_progress: bool = True, device: str | None = "cpu",
@@ -66,25 +107,14 @@ def retrain_p95(algorithm: str, dataset: str, *, seeds: int = 5, steps: int | No
         The published ``seed-<k>`` ids.
     """
     from ..devices import resolve_device
-    from ..registry.publish import set_alias
-    from .pipeline import train_and_publish
 
     device = resolve_device(device)
-    entry = catalog.get(dataset)
-    row = p95_trial(zoo, algorithm, entry.dataset)
-    study, fixed = _split(algorithm, entry.action_space, json.loads(row["hyperparameters"]))
-    ids = []
-    for k in range(seeds):
-        pid, _ = train_and_publish(algorithm, entry.dataset, hyperparameters=study,
-                                   d3rlpy_kwargs=fixed or None, steps=steps, epochs=epochs, seed=k,
-                                   protocol=protocol, zoo=zoo,
-                                   policy_id=format_policy_id(algorithm, entry.dataset, f"seed-{k}"),
-                                   overwrite=True, show_progress=show_progress, device=device,
-                                   with_video=with_video)
-        ids.append(pid)
-    set_alias(zoo, ids[0], "p95")
-    best = max(_trials(zoo, algorithm, entry.dataset), key=lambda r: (r["normalized_score"], -r["trial"]))
-    set_alias(zoo, best["policy_id"], "best")
+    study, fixed = p95_config(zoo, algorithm, dataset)
+    ids = [retrain_seed(algorithm, dataset, k, study=study, fixed=fixed, steps=steps, epochs=epochs,
+                        protocol=protocol, zoo=zoo, show_progress=show_progress, device=device,
+                        with_video=with_video)
+           for k in range(seeds)]
+    set_baseline_aliases(zoo, algorithm, dataset, ids[0])
     return ids
 
 

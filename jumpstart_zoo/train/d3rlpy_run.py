@@ -19,7 +19,7 @@ from .. import catalog, study_config
 from ..artifacts.files import write_run
 from ..artifacts.provenance import make_config, make_provenance
 from ..backends import backend_for
-from ..backends.d3rlpy_backend import d3rlpy_config_type
+from ..backends.d3rlpy_backend import d3rlpy_config_class, d3rlpy_config_type
 from ..datasets.convert import ConvertedDataset, to_mdp_dataset, top_percentile_episodes
 from ..datasets.minari_io import content_sha256, episode_returns, load_dataset
 from ..devices import resolve_device
@@ -75,21 +75,6 @@ def quiet_d3rlpy() -> None:
     import structlog
 
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
-
-
-def d3rlpy_config_class(config_type: str) -> Any:
-    """The d3rlpy config class of a d3rlpy config type name (``"iql"``, ``"discrete_bc"``, ...)."""
-    import d3rlpy
-
-    classes = {
-        "bc": d3rlpy.algos.BCConfig, "bcq": d3rlpy.algos.BCQConfig, "cql": d3rlpy.algos.CQLConfig,
-        "decision_transformer": d3rlpy.algos.DecisionTransformerConfig,
-        "iql": d3rlpy.algos.IQLConfig, "rebrac": d3rlpy.algos.ReBRACConfig,
-        "discrete_bc": d3rlpy.algos.DiscreteBCConfig, "discrete_bcq": d3rlpy.algos.DiscreteBCQConfig,
-        "discrete_cql": d3rlpy.algos.DiscreteCQLConfig,
-        "discrete_decision_transformer": d3rlpy.algos.DiscreteDecisionTransformerConfig,
-    }
-    return classes[config_type]
 
 
 def make_d3rlpy_config(algorithm: str, action_kind: str, kwargs: dict[str, Any] | None = None) -> Any:

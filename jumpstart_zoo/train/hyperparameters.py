@@ -199,8 +199,7 @@ def to_d3rlpy(algorithm: str, action_kind: str, params: Mapping[str, Any], *,
     """
     from d3rlpy.preprocessing import MultiplyRewardScaler
 
-    from ..backends.d3rlpy_backend import d3rlpy_config_type
-    from .d3rlpy_run import d3rlpy_config_class
+    from ..backends.d3rlpy_backend import d3rlpy_config_class, d3rlpy_config_type
     from .study_settings import study_settings
 
     clean = validate(algorithm, action_kind, params)
