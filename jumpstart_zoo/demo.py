@@ -2,9 +2,10 @@
 
 1. Generate the offline demo suite with Minari's ``DataCollector`` (seeded, deterministic).
 2. Run short sweeps (random search over the study's search spaces, Optuna study in
-   ``$JUMPSTART_ZOO_HOME/sweeps.db``): BC, BCP, BCQ, CQL, DT, IQL, ReBRAC on the four continuous
-   demo datasets, ACT, VQ-BeT and Diffusion Policy (native chunked policies) on the scripted
-   pendulum and PointMaze data, the discrete BC, BCP, BCQ, CQL, DT on the Atari one (Freeway
+   ``$JUMPSTART_ZOO_HOME/sweeps.db``): BC, BCP, BCQ, CQL, DT, IQL, ReBRAC and the native
+   chunked ACT, VQ-BeT and Diffusion Policy on the scripted pendulum data; BC, BCP, BCQ, CQL,
+   IQL, ReBRAC on PointMaze; BC, CQL, IQL, ReBRAC on the medium pendulum and dense PointMaze
+   data (:data:`CONTINUOUS_ALGORITHMS`); the discrete BC, CQL, DT on the Atari one (Freeway
    frames, 84×84 grayscale, 4 stacked). Every trial is evaluated by the harness
    (protocol ``demo``: 10 episodes; ``demo-atari``: 3 episodes of at most 600 steps, the
    length of the Freeway data's episodes) and published as ``<algo>/<dataset>/trial-<n>``.
@@ -92,8 +93,7 @@ CONTINUOUS = ("demo-invertedpendulum-expert", "demo-pointmaze-umaze",
 #: 7 (normalized 0.81) and random play 0 (on Breakout every policy that never learned to serve
 #: scored the same -0.198).
 ATARI = "demo-atari-freeway"
-#: The continuous datasets of the correctness bar (near-deterministic scripted experts); the
-#: chunked policies train on them.
+#: The continuous datasets of the correctness bar (near-deterministic scripted experts).
 BAR_DATASETS = ("demo-invertedpendulum-expert", "demo-pointmaze-umaze")
 #: The discrete one: BC trained on the Freeway player's frames (a policy that has learned to
 #: hold UP clears it; one that has not scores about 0).
@@ -101,13 +101,24 @@ DISCRETE_BAR = (ATARI,)
 #: algorithm → (gradient steps, batch size) on the continuous / Atari demo data.
 #: BC/BCP on the pendulum need ~3000 steps at the sampled learning rates (1000 left the first
 #: trial at 0.31); on PointMaze 1500 suffice. DT is the slowest per step and per evaluation
-#: step (a transformer over its context), so it gets one trial per dataset.
+#: step (a transformer over its context).
 CONTINUOUS_BUDGET = {"bc": (3000, 256), "bcp": (3000, 256), "bcq": (300, 128), "cql": (200, 64),
                      "dt": (60, 16), "iql": (500, 256), "rebrac": (300, 256)}
 POINTMAZE_STEPS = {"bc": 1500, "bcp": 1500}
+#: The d3rlpy algorithms each continuous dataset is swept with (the demo's time budget: every
+#: algorithm runs on the pendulum expert data; BC and the three offline-RL learners on the noisy
+#: medium and the dense-reward data, where they are expected to differ; DT, whose 60 steps learn
+#: nothing here, on the pendulum only).
+CONTINUOUS_ALGORITHMS = {
+    "demo-invertedpendulum-expert": ("bc", "bcp", "bcq", "cql", "dt", "iql", "rebrac"),
+    "demo-pointmaze-umaze": ("bc", "bcp", "bcq", "cql", "iql", "rebrac"),
+    "demo-invertedpendulum-medium": ("bc", "cql", "iql", "rebrac"),
+    "demo-pointmaze-umaze-dense": ("bc", "cql", "iql", "rebrac"),
+}
 #: ACT, VQ-BeT and Diffusion Policy (native chunked policies, "small" model sizes) on the
-#: correctness-bar datasets.
+#: scripted pendulum data (``tests/test_chunked.py`` checks their bar on PointMaze too).
 CHUNKED_BUDGET = {"act": (1500, 64), "vqbet": (1500, 64), "diffusion": (1500, 64)}
+CHUNKED_DATASETS = ("demo-invertedpendulum-expert",)
 #: Their sweeps start from these configurations (inside the study's space; one trial each, so a
 #: random draw such as ACT's first, learning rate 4e-4, would leave them under-trained here).
 CHUNKED_INITIAL = {
@@ -119,11 +130,11 @@ CHUNKED_INITIAL = {
     "diffusion": {"learning_rate": 1e-3, "diffusion_steps": 50, "inference_steps": 20, "chunk_size": 8,
                   "action_horizon": 1},
 }
-#: On Freeway (the study: batch 256, ~15k steps for BC/BCP, 250k for BCQ/CQL): BC/BCP 500 steps
-#: of batch 64, about 30 s of training on one core. Measured: both BC trials 0.81 (return 7 =
-#: holding UP; 1500 steps learn no more of the player's waiting), BCP 0.70, CQL 0.81, DT 0.81,
-#: BCQ 0.0. The Q-learners and DT cost 3-10× more per step than BC and get token budgets.
-ATARI_BUDGET = {"bc": (500, 64), "bcp": (500, 64), "bcq": (100, 32), "cql": (100, 32), "dt": (20, 8)}
+#: On Freeway (the study: batch 256, ~15k steps for BC, 250k for CQL): BC 500 steps of batch 64,
+#: about 30 s of training on one core; CQL and DT (3-10x BC's cost a step) token budgets; the
+#: discrete BCP and BCQ are covered by the test suite, not the demo. Measured: BC 0.81 (return 7
+#: = holding UP; 1500 steps learn no more of the player's waiting), CQL 0.81, DT 0.81.
+ATARI_BUDGET = {"bc": (500, 64), "cql": (100, 32), "dt": (20, 8)}
 P95 = ("bc", "demo-invertedpendulum-expert")
 
 
@@ -140,14 +151,15 @@ def demo_sweeps(quick: bool = False) -> list[DemoSweep]:
     """
     out = []
     for ds in CONTINUOUS:
-        for algo, (steps, batch) in CONTINUOUS_BUDGET.items():
+        for algo in CONTINUOUS_ALGORITHMS[ds]:
+            steps, batch = CONTINUOUS_BUDGET[algo]
             trials = 2 if (algo, ds) == P95 else 1
             if "pointmaze" in ds:
                 steps = POINTMAZE_STEPS.get(algo, steps)
             if quick and not (algo == "bc" and ds in BAR_DATASETS):
                 trials, steps = 1, 5
             out.append(DemoSweep(algo, ds, trials, steps, batch, "demo"))
-    for ds in BAR_DATASETS:
+    for ds in CHUNKED_DATASETS:
         for algo, (steps, batch) in CHUNKED_BUDGET.items():
             out.append(DemoSweep(algo, ds, 1, 5 if quick else steps, batch, "demo", "small",
                                  CHUNKED_INITIAL[algo]))
@@ -228,6 +240,32 @@ def _pool(workers: int) -> ProcessPoolExecutor:
                                initializer=_init_worker)
 
 
+def generation_order(sweeps: list[DemoSweep]) -> list[str]:
+    """The datasets the sweeps need, in the order they are generated.
+
+    The p95 pair's first (its seeds follow its sweep), then by the expected seconds of their
+    sweeps, most first (:func:`start_order`'s costs).
+    """
+    cost: dict[str, float] = {}
+    for s in sweeps:
+        cost[s.dataset] = cost.get(s.dataset, 0.0) + _cost(s)
+    return sorted(cost, key=lambda d: (d != P95[1], -cost[d]))
+
+
+def _generate(name: str) -> tuple[str, str, float, float]:
+    """One demo dataset, generated in a worker: ``(name, content sha256, seconds, CPU seconds)``."""
+    import warnings
+
+    from .datasets import demo as demo_data
+    from .datasets.minari_io import content_sha256
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    with warnings.catch_warnings():  # another worker's dataset, half written, is listed by Minari
+        warnings.filterwarnings("ignore", message="Misconfigured dataset")
+        digest = content_sha256(demo_data.generate(name, seed=0))
+    return name, digest, time.perf_counter() - t0, time.process_time() - c0
+
+
 def _run_sweep(s: DemoSweep) -> tuple[float | None, int, float, float]:
     """One demo sweep in a worker: ``(best score, failed trials, seconds, CPU seconds)``."""
     from .train.sweep import sweep
@@ -262,26 +300,29 @@ EXPECTED_TRIAL_S = {("diffusion", "demo"): 165.0, ("act", "demo"): 92.0, ("dt", 
                     ("cql", "demo-atari"): 62.0, ("bcq", "demo-atari"): 58.0}
 
 
+def _cost(s: DemoSweep) -> float:
+    """Expected seconds of a sweep: :data:`EXPECTED_TRIAL_S` × trials × its share of the budget."""
+    full = {(d.algorithm, d.dataset): d.steps for d in demo_sweeps()}
+    per = EXPECTED_TRIAL_S.get((s.algorithm, s.protocol), 30.0)
+    return per * s.trials * s.steps / max(1, full.get((s.algorithm, s.dataset), s.steps))
+
+
 def start_order(sweeps: list[DemoSweep]) -> list[DemoSweep]:
     """The sweeps in the order they start: the p95 pair first, then the longest first.
 
     The p95 pair's seeds follow it into the pool; the rest are sorted by expected seconds
-    (:data:`EXPECTED_TRIAL_S` × trials × steps relative to the demo's budget).
+    (:data:`EXPECTED_TRIAL_S` × trials × steps relative to the demo's budget). A sweep is
+    queued when its dataset exists (:func:`generation_order`), in this order.
     """
-    full = {(s.algorithm, s.dataset): s.steps for s in demo_sweeps()}
-
-    def cost(s: DemoSweep) -> float:
-        per = EXPECTED_TRIAL_S.get((s.algorithm, s.protocol), 30.0)
-        return per * s.trials * s.steps / max(1, full.get((s.algorithm, s.dataset), s.steps))
-
-    return sorted(sweeps, key=lambda s: ((s.algorithm, s.dataset) != P95, -cost(s)))
+    return sorted(sweeps, key=lambda s: ((s.algorithm, s.dataset) != P95, -_cost(s)))
 
 
 def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | None = None) -> None:
     """Run the demo end to end (see module docstring); prints progress, a summary, phase times.
 
-    Sweeps of different (algorithm, dataset) pairs run side by side in ``workers`` processes
-    (default: the CPU count), each with one torch thread, longest first (:func:`start_order`);
+    The datasets are generated, and sweeps of different (algorithm, dataset) pairs run, side by
+    side in ``workers`` processes (default: the CPU count), each with one torch thread, longest
+    first (:func:`generation_order`, :func:`start_order`);
     the p95 seeds join the same pool as soon as their sweep has finished. Trials publish into
     the one zoo (atomic, locked) and their Optuna studies share one SQLite file.
 
@@ -289,8 +330,6 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
         CorrectnessBarFailed: the pipeline's correctness bar was missed.
     """
     from . import api, catalog
-    from .datasets import demo as demo_data
-    from .datasets.minari_io import content_sha256
     from .train.baselines import set_baseline_aliases
 
     if out is not None:
@@ -302,18 +341,13 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
     sweeps = start_order(demo_sweeps(quick))
     workers = max(1, workers or os.cpu_count() or 1)
     p95_steps = 5 if quick else next(s.steps for s in sweeps if (s.algorithm, s.dataset) == P95)
-    hashes = {}
+    hashes: dict[str, str] = {}
     seeds: dict[int, str] = {}
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=console) as prog:
         t = time.perf_counter()
-        needed = sorted({s.dataset for s in sweeps})
-        task = prog.add_task("generating demo datasets", total=len(needed))
-        for name in needed:
-            hashes[name] = content_sha256(demo_data.generate(name, seed=0))
-            prog.advance(task)
-        phases.append((f"generate {len(needed)} demo datasets", time.perf_counter() - t))
-        t = time.perf_counter()
+        needed = generation_order(sweeps)
+        gen_task = prog.add_task(f"generating {len(needed)} demo datasets", total=len(needed))
         n_trials = sum(s.trials for s in sweeps)
         task = prog.add_task(f"sweeps ({workers} worker processes)", total=n_trials)
         seed_task = prog.add_task(f"retrain p95 {P95[0]}/{P95[1]} over 5 seeds", total=5)
@@ -322,11 +356,21 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
         open_storage(default_storage())  # create the schema once, before the workers race on it
         pool = _pool(workers)
         try:
-            pending = {pool.submit(_run_sweep, s): s for s in sweeps}
+            # the datasets are generated in the pool (first the p95 pair's); a dataset's sweeps
+            # are queued, longest first, as soon as it exists
+            pending: dict = {pool.submit(_generate, name): ("dataset", name) for name in needed}
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
                     job = pending.pop(fut)
+                    if isinstance(job, tuple):
+                        name, digest, seconds, cpu = fut.result()
+                        hashes[name] = digest
+                        prog.console.print(f"  dataset {name} ({seconds:.0f} s, {cpu:.0f} s of CPU)")
+                        prog.advance(gen_task)
+                        pending.update({pool.submit(_run_sweep, s): s for s in sweeps
+                                        if s.dataset == name})
+                        continue
                     if isinstance(job, int):
                         pid, seconds, cpu = fut.result()
                         seeds[job] = pid
@@ -349,8 +393,8 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
             raise
         pool.shutdown(wait=True)
         set_baseline_aliases(None, *P95, seeds[0])
-        phases.append((f"{len(sweeps)} sweeps ({n_trials} trials) and 5 p95 seeds, {workers} workers",
-                       time.perf_counter() - t))
+        phases.append((f"{len(needed)} datasets, {len(sweeps)} sweeps ({n_trials} trials) and 5 p95 "
+                       f"seeds, {workers} workers", time.perf_counter() - t))
     for name, digest in hashes.items():
         console.print(f"dataset {name}: content sha256 {digest[:16]}…")
     n = len(api.list_policies(top=None, sort=None))

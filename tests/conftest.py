@@ -23,6 +23,13 @@ pytest_plugins = ["pg_server", "xdist_plan"]
 
 ROOT = Path(__file__).resolve().parents[1]
 
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # `make test` runs one xdist worker per core: each worker, and every process it starts,
+    # computes on one thread (two OpenMP pools of two threads on two cores spin against each
+    # other: the chunked bar tests ran 3-5x slower). Set before anything imports torch.
+    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
 #: (algorithm, dataset, d3rlpy kwargs) for every d3rlpy-backed (algorithm, action kind) pair.
 CONTINUOUS = "demo-invertedpendulum-expert"
 DISCRETE = "demo-cartpole-scripted"

@@ -13,7 +13,15 @@ from pathlib import Path
 import pytest
 
 import jumpstart_zoo as jz
-from jumpstart_zoo.demo import BAR_DATASETS, DISCRETE_BAR, EXPECTED_TRIAL_S, P95, demo_sweeps, start_order
+from jumpstart_zoo.demo import (
+    BAR_DATASETS,
+    DISCRETE_BAR,
+    EXPECTED_TRIAL_S,
+    P95,
+    demo_sweeps,
+    generation_order,
+    start_order,
+)
 
 EXE = str(Path(sys.executable).with_name("jumpstart-zoo"))
 EV = str(Path(sys.executable).with_name("jumpstart-eval"))
@@ -24,9 +32,15 @@ def test_demo_sweep_plan_covers_the_study_algorithms():
     cont = {s.algorithm for s in full if s.protocol == "demo"}
     assert cont == {"bc", "bcp", "bcq", "cql", "dt", "iql", "rebrac", "act", "vqbet", "diffusion"}
     chunked = {(s.algorithm, s.dataset) for s in full if s.model == "small"}
-    assert {a for a, _ in chunked} == {"act", "vqbet", "diffusion"} and len(chunked) == 6
-    assert {s.algorithm for s in full if s.protocol == "demo-atari"} == {"bc", "bcp", "bcq", "cql", "dt"}
+    assert {a for a, _ in chunked} == {"act", "vqbet", "diffusion"} and len(chunked) == 3
+    assert {s.algorithm for s in full if s.protocol == "demo-atari"} == {"bc", "cql", "dt"}
     assert len({s.dataset for s in full if s.protocol == "demo"}) == 4
+    # every algorithm on the pendulum expert data; BC and the offline-RL learners on every dataset
+    by_dataset: dict[str, set[str]] = {}
+    for s in full:
+        by_dataset.setdefault(s.dataset, set()).add(s.algorithm)
+    assert by_dataset[P95[1]] == cont
+    assert all({"bc", "cql", "iql", "rebrac"} <= by_dataset[d] for d in by_dataset if d not in DISCRETE_BAR)
     assert {s.dataset for s in full if s.protocol == "demo-atari"} == set(DISCRETE_BAR)
     # --quick keeps BC's real budget on every correctness-bar dataset, Freeway's included
     quick = {(s.algorithm, s.dataset): (s.trials, s.steps) for s in demo_sweeps(quick=True)}
@@ -44,6 +58,9 @@ def test_demo_starts_the_p95_sweep_first_then_the_longest():
     costs = [EXPECTED_TRIAL_S.get((s.algorithm, s.protocol), 30.0) * s.trials for s in order[1:]]
     assert costs == sorted(costs, reverse=True) and order[1].algorithm == "diffusion"
     assert sorted(map(repr, order)) == sorted(map(repr, demo_sweeps()))
+    # the datasets are generated in the pool, the p95 pair's first, each once
+    datasets = generation_order(order)
+    assert datasets[0] == P95[1] and sorted(datasets) == sorted({s.dataset for s in order})
 
 
 def test_demo_trains_bc_bcp_dt_at_a_constant_rate_and_the_rest_under_the_studys_schedule(minari_dir):
@@ -132,7 +149,7 @@ def test_demo_builds_a_zoo_sweeps_retrains_and_audits(tmp_path, monkeypatch):
                           columns=["policy_id", "algorithm", "dataset", "trial", "seed", "normalized_score"])
     assert len(df) == n_trials + 5
     assert df["normalized_score"].notna().all()  # every trial was evaluated by the harness
-    assert set(df[df["dataset"] == "demo-atari-freeway"]["algorithm"]) == {"bc", "bcp", "bcq", "cql", "dt"}
+    assert set(df[df["dataset"] == "demo-atari-freeway"]["algorithm"]) == {"bc", "cql", "dt"}
     assert {"act", "vqbet", "diffusion"} <= set(df["algorithm"])
     assert "correctness bar, demo-pointmaze-umaze" in r.stdout and "FAILS" not in r.stdout
     assert "correctness bar, demo-atari-freeway" in r.stdout

@@ -20,6 +20,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -87,7 +88,9 @@ def cluster(minari_dir, tmp_path_factory):
     from ray._private import ray_constants
     from ray.cluster_utils import Cluster
 
-    temp_dir = str(tmp_path_factory.mktemp("rayc"))
+    # Ray puts its sockets under temp_dir and refuses a socket path over 107 bytes: a short
+    # folder directly in the temp dir (an xdist worker's pytest folder is too deep)
+    temp_dir = tempfile.mkdtemp(prefix="rc")
     home = tmp_path_factory.mktemp("ray_home")
     # Ray's default temp folder, which ``Cluster`` writes the cluster's address into whatever
     # ``temp_dir`` says (``<RAY_TMPDIR>/ray/ray_current_cluster``) and which does not exist on a
@@ -133,6 +136,7 @@ def cluster(minari_dir, tmp_path_factory):
         table = _processes()
         for pid in left:
             os.kill(pid, signal.SIGKILL)
+        shutil.rmtree(temp_dir, ignore_errors=True)
         assert not left, f"Ray processes left after shutdown: {[table.get(p) for p in left]}"
 
 
