@@ -33,8 +33,11 @@ phase "baseline $id" "$BIN/jumpstart-zoo" baseline "$id"
 phase "evaluate $id: 20 episodes, MCAP log, 1 video" "$BIN/jumpstart-eval" run "$id" --episodes 20 \
   --mcap "$log" --record --video "$home/zoo/videos/$id" --video-episodes 1
 phase "audit --replay of that log" "$BIN/jumpstart-eval" audit "$log" --replay
-phase "re-evaluate bc/demo-pointmaze-umaze/best under jumpstart-study" "$BIN/jumpstart-eval" run \
-  bc/demo-pointmaze-umaze/best --protocol jumpstart-study --record
+# The study's protocol (seeded resets, 10 envs, PointMaze's 10,000-step limit, its references)
+# with 10 episodes instead of its 100: each runs 10,000 steps (PointMaze continues past the goal),
+# and the 100 random-policy episodes of the references (1M steps) are computed once, cached.
+phase "re-evaluate bc/demo-pointmaze-umaze/best: jumpstart-study, 10 episodes" "$BIN/jumpstart-eval" run \
+  bc/demo-pointmaze-umaze/best --protocol jumpstart-study --episodes 10 --record
 
 echo
 echo "make demo, time of each phase:"

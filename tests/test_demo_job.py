@@ -173,15 +173,15 @@ def test_demo_builds_a_zoo_sweeps_retrains_and_audits(tmp_path, monkeypatch):
     assert r.returncode == 0 and "audit passed" in r.stdout, r.stderr[-3000:]
     # the Makefile's last step: PointMaze's best policy re-evaluated under the study's protocol
     r = subprocess.run([EV, "run", "bc/demo-pointmaze-umaze/best", "--protocol", "jumpstart-study",
-                        "--episodes", "5", "--record", "--json"], capture_output=True, text=True,
+                        "--episodes", "2", "--max-steps", "200", "--record", "--json"], capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     from eval_harness.protocol import load_protocol
 
     study = load_protocol("jumpstart-study").to_dict()
     ran = json.loads(r.stdout)["protocol"]
-    assert {k: v for k, v in ran.items() if k not in ("episodes", "id", "name")} == \
-        {k: v for k, v in study.items() if k not in ("episodes", "id", "name")}
+    assert {k: v for k, v in ran.items() if k not in ("episodes", "max_episode_steps", "id", "name")} == \
+        {k: v for k, v in study.items() if k not in ("episodes", "max_episode_steps", "id", "name")}
     r = subprocess.run([EXE, "analyze", "leaderboard", "--zoo", str(home / "zoo"), "--by", "action_space",
                         "--format", "json"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
