@@ -7,10 +7,12 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo test test-fast lint bench clean system
 
+# setuptools prints a page-long warning on every editable install (a folder named like a
+# package may shadow it): silenced by its message, nothing else.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[test]"
+	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install --quiet -e ".[test]"
 	$(BIN)/python -m pip check
 	touch $(STAMP)
 
