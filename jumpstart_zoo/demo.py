@@ -356,9 +356,26 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
         open_storage(default_storage())  # create the schema once, before the workers race on it
         pool = _pool(workers)
         try:
-            # the datasets are generated in the pool (first the p95 pair's); a dataset's sweeps
-            # are queued, longest first, as soon as it exists
-            pending: dict = {pool.submit(_generate, name): ("dataset", name) for name in needed}
+            # The datasets are generated in the pool (the p95 pair's first). A sweep is ready once
+            # its dataset exists; the pool holds at most `workers` jobs, and a free worker takes the
+            # first ready job in start order (the p95 pair, then the longest; the p95 seeds are
+            # ready when that sweep is done), so a long sweep never waits behind short ones.
+            waiting, ready, pending = list(needed), [], {}
+            seed_cost = EXPECTED_TRIAL_S[("bc", "demo")]
+
+            def fill() -> None:
+                while len(pending) < workers and (waiting or ready):
+                    if waiting:
+                        name = waiting.pop(0)
+                        pending[pool.submit(_generate, name)] = ("dataset", name)
+                        continue
+                    ready.sort(key=lambda entry: entry[0])
+                    job = ready.pop(0)[1]
+                    fut = (pool.submit(_run_seed, job, p95_steps) if isinstance(job, int)
+                           else pool.submit(_run_sweep, job))
+                    pending[fut] = job
+
+            fill()
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
@@ -368,8 +385,8 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
                         hashes[name] = digest
                         prog.console.print(f"  dataset {name} ({seconds:.0f} s, {cpu:.0f} s of CPU)")
                         prog.advance(gen_task)
-                        pending.update({pool.submit(_run_sweep, s): s for s in sweeps
-                                        if s.dataset == name})
+                        ready.extend((((s.algorithm, s.dataset) != P95, -_cost(s)), s)
+                                     for s in sweeps if s.dataset == name)
                         continue
                     if isinstance(job, int):
                         pid, seconds, cpu = fut.result()
@@ -386,7 +403,8 @@ def run_demo(out: Path | None = None, *, quick: bool = False, workers: int | Non
                                        f"{cpu:.0f} s of CPU)")
                     prog.advance(task, job.trials)
                     if (job.algorithm, job.dataset) == P95:  # its trials are in: the seeds can start
-                        pending.update({pool.submit(_run_seed, k, p95_steps): k for k in range(5)})
+                        ready.extend(((True, -seed_cost), k) for k in range(5))
+                fill()
                 prog.console.file.flush()
         except BaseException:
             pool.shutdown(wait=True, cancel_futures=True)  # stop queued work; running jobs end
