@@ -26,7 +26,7 @@ phase() {  # phase NAME COMMAND...: run COMMAND, remember how long it took
   seconds+=("$(awk -v a="$t0" -v b="$EPOCHREALTIME" 'BEGIN { printf "%.1f", b - a }')")
 }
 
-phase "demo: datasets, 40 sweep trials, 5 p95 seeds, leaderboard, bars" "$BIN/jumpstart-zoo" demo
+phase "demo: datasets, 28 sweep trials, 5 p95 seeds, leaderboard, bars" "$BIN/jumpstart-zoo" demo
 phase "leaderboard plot" "$BIN/jumpstart-zoo" analyze leaderboard --zoo "$home/zoo" --by action_space \
   --plot "$home/leaderboard.png"
 phase "baseline $id" "$BIN/jumpstart-zoo" baseline "$id"
