@@ -38,6 +38,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 import pytest
+from conftest import stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 SCREENSHOTS = ROOT / "build" / "screenshots"
@@ -115,12 +116,7 @@ def serve(zoo: Path, folder: Path, env: dict[str, str] | None = None,
         _wait_until_up(site)
         yield site
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
 
 
 def _wait_until_up(site: LiveSite) -> None:

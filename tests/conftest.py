@@ -241,6 +241,34 @@ def reweighted_run(run_dir: Path, dest: Path, scale: float) -> Path:
     return write_run(dest, tensors, config, provenance)
 
 
+def stop_process(proc: subprocess.Popen, timeout: float = 20) -> None:
+    """Terminate a server the test started; kill it if it has not exited within ``timeout`` s."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def site_world(base: Path) -> dict[str, Any]:
+    """A zoo with one published bc trial (a claimed evaluation) and a run to submit, under ``base``.
+
+    Returns ``{"base", "zoo", "run" (the run folder to submit, trial 7), "trained" (the
+    ``TrainedRun``)}``: what the site tests submit against.
+    """
+    import jumpstart_zoo as jz
+    from jumpstart_zoo.train.d3rlpy_run import export_run, train
+
+    run = train("bc", CONTINUOUS, n_steps=2, seed=0, d3rlpy_kwargs=dict(TINY))
+    published = export_run(run, base / "published", trial=0, search="random",
+                           evaluation={"normalized_score": 0.5, "return_mean": 5.0, "return_std": 1.0,
+                                       "protocol_id": "p-test", "returns": [5.0]})
+    jz.publish([published], zoo=base / "zoo", verify=False)
+    submitted = export_run(run, base / "submitted", trial=7, search="random")
+    return {"base": base, "zoo": base / "zoo", "run": submitted, "trained": run}
+
+
 @contextlib.contextmanager
 def stored_spec_edited(minari_dir: Path, minari_id: str, edit, key: str = "env_spec"):
     """Rewrite a local dataset's stored env spec with ``edit(spec_doc)``; restore afterwards.

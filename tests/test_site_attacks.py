@@ -32,7 +32,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from conftest import CONTINUOUS, TINY, reweighted_run
+from conftest import CONTINUOUS, reweighted_run, site_world, stop_process
 
 EXE = str(Path(sys.executable).with_name("jumpstart-zoo"))
 BIG = 2**63
@@ -97,29 +97,16 @@ def serve(zoo: Path, folder: Path, db_url: str) -> Iterator[Live]:
             time.sleep(0.3)
         yield live
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
 
 
 @pytest.fixture(scope="module")
 def world(minari_dir, tmp_path_factory):
     """A zoo with one published bc trial, a run to submit and 31 distinct copies of it."""
-    import jumpstart_zoo as jz
-    from jumpstart_zoo.train.d3rlpy_run import export_run, train
-
-    base = tmp_path_factory.mktemp("attacks")
-    run = train("bc", CONTINUOUS, n_steps=2, seed=0, d3rlpy_kwargs=dict(TINY))
-    published = export_run(run, base / "published", trial=0, search="random",
-                           evaluation={"normalized_score": 0.5, "return_mean": 5.0, "return_std": 1.0,
-                                       "protocol_id": "p-test", "returns": [5.0]})
-    jz.publish([published], zoo=base / "zoo", verify=False)
-    submitted = export_run(run, base / "submitted", trial=7, search="random")
-    copies = [reweighted_run(submitted, base / f"copy{i}", 1.0 + (i + 1) / 64) for i in range(31)]
-    return {"base": base, "zoo": base / "zoo", "run": submitted, "copies": copies}
+    world = site_world(tmp_path_factory.mktemp("attacks"))
+    world["copies"] = [reweighted_run(world["run"], world["base"] / f"copy{i}", 1.0 + (i + 1) / 64)
+                       for i in range(31)]
+    return world
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import httpx
+from conftest import stop_process
 
 EXE = str(Path(sys.executable).with_name("jumpstart-zoo"))
 
@@ -43,12 +44,7 @@ def test_serve_starts_a_server_on_a_free_port(tmp_path):
         assert httpx.get(base + "/api/search?algorithm=nope", timeout=5).status_code == 422
         assert db.is_file()  # the store was created and migrated at start
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
 
 
 def test_serve_refuses_a_bad_database_url_in_one_line(tmp_path):

@@ -9,7 +9,7 @@ import threading
 from pathlib import Path
 
 import pytest
-from conftest import CONTINUOUS, TINY, reweighted_run
+from conftest import CONTINUOUS, reweighted_run, site_world
 
 SCRIPT = "<script>alert('x')</script>"
 REPS = 50
@@ -30,17 +30,7 @@ def _auth(token: str) -> dict:
 @pytest.fixture(scope="module")
 def env(minari_dir, tmp_path_factory):
     """A zoo with one bc trial, a run to submit, a site over both (protocol ``demo``, 10 episodes)."""
-    import jumpstart_zoo as jz
-    from jumpstart_zoo.train.d3rlpy_run import export_run, train
-
-    base = tmp_path_factory.mktemp("submit")
-    run = train("bc", CONTINUOUS, n_steps=2, seed=0, d3rlpy_kwargs=dict(TINY))
-    published = export_run(run, base / "published", trial=0, search="random",
-                           evaluation={"normalized_score": 0.5, "return_mean": 5.0, "return_std": 1.0,
-                                       "protocol_id": "p-test", "returns": [5.0]})
-    jz.publish([published], zoo=base / "zoo", verify=False)
-    submitted = export_run(run, base / "submitted", trial=7, search="random")
-    return {"base": base, "zoo": base / "zoo", "run": submitted, "trained": run}
+    return site_world(tmp_path_factory.mktemp("submit"))
 
 
 @pytest.fixture(scope="module")
