@@ -172,6 +172,8 @@ def demo_sweeps(quick: bool = False) -> list[DemoSweep]:
 
 
 DEMO_SWEEPS = demo_sweeps()
+#: (algorithm, dataset) → the full demo's gradient steps (the budget a quick sweep's cost scales by).
+_FULL_STEPS = {(d.algorithm, d.dataset): d.steps for d in DEMO_SWEEPS}
 
 
 def _rollout(policy, env_id: str, seed: int) -> tuple[float, int]:
@@ -302,9 +304,8 @@ EXPECTED_TRIAL_S = {("diffusion", "demo"): 165.0, ("act", "demo"): 92.0, ("dt", 
 
 def _cost(s: DemoSweep) -> float:
     """Expected seconds of a sweep: :data:`EXPECTED_TRIAL_S` × trials × its share of the budget."""
-    full = {(d.algorithm, d.dataset): d.steps for d in demo_sweeps()}
     per = EXPECTED_TRIAL_S.get((s.algorithm, s.protocol), 30.0)
-    return per * s.trials * s.steps / max(1, full.get((s.algorithm, s.dataset), s.steps))
+    return per * s.trials * s.steps / max(1, _FULL_STEPS.get((s.algorithm, s.dataset), s.steps))
 
 
 def start_order(sweeps: list[DemoSweep]) -> list[DemoSweep]:
