@@ -56,8 +56,9 @@ def _worker(env, **kw):
     from eval_harness.protocol import load_protocol
     from jumpstart_site.worker import Worker, WorkerConfig
 
+    kw.setdefault("protocol", load_protocol("demo"))
     return Worker(WorkerConfig(zoo=env["zoo"], db_url=env["db"], data_dir=env["data"],
-                               protocol=load_protocol("demo"), heartbeat_s=0.5, **kw))
+                               heartbeat_s=0.5, **kw))
 
 
 def _submit(env, run: Path, **extra: bytes) -> dict:
@@ -371,10 +372,27 @@ def _running(pid: int) -> bool:
 def test_a_job_whose_worker_was_killed_is_requeued_and_finished_by_another(env, tmp_path, start):
     """SIGKILL to the worker alone: its template and the evaluation it forked die with it; the
     job is re-queued once its heartbeat is stale, the dead attempt's folder is collected."""
+    import dataclasses
+
+    from sqlalchemy import create_engine, update
+
+    from eval_harness.protocol import load_protocol, save_protocol
+    from jumpstart_site.store.models import Job
+
     run = reweighted_run(env["run"], tmp_path / "killed", 1.3 if start == "fork" else 1.31)
     sub = _submit(env, run)
+    # The demo protocol's evaluation of this policy ends in well under a second once forked, a
+    # window a loaded machine's polling can miss: this job runs one env over many episodes instead
+    # (seconds), so the worker is always caught mid-evaluation.
+    slow = dataclasses.replace(load_protocol("demo"), episodes=400, num_envs=1, name="slow-demo")
+    slow = save_protocol(slow, tmp_path / "slow.json")
+    slow_id = load_protocol(slow).id
+    engine = create_engine(env["db"])
+    with engine.begin() as c:
+        c.execute(update(Job).where(Job.id == sub["job_id"]).values(protocol_id=slow_id))
+    engine.dispose()
     proc = subprocess.Popen([EXE, "worker", "--zoo", str(env["zoo"]), "--db", env["db"], "--data",
-                             str(env["data"]), "--protocol", "demo", "--heartbeat", "0.5", "--start", start],
+                             str(env["data"]), "--protocol", str(slow), "--heartbeat", "0.5", "--start", start],
                             env=env["env_vars"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
     want = 2 if start == "fork" else 1  # worker → template → evaluation, or worker → evaluation
@@ -401,7 +419,7 @@ def test_a_job_whose_worker_was_killed_is_requeued_and_finished_by_another(env, 
     assert not any(_running(c) for c in below), "the template or the evaluation outlived its worker"
     assert _job(env, sub["job_id"]).state == "RUNNING"  # nobody knows yet
     assert list((env["data"] / "jobs").glob(f"{sub['job_id']}-1-*")), "the dead attempt's folder"
-    rescuer = _worker(env, stale_s=1.0, start_method=start)
+    rescuer = _worker(env, stale_s=1.0, start_method=start, protocol=load_protocol(slow))
     time.sleep(1.2)
     assert rescuer.run_once() == sub["job_id"]
     job = _job(env, sub["job_id"])
