@@ -220,7 +220,12 @@ def _check_log(log: LoggedRun) -> list[str]:
                 std, claimed["return_std"], rel_tol=1e-9, abs_tol=1e-9):
             problems.append(f"return_std {claimed['return_std']!r} != std of returns {std!r}")
         lo, hi, score = claimed.get("r_random"), claimed.get("r_expert"), claimed["normalized_score"]
-        if lo is not None and hi is not None and hi != lo:
+        withheld = (log.evaluation_json("references") or {}).get("expert_not_comparable")
+        if withheld:  # R_expert belongs to another time limit: no score may be claimed
+            if score is not None:
+                problems.append(f"normalized_score {score!r} is claimed but the logged references "
+                                f"say R_expert does not apply: {str(withheld)[:200]}")
+        elif lo is not None and hi is not None and hi != lo:
             want = (mean - lo) / (hi - lo)
             if score is None or not _close(score, want):
                 problems.append(f"normalized_score {score!r} != (mean − r_random)/(r_expert − "
@@ -283,7 +288,8 @@ def _compare_records(log: LoggedRun, again: LoggedRun, provenance: dict[str, Any
         problems.append("references: the log has no references record to compare")
         refs = {}
     for key in ("r_random", "r_expert", "random_seeds", "random_returns", "method",
-                "expert_reference", "r_expert_dataset_mean", "expert_dataset", "expert_dataset_sha256"):
+                "expert_reference", "r_expert_dataset_mean", "expert_dataset", "expert_dataset_sha256",
+                "expert_not_comparable"):
         if refs.get(key, References.__dataclass_fields__[key].default) != fresh.get(key):
             problems.append(_differs(key if key.startswith("r_") else f"references {key}",
                                      refs.get(key), fresh[key]))

@@ -154,6 +154,8 @@ def run_cmd(
                   f"{result.return_mean:.2f} ± {result.return_std:.2f}  normalized {score}  "
                   f"(R_random {result.r_random:.2f}, R_expert {result.r_expert:.2f}: "
                   f"{result.expert_reference})")
+    if result.normalized_score_missing:
+        console.print(f"  no normalized score: {escape(result.normalized_score_missing)}")
     if result.minari_normalized_score is not None and result.minari_score_env:
         where = result.minari_score_env
         console.print(f"  Minari ref-score normalization: {result.minari_normalized_score:.4f} "

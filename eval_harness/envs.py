@@ -73,6 +73,9 @@ class EnvInfo:
         domain: the env family (catalog ``domain``).
         spec_fills: fields the collection recipe filled because the stored spec lacked them:
             ``{"field", "value", "registered_default"}``.
+        recorded_max_episode_steps: the time limit of the env the data was recorded in (the
+            stored ``env_spec``'s ``max_episode_steps``; None when it has none): the horizon of
+            the dataset's own episode returns.
     """
 
     dataset: str
@@ -84,6 +87,16 @@ class EnvInfo:
     dataset_meta: dict[str, Any] = field(default_factory=dict)
     domain: str = ""
     spec_fills: list[dict[str, Any]] = field(default_factory=list)
+    recorded_max_episode_steps: int | None = None
+
+
+def _recorded_limit(meta: dict[str, Any]) -> int | None:
+    """The stored collection spec's ``max_episode_steps`` (a positive integer), else None."""
+    try:
+        value = json.loads(meta.get("env_spec") or "{}").get("max_episode_steps")
+    except (TypeError, ValueError, AttributeError):
+        return None
+    return value if isinstance(value, int) and not isinstance(value, bool) and value > 0 else None
 
 
 def _check_dataset_meta(minari_id: str, meta: dict[str, Any]) -> None:
@@ -169,7 +182,7 @@ def env_info(dataset_name: str, protocol: Protocol, dataset: Any | None = None) 
     return EnvInfo(dataset=entry.dataset, choice=protocol.env, spec_json=used, env_id=env_id,
                    max_episode_steps=spec_doc.get("max_episode_steps"),
                    requirement_mismatches=mismatches, dataset_meta=meta, domain=entry.domain,
-                   spec_fills=fills)
+                   spec_fills=fills, recorded_max_episode_steps=_recorded_limit(meta))
 
 
 def _fill_from_recipe(spec_doc: dict[str, Any], stored: dict[str, Any], domain: str,

@@ -7,7 +7,7 @@ from typing import Any
 from jumpstart_zoo.errors import JumpStartZooError
 
 __all__ = ["ProtocolError", "EnvMismatchError", "UnsafeEnvSpecError", "AuditError", "McapFormatError",
-           "VideoError"]
+           "VideoError", "ReferencesError"]
 
 
 class ProtocolError(JumpStartZooError, ValueError):
@@ -47,6 +47,10 @@ class UnsafeEnvSpecError(JumpStartZooError, ValueError):
         shown = repr(value)
         shown = shown if len(shown) <= 120 else shown[:117] + "..."
         super().__init__(f"{source}: field '{field}' = {shown} is not allowed; {allowed}")
+
+
+class ReferencesError(JumpStartZooError, ValueError):
+    """No comparable reference returns: the message says which one and why."""
 
 
 class McapFormatError(JumpStartZooError, ValueError):

@@ -43,7 +43,8 @@ class EvalResult:
         terminated: per-episode: ended by termination (else truncation).
         return_mean: mean of ``returns``.
         return_std: population std of ``returns``.
-        normalized_score: the study's ``(R − R_random) / (R_expert − R_random)``.
+        normalized_score: the study's ``(R − R_random) / (R_expert − R_random)``; None when
+            ``R_expert`` belongs to another time limit (``normalized_score_missing`` says why).
         r_random: mean return of 100 seeded random-policy episodes in this env.
         r_expert: the expert return: the dataset's mean episode return, or the protocol's
             override for this dataset (see ``expert_reference``).
@@ -73,6 +74,8 @@ class EvalResult:
         base_seed: the base seed used (the protocol's, or the one drawn for ``seed: null``).
         spec_fills: spec fields the collection recipe filled (:attr:`EnvInfo.spec_fills`).
         videos: the MP4s recorded (``video_dir``), by episode; not part of the audited claim.
+        normalized_score_missing: why there is no normalized score
+            (:func:`~eval_harness.references.horizon_mismatch`), or None.
     """
 
     policy_id: str | None
@@ -105,6 +108,7 @@ class EvalResult:
     base_seed: int = 0
     spec_fills: list[dict[str, Any]] = field(default_factory=list)
     videos: list[str] = field(default_factory=list)
+    normalized_score_missing: str | None = None
 
     @property
     def protocol_id(self) -> str:
@@ -135,6 +139,8 @@ class EvalResult:
                 "r_expert": self.r_expert, "expert_reference": self.expert_reference,
                 "minari_normalized_score": self.minari_normalized_score,
                 "minari_score_env": self.minari_score_env, "env_id": self.env_id, **selection,
+                **({"normalized_score_missing": self.normalized_score_missing}
+                   if self.normalized_score_missing else {}),
                 **({"stochastic": self.stochastic} if self.stochastic else {})}
 
 
@@ -253,7 +259,7 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
     minari_id = catalog.get(dataset_name).minari_id
     refs = with_expert_reference(get_references(info, minari_ds, content_sha256(minari_ds),
                                                 references_cache),
-                                 protocol.expert_overrides, minari_id, dataset_name)
+                                 protocol.expert_overrides, minari_id, dataset_name, info)
     seed = _base_seed(protocol, base_seed)
 
     meta = {"policy_id": str(policy.policy_id), "dataset": dataset_name,
@@ -297,7 +303,9 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
             lengths=[e.length for e in stats.episodes], seeds=[e.seed for e in stats.episodes],
             terminated=[e.terminated for e in stats.episodes], return_mean=mean,
             return_std=float(np.std(returns)),
-            normalized_score=normalized_score(mean, refs.r_random, refs.r_expert),
+            normalized_score=(None if refs.expert_not_comparable
+                              else normalized_score(mean, refs.r_random, refs.r_expert)),
+            normalized_score_missing=refs.expert_not_comparable,
             r_random=refs.r_random, r_expert=refs.r_expert, minari_normalized_score=minari,
             weights_sha256=files, env_id=info.env_id, env_spec=info.spec_json,
             recipe=recipe.to_config(), requirement_mismatches=info.requirement_mismatches,

@@ -73,7 +73,7 @@ REQUIRED_RESULT = ("returns", "lengths", "seeds", "return_mean", "normalized_sco
 #: Keys the ``result`` record may have besides (any other key is refused).
 OPTIONAL_RESULT = ("return_std", "r_random", "r_expert", "protocol_id", "protocol", "env_id",
                    "stochastic", "expert_reference", "minari_normalized_score", "minari_score_env",
-                   "episode_ids", "discarded_episodes", "base_seed")
+                   "episode_ids", "discarded_episodes", "base_seed", "normalized_score_missing")
 #: The fields of the ``references`` document and what each must be.
 _NUM, _NUMS, _STR, _OPT = ("a finite number", "a list of finite numbers", "a string",
                           "a finite number or null")
@@ -81,7 +81,8 @@ REFERENCE_KINDS = {"r_random": _NUM, "r_expert": _NUM, "random_returns": _NUMS,
                    "random_seeds": "a list of integers", "dataset_sha256": _STR,
                    "minari_ref_min": _OPT, "minari_ref_max": _OPT, "method": _STR,
                    "expert_reference": _STR, "r_expert_dataset_mean": _OPT,
-                   "expert_dataset": "a string or null", "expert_dataset_sha256": "a string or null"}
+                   "expert_dataset": "a string or null", "expert_dataset_sha256": "a string or null",
+                   "expert_not_comparable": "a string or null"}
 #: What each kind named in :data:`REFERENCE_KINDS` accepts.
 KIND_CHECKS: dict[str, Callable[[Any], bool]] = {
     _NUM: is_number, _STR: lambda v: isinstance(v, str),

@@ -124,6 +124,9 @@ def references_for_import(dataset: str) -> dict[str, Any]:
     Raises:
         DatasetNotFound: not in the catalog. FileNotFoundError: not available locally.
         EnvMismatchError, UnsafeEnvSpecError: its env cannot be rebuilt here.
+        ReferencesError: the dataset's mean return belongs to another time limit than the
+            study's evaluation (:func:`~eval_harness.references.horizon_mismatch`) and the
+            protocol has no override for it: there is no comparable ``R_expert``.
     """
     import logging
 
@@ -131,7 +134,8 @@ def references_for_import(dataset: str) -> dict[str, Any]:
     from jumpstart_zoo.datasets.minari_io import content_sha256, load_dataset
 
     from .envs import env_info
-    from .references import get_references, with_expert_reference
+    from .errors import ReferencesError
+    from .references import get_references, horizon_mismatch, with_expert_reference
 
     ds = load_dataset(dataset)
     # No version-mismatch warning here: it belongs to evaluation results, which record it, and
@@ -143,9 +147,13 @@ def references_for_import(dataset: str) -> dict[str, Any]:
         info = env_info(dataset, STUDY_PROTOCOL, ds)
     finally:
         logger.setLevel(level)
+    minari_id = catalog.get(dataset).minari_id
+    if minari_id not in STUDY_PROTOCOL.expert_overrides:  # checked before the random episodes run
+        why = horizon_mismatch(info, "dataset_mean")
+        if why:
+            raise ReferencesError(why)
     refs = with_expert_reference(get_references(info, ds, content_sha256(ds)),
-                                 STUDY_PROTOCOL.expert_overrides, catalog.get(dataset).minari_id,
-                                 dataset)
+                                 STUDY_PROTOCOL.expert_overrides, minari_id, dataset, info)
     return {"r_random": refs.r_random, "r_expert": refs.r_expert,
             "protocol_id": STUDY_PROTOCOL.id, "dataset_sha256": refs.dataset_sha256,
             "env_id": info.env_id, "max_episode_steps": info.max_episode_steps,

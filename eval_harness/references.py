@@ -6,7 +6,9 @@ episodes in the protocol's env, or the protocol's ``expert_overrides`` entry for
 (:func:`with_expert_override`), or, for a dataset whose own data is not an expert's, the mean
 return of its expert sibling named in ``manifests/expert_references.json``
 (:func:`with_expert_sibling`: the demo's noisy pendulum data is scored against the scripted
-expert's); ``expert_reference`` says which. The cache is a JSON file
+expert's); ``expert_reference`` says which. A data-derived ``R_expert`` only scores episodes
+run under the time limit the data was recorded under (:func:`horizon_mismatch`); otherwise
+there is no normalized score and ``expert_not_comparable`` says why. The cache is a JSON file
 (default ``$JUMPSTART_ZOO_HOME/references.json``) keyed by ``<minari id>|<env choice>|<max
 steps>|spec:<sha256 of the env spec>|<gymnasium, gymnasium-robotics, ale-py, minari versions>``
 (:func:`cache_key`) and holding the dataset's content hash, so neither a regenerated dataset,
@@ -39,6 +41,7 @@ from .runner import run_episodes
 __all__ = ["RANDOM_EPISODES", "RANDOM_SEED", "RANDOM_NUM_ENVS", "METHOD", "KEY_PACKAGES",
            "References", "references_path", "cache_key", "get_references", "compute_references",
            "with_expert_override", "expert_sibling", "with_expert_sibling", "with_expert_reference",
+           "horizon_mismatch",
            "normalized_score"]
 
 RANDOM_EPISODES = 100
@@ -74,6 +77,9 @@ class References:
         expert_dataset: with ``"expert_sibling"``: the catalog name of the dataset whose mean
             return ``r_expert`` is.
         expert_dataset_sha256: that dataset's content sha256.
+        expert_not_comparable: why ``r_expert`` does not apply to the evaluated episodes (then
+            there is no normalized score), or None: the data's episodes were recorded under
+            another time limit than the one in force (:func:`horizon_mismatch`).
     """
 
     r_random: float
@@ -88,6 +94,7 @@ class References:
     r_expert_dataset_mean: float | None = None
     expert_dataset: str | None = None
     expert_dataset_sha256: str | None = None
+    expert_not_comparable: str | None = None
 
     def to_doc(self) -> dict[str, Any]:
         """JSON-able dict of every field (what the MCAP log's ``references`` holds)."""
@@ -119,15 +126,39 @@ class _Blind(Identity):
         return np.zeros(1, dtype=np.float32)
 
 
+def batch_sampler(space: Any) -> Any:
+    """``act(batch, rewards) -> (len(batch), *space.shape)``: one ``space.sample()`` per row.
+
+    For a bounded float ``Box`` the rows come from one ``uniform`` call over ``(rows, size)``:
+    the same numbers, in the same order, from the same generator as ``rows`` calls of
+    ``Box.sample`` (which draws only its bounded coordinates' uniforms, in C order), at a third
+    of the cost of the random-reference episodes; any other space calls ``sample`` per row.
+    """
+    import gymnasium as gym
+
+    if (isinstance(space, gym.spaces.Box) and space.dtype.kind == "f"
+            and space.is_bounded("both")):
+        low, high = space.low.reshape(-1), space.high.reshape(-1)
+
+        def fast(batch: np.ndarray, rewards: np.ndarray) -> np.ndarray:
+            draws = space.np_random.uniform(low=low, high=high, size=(len(batch), low.size))
+            return draws.reshape(len(batch), *space.shape).astype(space.dtype)
+
+        return fast
+
+    def each(batch: np.ndarray, rewards: np.ndarray) -> np.ndarray:
+        return np.stack([np.asarray(space.sample()) for _ in range(len(batch))])
+
+    return each
+
+
 def _random_returns(info: EnvInfo) -> list[float]:
     make = make_env_fn(info)
     probe = make()
     space = probe.action_space
     probe.close()
     space.seed(RANDOM_SEED)
-
-    def act(batch: np.ndarray, rewards: np.ndarray) -> np.ndarray:
-        return np.stack([np.asarray(space.sample()) for _ in range(len(batch))])
+    act = batch_sampler(space)
 
     stats = run_episodes(act, lambda mask: None, make, _Blind(), episodes=RANDOM_EPISODES,
                          seed=RANDOM_SEED, num_envs=RANDOM_NUM_ENVS)
@@ -155,7 +186,8 @@ def _from_cache(hit: Any, dataset_sha256: str) -> References | None:
         return None
     if (hit["method"] != METHOD or not isinstance(hit["random_returns"], list)
             or hit["expert_reference"] != "dataset_mean" or hit["r_expert_dataset_mean"] is not None
-            or hit["expert_dataset"] is not None or hit["expert_dataset_sha256"] is not None):
+            or hit["expert_dataset"] is not None or hit["expert_dataset_sha256"] is not None
+            or hit["expert_not_comparable"] is not None):
         return None
     if (not _number(hit["r_random"]) or not _number(hit["r_expert"])
             or not all(_number(r) for r in hit["random_returns"])
@@ -294,16 +326,45 @@ def with_expert_sibling(refs: References, dataset: str) -> References:
                                expert_dataset=sibling, expert_dataset_sha256=content_sha256(ds))
 
 
+def horizon_mismatch(info: EnvInfo, expert_reference: str) -> str | None:
+    """Why a data-derived ``R_expert`` cannot score an evaluation on ``info``, or None.
+
+    A dataset's mean return (its own, or its expert sibling's: the same env) sums episodes that
+    ran under the recorded env's time limit. An evaluation under another limit (the study's
+    10,000 steps for PointMaze, whose data was recorded under a shorter one) sums longer or
+    shorter episodes, and ``(R − R_random) / (R_expert − R_random)`` then compares returns over
+    different horizons: the study's PointMaze scores mix them unless an override (measured at
+    the evaluation's limit) is given. A protocol's ``expert_overrides`` entry is the protocol's
+    own claim about its horizon and is taken as is.
+
+    Args:
+        info: the env evaluated (``max_episode_steps`` in force, ``recorded_max_episode_steps``).
+        expert_reference: where ``R_expert`` comes from (``"override"`` is never a mismatch).
+    """
+    recorded, used = info.recorded_max_episode_steps, info.max_episode_steps
+    if expert_reference == "override" or recorded is None or used == recorded:
+        return None
+    return (f"R_expert is the mean return of {info.dataset}'s episodes, recorded under a "
+            f"{recorded}-step time limit; this evaluation's episodes run up to "
+            f"{used if used is not None else 'unlimited'} steps, so no normalized score (a "
+            f"protocol expert_overrides entry measured at that limit would give one)")
+
+
 def with_expert_reference(refs: References, overrides: dict[str, float], minari_id: str,
-                          dataset: str) -> References:
+                          dataset: str, info: EnvInfo | None = None) -> References:
     """``R_expert`` by precedence: the protocol's override, the expert sibling's, the dataset's own.
 
     ``refs`` are the computed references (the dataset's own mean); see
-    :func:`with_expert_override` and :func:`with_expert_sibling`.
+    :func:`with_expert_override` and :func:`with_expert_sibling`. With ``info`` (the env
+    evaluated), ``expert_not_comparable`` says when that ``R_expert`` belongs to another time
+    limit (:func:`horizon_mismatch`).
     """
     if minari_id in overrides:
-        return with_expert_override(refs, overrides, minari_id)
-    return with_expert_sibling(refs, dataset)
+        out = with_expert_override(refs, overrides, minari_id)
+    else:
+        out = with_expert_sibling(refs, dataset)
+    why = horizon_mismatch(info, out.expert_reference) if info is not None else None
+    return dataclasses.replace(out, expert_not_comparable=why) if why else out
 
 
 def normalized_score(mean_return: float, low: float | None, high: float | None) -> float | None:

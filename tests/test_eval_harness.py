@@ -1,9 +1,11 @@
 """The evaluation harness on real envs rebuilt from the tiny demo datasets' Minari metadata."""
 
+import copy
 import json
 import subprocess
 import sys
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from conftest import ALGO_CASES, ATARI, CONTINUOUS, DISCRETE, ROOT, record_d4rl_pointmaze
@@ -219,3 +221,22 @@ def test_pointmaze_continuing_collection_env_gets_the_recipes_time_limit(tmp_pat
     assert env_info("pointmaze-umaze", Protocol(env="eval")).max_episode_steps == 300
     assert env_info("pointmaze-umaze", Protocol(max_episode_steps=50)).max_episode_steps == 50
     assert json.loads(collection.spec_json)["kwargs"]["continuing_task"] is True
+
+
+@pytest.mark.parametrize("space", [
+    gym.spaces.Box(-3.0, 3.0, (1,), np.float32), gym.spaces.Box(-1.0, 1.0, (2,), np.float32),
+    gym.spaces.Box(np.array([[-1, 0], [2, -5]]), np.array([[1, 3], [4, 5]]), dtype=np.float64),
+    gym.spaces.Box(np.array([-1.0, -np.inf]), np.array([1.0, np.inf]), dtype=np.float32),
+    gym.spaces.Discrete(3)], ids=["pendulum", "pointmaze", "2x2-float64", "unbounded", "discrete"])
+def test_the_batched_random_sampler_draws_what_box_sample_draws(space):
+    """The random reference's rows: the same numbers, in order, as one ``sample()`` per row."""
+    from eval_harness.references import batch_sampler
+
+    mine, theirs = copy.deepcopy(space), copy.deepcopy(space)
+    mine.seed(7)
+    theirs.seed(7)
+    act = batch_sampler(mine)
+    for rows in (10, 3, 10, 1, 7):
+        got = act(np.zeros((rows, 1)), np.zeros(rows))
+        want = np.stack([np.asarray(theirs.sample()) for _ in range(rows)])
+        assert got.dtype == want.dtype and got.shape == want.shape and np.array_equal(got, want)

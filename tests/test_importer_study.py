@@ -4,7 +4,9 @@ resized-then-grayed, Nature CNN), imported through the real importer and evaluat
 with the study's *training* preprocessing; the release's raw `score` kept beside a normalized
 score computed from our references where the dataset is local."""
 
+import os
 import sqlite3
+from pathlib import Path
 
 import cv2
 import d3rlpy
@@ -17,7 +19,7 @@ import jumpstart_zoo as jz
 from eval_harness import Protocol, evaluate
 from eval_harness.envs import env_info, make_env_fn
 from eval_harness.evaluate import check_spaces
-from jumpstart_zoo.datasets.minari_io import episode_returns, load_dataset
+from jumpstart_zoo.datasets.minari_io import load_dataset
 from jumpstart_zoo.errors import ArtifactError, ReleaseImportError, SpaceMismatchError
 from jumpstart_zoo.importer.release import RELEASE_PROTOCOL_ID, import_release
 from jumpstart_zoo.preprocessing import AtariFrames, Study, recipe_from_config, study_recipe
@@ -179,9 +181,12 @@ def test_imported_antmaze_checkpoint_fed_keys_in_the_studys_order(tmp_path):
     assert not np.allclose(algo.predict(swapped.astype(np.float32)), policy.act(fed))
 
 
-def test_imported_pointmaze_checkpoint_sees_no_goal_and_is_normalized(minari_dir, tmp_path):
-    """Demo PointMaze is local: the normalized score uses our references; the harness evaluates
-    the checkpoint on 4-d inputs (the goal is never given, as in the study)."""
+def test_imported_pointmaze_checkpoint_sees_no_goal_and_is_not_scored_across_horizons(minari_dir, tmp_path):
+    """Demo PointMaze is local, but its data was recorded under a 40-step limit and the study's
+    protocol evaluates PointMaze for 10,000 steps: the dataset's mean return is no R_expert for
+    those episodes, so the rows keep their raw return, unnormalized, with the reason (found
+    before any random-policy episode runs). The harness evaluates the checkpoint on 4-d inputs
+    (the goal is never given, as in the study)."""
     from jumpstart_zoo.datasets import demo
 
     ds = demo.generate(POINTMAZE, n_episodes=2, max_episode_steps=40, seed=0)
@@ -195,22 +200,18 @@ def test_imported_pointmaze_checkpoint_sees_no_goal_and_is_normalized(minari_dir
     zoo = tmp_path / "zoo"
     report = import_release(db, files, zoo)
     assert sorted(report.imported) == [f"bc/{POINTMAZE}/trial-0", f"bc/{POINTMAZE}/trial-1"]
-    assert report.unnormalized == {} and list(report.normalized) == [POINTMAZE]
-    from eval_harness.protocol import STUDY_PROTOCOL
-    from eval_harness.references import get_references
-    from jumpstart_zoo.datasets.minari_io import content_sha256
-
-    # the importer scores under the study's protocol: PointMaze references at 10,000 steps
-    refs = get_references(env_info(POINTMAZE, STUDY_PROTOCOL), ds, content_sha256(ds))
-    assert refs.r_expert == pytest.approx(float(np.mean(episode_returns(ds))))
+    assert report.normalized == {}
+    why = report.unnormalized[POINTMAZE]
+    assert "recorded under a 40-step time limit" in why and "up to 10000 steps" in why
+    assert not (Path(os.environ["JUMPSTART_ZOO_HOME"]) / "references.json").exists()  # none ran
     for trial, raw in ((0, 12.5), (1, 3.0)):
-        row = jz.info(f"bc/{POINTMAZE}/trial-{trial}", zoo=zoo).row
-        assert row["return_mean"] == raw
-        assert row["normalized_score"] == pytest.approx((raw - refs.r_random) / (refs.r_expert - refs.r_random))
-    r = evaluate(f"bc/{POINTMAZE}/trial-0", Protocol(episodes=2, num_envs=2, max_episode_steps=20),
+        info = jz.info(f"bc/{POINTMAZE}/trial-{trial}", zoo=zoo)
+        assert info.row["return_mean"] == raw and info.row["normalized_score"] is None
+        assert "40-step" in info.provenance["evaluation"]["normalized_score_missing"]
+    r = evaluate(f"bc/{POINTMAZE}/trial-0", Protocol(episodes=2, num_envs=2, max_episode_steps=40),
                  zoo=zoo, progress=False)
     assert r.recipe == {"recipe": "study", "params": {"domain": "PointMaze", "keys": ["observation"]}}
-    assert r.lengths == [20, 20]
+    assert r.lengths == [40, 40] and r.normalized_score is not None  # its own horizon: scored
 
 
 def test_imported_atari_checkpoint_gets_the_studys_training_frames(minari_dir, tmp_path):
