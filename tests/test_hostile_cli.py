@@ -1,4 +1,11 @@
-"""Table-driven: hostile inputs through the real CLIs, each in a fresh subprocess.
+"""Table-driven: hostile inputs through the real CLIs' entry points.
+
+Each case runs the console script's own ``main()`` (``jumpstart_zoo.cli:main`` or
+``eval_harness.cli:main``, what ``[project.scripts]`` installs) in this process with its argv,
+cwd, environment and stderr; the cases in :data:`IN_A_SUBPROCESS` (one per script, the held lock
+and the decompression bomb) run the installed executables in a fresh subprocess instead, as a
+user types them. A subprocess costs ~10 s of imports a case on this machine; in-process the table
+runs in a fraction of that with the same checks.
 
 For every case: exit code 2, exactly one line on stderr, no traceback, and the zoo, the home
 folder and the working directory are byte-for-byte what they were. The cases are usage
@@ -313,6 +320,54 @@ CASES = [
 ]
 
 
+#: Cases run as the installed executables in a fresh subprocess (the rest call ``main()``).
+IN_A_SUBPROCESS = {"publish while the lock is held", "log decompression bomb"}
+MAINS = {"jumpstart-zoo": "jumpstart_zoo.cli:main", "jumpstart-eval": "eval_harness.cli:main"}
+
+
+def _in_a_subprocess(case: Case) -> bool:
+    first = next(c for c in CASES if c.exe == case.exe)
+    return case.name in IN_A_SUBPROCESS or case is first
+
+
+def _call_main(exe: str, argv: list[str], cwd: Path, env: dict, capfd) -> tuple[int, str]:
+    """Run ``exe``'s console-script ``main()`` here: ``(exit code, stderr)``.
+
+    Warnings are shown on stderr under Python's default filters, as a fresh interpreter would
+    show them (pytest's own capture would otherwise hide a second line).
+    """
+    import importlib
+    import warnings
+
+    module, func = MAINS[exe].split(":")
+    main = getattr(importlib.import_module(module), func)
+    saved_env, saved_argv, saved_cwd = dict(os.environ), sys.argv, os.getcwd()
+    capfd.readouterr()
+    try:
+        os.environ.clear()
+        os.environ.update(env)
+        sys.argv = [exe, *argv]
+        os.chdir(cwd)
+        with warnings.catch_warnings():
+            warnings.resetwarnings()
+            warnings.simplefilter("default")
+            for quiet in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+                warnings.filterwarnings("ignore", category=quiet)
+            warnings.showwarning = lambda m, c, f, n, file=None, line=None: sys.stderr.write(
+                warnings.formatwarning(m, c, f, n, line))
+            try:
+                main()
+                code = 0
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else 1
+    finally:
+        os.chdir(saved_cwd)
+        sys.argv = saved_argv
+        os.environ.clear()
+        os.environ.update(saved_env)
+    return code, capfd.readouterr().err
+
+
 @pytest.fixture(scope="module")
 def template(run_dirs, tmp_path_factory):
     z = tmp_path_factory.mktemp("template") / "zoo"
@@ -321,7 +376,8 @@ def template(run_dirs, tmp_path_factory):
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
-def test_hostile_input_is_one_line_exit_2_and_changes_nothing(case, template, run_dirs, minari_dir, tmp_path):
+def test_hostile_input_is_one_line_exit_2_and_changes_nothing(case, template, run_dirs, minari_dir, tmp_path,
+                                                             capfd):
     zoo = tmp_path / "zoo"
     shutil.copytree(template, zoo, symlinks=True)
     scratch, cwd, home = tmp_path / "scratch", tmp_path / "cwd", tmp_path / "zoo_home"
@@ -339,16 +395,20 @@ def test_hostile_input_is_one_line_exit_2_and_changes_nothing(case, template, ru
             lock.acquire()
         before = (tree_snapshot(zoo), tree_snapshot(home), tree_snapshot(cwd))
         env = {**os.environ, "JUMPSTART_ZOO_HOME": str(home), **(case.env or {})}
-        proc = subprocess.run([str(BIN / case.exe), *argv], capture_output=True, text=True,
-                              timeout=300, cwd=cwd, env=env)
+        if _in_a_subprocess(case):
+            proc = subprocess.run([str(BIN / case.exe), *argv], capture_output=True, text=True,
+                                  timeout=300, cwd=cwd, env=env)
+            code, stderr = proc.returncode, proc.stderr
+        else:
+            code, stderr = _call_main(case.exe, argv, cwd, env, capfd)
         after = (tree_snapshot(zoo), tree_snapshot(home), tree_snapshot(cwd))
     finally:
         if lock is not None:
             lock.release()
         meta.write_bytes(original_meta)
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
-    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    lines = stderr.strip().splitlines()
+    assert code == 2, (code, stderr[-2000:])
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr[-2000:]
     assert lines[0].startswith("error:"), lines[0]
     assert after == before
     assert not (cwd / "PWNED").exists()
