@@ -7,13 +7,9 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo test test-fast lint bench clean system
 
-# setuptools prints a page-long warning on every editable install (a folder named like a
-# package may shadow it): silenced by its message, nothing else.
-$(STAMP): pyproject.toml
-	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install --quiet -e ".[test]"
-	$(BIN)/python -m pip check
+# The venv and the install (uv with pip's configuration, pip as the fallback): scripts/install.sh.
+$(STAMP): pyproject.toml scripts/install.sh
+	bash scripts/install.sh $(PYTHON)
 	touch $(STAMP)
 
 # When `make` began (read as the Makefile is parsed, before any recipe): the demo reports its set-up

@@ -47,6 +47,8 @@ __all__ = ["RANDOM_EPISODES", "RANDOM_SEED", "RANDOM_NUM_ENVS", "METHOD", "KEY_P
 RANDOM_EPISODES = 100
 RANDOM_SEED = 1_000_000  # random-policy episode i resets with RANDOM_SEED + i
 RANDOM_NUM_ENVS = 10
+#: How long a process waits for another that computes the same references (s).
+COMPUTE_WAIT_S = 3600.0
 #: How the references are computed (logged beside them).
 METHOD = (f"r_random: mean undiscounted return of {RANDOM_EPISODES} episodes of "
           f"action_space.sample() (action space seeded {RANDOM_SEED}; episode i reset with seed "
@@ -198,15 +200,43 @@ def _from_cache(hit: Any, dataset_sha256: str) -> References | None:
 
 def get_references(info: EnvInfo, dataset: Any, dataset_sha256: str,
                    cache: str | Path | None = None) -> References:
-    """Cached references for the env in ``info`` and its dataset (computing them if needed)."""
-    from filelock import FileLock
+    """Cached references for the env in ``info`` and its dataset (computing them if needed).
+
+    Processes that miss the same key at once (the demo's workers starting a dataset's trials
+    together) compute it once: each holds that key's lock (``<cache>.locks/<key digest>.lock``)
+    while it computes, and the next one finds the entry when it gets the lock. A holder that
+    takes over an hour is not waited for: the waiter computes the entry itself.
+    """
+    from filelock import FileLock, Timeout
 
     path = Path(cache) if cache else references_path()
     key = _key(info)
     ref = _from_cache(_read(path).get(key), dataset_sha256)
     if ref is not None:
         return ref
-    ref = compute_references(info, dataset, dataset_sha256)
+    locks = path.with_name(path.name + ".locks")
+    locks.mkdir(parents=True, exist_ok=True)
+    computing = FileLock(str(locks / f"{hashlib.sha256(key.encode()).hexdigest()[:32]}.lock"),
+                         timeout=COMPUTE_WAIT_S)
+    try:
+        computing.acquire()
+    except Timeout:
+        computing = None
+    try:
+        ref = _from_cache(_read(path).get(key), dataset_sha256)
+        if ref is None:
+            ref = compute_references(info, dataset, dataset_sha256)
+            _store(path, key, ref)
+    finally:
+        if computing is not None:
+            computing.release()
+    return ref
+
+
+def _store(path: Path, key: str, ref: References) -> None:
+    """Write one entry into the cache table (atomically, under the table's lock)."""
+    from filelock import FileLock
+
     path.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(path) + ".lock", timeout=600):
         table = _read(path)
@@ -215,7 +245,6 @@ def get_references(info: EnvInfo, dataset: Any, dataset_sha256: str,
         with os.fdopen(fd, "w") as f:
             json.dump(table, f, indent=1, sort_keys=True)
         os.replace(tmp, path)
-    return ref
 
 
 def _read(path: Path) -> dict[str, Any]:

@@ -130,11 +130,13 @@ CHUNKED_INITIAL = {
     "diffusion": {"learning_rate": 1e-3, "diffusion_steps": 50, "inference_steps": 20, "chunk_size": 8,
                   "action_horizon": 1},
 }
-#: On Freeway (the study: batch 256, ~15k steps for BC, 250k for CQL): BC 500 steps of batch 64,
-#: about 30 s of training on one core; CQL and DT (3-10x BC's cost a step) token budgets; the
-#: discrete BCP and BCQ are covered by the test suite, not the demo. Measured: BC 0.81 (return 7
-#: = holding UP; 1500 steps learn no more of the player's waiting), CQL 0.81, DT 0.81.
-ATARI_BUDGET = {"bc": (500, 64), "cql": (100, 32), "dt": (20, 8)}
+#: On Freeway (the study: batch 256, ~15k steps for BC, 250k for CQL): BC 200 steps of batch 64
+#: (about 25 s of training on one core); CQL and DT (3-10x BC's cost a step) token budgets; the
+#: discrete BCP and BCQ are covered by the test suite, not the demo. Measured: BC 0.81 at 100, 200
+#: and 500 steps alike (return 7 = holding UP; 1500 steps learn no more of the player's waiting),
+#: CQL 0.81, DT 0.81. A Freeway trial's other cost is the random reference (100 episodes of 600
+#: steps, every seeded reset reloading the ROM: ~70 s), computed once for the three.
+ATARI_BUDGET = {"bc": (200, 64), "cql": (100, 32), "dt": (20, 8)}
 P95 = ("bc", "demo-invertedpendulum-expert")
 
 

@@ -4,6 +4,7 @@ import copy
 import json
 import subprocess
 import sys
+import threading
 
 import gymnasium as gym
 import numpy as np
@@ -106,6 +107,41 @@ def test_references_are_computed_once_and_cached(zoo, monkeypatch):
     assert len(entry["random_returns"]) == 100 and entry["r_random"] == pytest.approx(np.mean(entry["random_returns"]))
     evaluate(f"bc/{DISCRETE}/seed-0", Protocol(episodes=2, env="eval"), zoo=zoo, progress=False)
     assert len(calls) == 2  # another env choice is another reference
+
+
+def test_processes_missing_the_same_references_at_once_compute_them_once(minari_dir, tmp_path, monkeypatch):
+    """Two processes (the demo's workers) miss one key together: one computes, the other waits
+    for its lock and reads the entry; another key has its own lock."""
+    import time as _time
+
+    import eval_harness.references as refs
+    from jumpstart_zoo.datasets.minari_io import content_sha256, load_dataset
+
+    calls = []
+    real = refs._random_returns
+
+    def slow(info):
+        calls.append(info.choice)
+        _time.sleep(1.5)
+        return real(info)
+
+    monkeypatch.setattr(refs, "_random_returns", slow)
+    ds = load_dataset(DISCRETE)
+    digest, cache = content_sha256(ds), tmp_path / "refs.json"
+    collection, other = env_info(DISCRETE, Protocol(), ds), env_info(DISCRETE, Protocol(env="eval"), ds)
+    got: list = []
+    workers = [threading.Thread(target=lambda i=i: got.append(refs.get_references(i, ds, digest, cache)))
+               for i in (collection, collection, other)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    assert sorted(calls) == ["collection", "eval"]  # the shared key once, the other key too
+    by_choice = {}
+    for g in got:
+        by_choice.setdefault(g.r_random, []).append(g)
+    assert len(got) == 3 and sorted(len(v) for v in by_choice.values()) in ([1, 2], [3])
+    assert len(json.loads(cache.read_text())) == 2
 
 
 def test_stateful_dt_is_reset_per_sub_env(zoo):
