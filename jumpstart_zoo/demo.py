@@ -299,7 +299,7 @@ def _run_seed(seed: int, steps: int) -> tuple[str, float, float]:
 EXPECTED_TRIAL_S = {("diffusion", "demo"): 165.0, ("act", "demo"): 92.0, ("dt", "demo"): 73.0,
                     ("cql", "demo"): 55.0, ("bcp", "demo"): 50.0, ("bc", "demo"): 45.0,
                     ("vqbet", "demo"): 33.0, ("bcq", "demo"): 30.0, ("iql", "demo"): 30.0,
-                    ("rebrac", "demo"): 12.0, ("bc", "demo-atari"): 130.0,
+                    ("rebrac", "demo"): 12.0, ("bc", "demo-atari"): 60.0,
                     ("dt", "demo-atari"): 80.0, ("bcp", "demo-atari"): 76.0,
                     ("cql", "demo-atari"): 62.0, ("bcq", "demo-atari"): 58.0}
 
