@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import os
 import platform
-import socket
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -269,7 +269,8 @@ def evaluate(policy_or_id: Policy | str, protocol: Protocol | None = None, *, zo
             "recipe": json.dumps(recipe.to_config(), sort_keys=True),
             "libraries": json.dumps(library_versions(), sort_keys=True),
             "requirement_mismatches": json.dumps(info.requirement_mismatches, sort_keys=True),
-            "host": f"{socket.gethostname()} ({platform.platform()})",
+            # the machine's kind, not its name: logs are published beside the policies
+            "host": f"{platform.platform()}, {os.cpu_count()} CPUs",
             "created_at": dt.datetime.now(dt.UTC).isoformat()}
     step_s, fps = (_clock(info) if video_dir is not None or (mcap_path and not mcap_lite)
                    else (0.02, 30.0))

@@ -133,8 +133,8 @@ def batch_sampler(space: Any) -> Any:
 
     For a bounded float ``Box`` the rows come from one ``uniform`` call over ``(rows, size)``:
     the same numbers, in the same order, from the same generator as ``rows`` calls of
-    ``Box.sample`` (which draws only its bounded coordinates' uniforms, in C order), at a third
-    of the cost of the random-reference episodes; any other space calls ``sample`` per row.
+    ``Box.sample`` (which draws only its bounded coordinates' uniforms, in C order), without the
+    per-call masking ``Box.sample`` does; any other space calls ``sample`` per row.
     """
     import gymnasium as gym
 

@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
 # The virtual environment of `make demo` and `make test`: .venv with the project (editable) and
-# its test extras, installed by uv (one resolve, parallel unpacking: ~10 s here against ~150 s for
-# pip, the same versions), with pip's own configuration passed on (its find-links, index URLs and
+# its test extras, installed by uv (one resolve, parallel unpacking; the same versions pip picks;
+# the README's make-demo row has the set-up time), with pip's own configuration passed on (its find-links, index URLs and
 # constraint files, from config files and PIP_* variables, as `pip config list` shows them), so
-# uv takes the same wheels pip would. When uv cannot be installed or fails, pip does the install.
+# uv takes the same wheels pip would. Like pip, it compiles the bytecode at install: where
+# PYTHONDONTWRITEBYTECODE is set (this machine) nothing would write it later, and every process
+# would compile torch again on import (measured: twice the import time). When uv cannot be
+# installed or fails, pip does the install.
 #
 #   bash scripts/install.sh [PYTHON]     PYTHON: the interpreter to make the venv with (python3)
 set -euo pipefail
@@ -38,6 +41,7 @@ if "$BIN/python" -m pip install --quiet uv 2>/dev/null; then
   # pip reads every index it is given and takes the best match: so does uv with this strategy
   if ! SSL_CERT_FILE="${cert:-${SSL_CERT_FILE:-}}" PYTHONWARNINGS="ignore:Editable installation" \
       "$BIN/uv" pip install --quiet --python "$BIN/python" --index-strategy unsafe-best-match \
+      --compile-bytecode \
       "${uv_args[@]}" -e ".[test]"; then
     echo "install: uv failed; installing with pip" >&2
     pip_install

@@ -92,6 +92,7 @@ def test_log_holds_every_step_and_the_metadata(logged):
     assert json.loads(meta["evaluation"]["env_spec"])["id"] == "CartPole-v1"
     assert json.loads(meta["evaluation"]["recipe"])["recipe"] == "identity"
     assert "d3rlpy" in json.loads(meta["evaluation"]["libraries"]) and meta["evaluation"]["host"]
+    assert __import__("socket").gethostname() not in json.dumps(meta)  # the machine's kind only
     assert meta["artifacts"] == result.weights_sha256
     assert json.loads(meta["result"]["returns"]) == result.returns
     report = audit(path)
