@@ -5,7 +5,7 @@
 # constraint files, from config files and PIP_* variables, as `pip config list` shows them), so
 # uv takes the same wheels pip would. Like pip, it compiles the bytecode at install: where
 # PYTHONDONTWRITEBYTECODE is set (this machine) nothing would write it later, and every process
-# would compile torch again on import (measured: twice the import time). When uv cannot be
+# would compile torch again on import. When uv cannot be
 # installed or fails, pip does the install.
 #
 #   bash scripts/install.sh [PYTHON]     PYTHON: the interpreter to make the venv with (python3)
