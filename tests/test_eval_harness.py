@@ -276,3 +276,24 @@ def test_the_batched_random_sampler_draws_what_box_sample_draws(space):
         got = act(np.zeros((rows, 1)), np.zeros(rows))
         want = np.stack([np.asarray(theirs.sample()) for _ in range(rows)])
         assert got.dtype == want.dtype and got.shape == want.shape and np.array_equal(got, want)
+
+
+def test_maze_envs_leave_no_model_file_in_the_temp_folder(minari_dir, tmp_path, monkeypatch):
+    """gymnasium-robotics writes each maze env's MJCF to the temp folder and never deletes it:
+    the harness removes it once the env is built, and the env still runs."""
+    import tempfile
+
+    from jumpstart_zoo.datasets import demo
+
+    demo.generate("demo-pointmaze-umaze", n_episodes=2, max_episode_steps=20, seed=0)
+    tmp = tmp_path / "t"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    make = make_env_fn(env_info("demo-pointmaze-umaze", Protocol()))
+    envs = [make() for _ in range(3)]
+    assert list(tmp.iterdir()) == []
+    for env in envs:
+        env.reset(seed=0)
+        for _ in range(5):
+            env.step(env.action_space.sample())
+        env.close()
