@@ -285,7 +285,7 @@ def test_maze_envs_leave_no_model_file_in_the_temp_folder(minari_dir, tmp_path, 
 
     from jumpstart_zoo.datasets import demo
 
-    demo.generate("demo-pointmaze-umaze", n_episodes=2, max_episode_steps=20, seed=0)
+    demo.generate("demo-pointmaze-umaze", n_episodes=2, max_episode_steps=40, seed=0)  # as elsewhere
     tmp = tmp_path / "t"
     tmp.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(tmp))

@@ -109,11 +109,12 @@ def test_the_importer_learns_it_before_any_random_episode_runs(minari_dir, tmp_p
     from jumpstart_zoo.datasets import demo
 
     demo.generate(POINTMAZE, n_episodes=2, max_episode_steps=40, seed=0)
+    recorded = env_info(POINTMAZE, Protocol()).recorded_max_episode_steps  # 40, unless made before
 
     def never(*_a, **_k):
         raise AssertionError("random-policy episodes ran")
 
     monkeypatch.setattr(references, "_random_returns", never)
-    with pytest.raises(ReferencesError, match=r"40-step time limit; this evaluation's episodes "
-                                              r"run up to 10000 steps"):
+    with pytest.raises(ReferencesError, match=rf"{recorded}-step time limit; this evaluation's "
+                                              r"episodes run up to 10000 steps"):
         references_for_import(POINTMAZE)

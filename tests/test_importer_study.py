@@ -202,16 +202,17 @@ def test_imported_pointmaze_checkpoint_sees_no_goal_and_is_not_scored_across_hor
     assert sorted(report.imported) == [f"bc/{POINTMAZE}/trial-0", f"bc/{POINTMAZE}/trial-1"]
     assert report.normalized == {}
     why = report.unnormalized[POINTMAZE]
-    assert "recorded under a 40-step time limit" in why and "up to 10000 steps" in why
+    recorded = env_info(POINTMAZE, Protocol()).recorded_max_episode_steps  # 40, unless made before
+    assert f"recorded under a {recorded}-step time limit" in why and "up to 10000 steps" in why
     assert not (Path(os.environ["JUMPSTART_ZOO_HOME"]) / "references.json").exists()  # none ran
     for trial, raw in ((0, 12.5), (1, 3.0)):
         info = jz.info(f"bc/{POINTMAZE}/trial-{trial}", zoo=zoo)
         assert info.row["return_mean"] == raw and info.row["normalized_score"] is None
-        assert "40-step" in info.provenance["evaluation"]["normalized_score_missing"]
-    r = evaluate(f"bc/{POINTMAZE}/trial-0", Protocol(episodes=2, num_envs=2, max_episode_steps=40),
+        assert f"{recorded}-step" in info.provenance["evaluation"]["normalized_score_missing"]
+    r = evaluate(f"bc/{POINTMAZE}/trial-0", Protocol(episodes=2, num_envs=2, max_episode_steps=recorded),
                  zoo=zoo, progress=False)
     assert r.recipe == {"recipe": "study", "params": {"domain": "PointMaze", "keys": ["observation"]}}
-    assert r.lengths == [40, 40] and r.normalized_score is not None  # its own horizon: scored
+    assert r.lengths == [recorded] * 2 and r.normalized_score is not None  # its own horizon: scored
 
 
 def test_imported_atari_checkpoint_gets_the_studys_training_frames(minari_dir, tmp_path):
