@@ -37,10 +37,12 @@ while IFS= read -r line; do
   esac
 done < <("$BIN/python" -m pip config list 2>/dev/null || true)
 
+uv_env=(PYTHONWARNINGS="ignore:Editable installation")
+if [ -n "$cert" ]; then uv_env+=(SSL_CERT_FILE="$cert"); fi  # pip's CA bundle, when it names one
+
 if "$BIN/python" -m pip install --quiet uv 2>/dev/null; then
   # pip reads every index it is given and takes the best match: so does uv with this strategy
-  if ! SSL_CERT_FILE="${cert:-${SSL_CERT_FILE:-}}" PYTHONWARNINGS="ignore:Editable installation" \
-      "$BIN/uv" pip install --quiet --python "$BIN/python" --index-strategy unsafe-best-match \
+  if ! env "${uv_env[@]}" "$BIN/uv" pip install --quiet --python "$BIN/python" --index-strategy unsafe-best-match \
       --compile-bytecode \
       "${uv_args[@]}" -e ".[test]"; then
     echo "install: uv failed; installing with pip" >&2
