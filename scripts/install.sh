@@ -9,6 +9,7 @@
 # installed or fails, pip does the install.
 #
 #   bash scripts/install.sh [PYTHON]     PYTHON: the interpreter to make the venv with (python3)
+#   JUMPSTART_INSTALLER=pip               install with pip only (default: uv)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY="${1:-python3}"
@@ -40,7 +41,9 @@ done < <("$BIN/python" -m pip config list 2>/dev/null || true)
 uv_env=(PYTHONWARNINGS="ignore:Editable installation")
 if [ -n "$cert" ]; then uv_env+=(SSL_CERT_FILE="$cert"); fi  # pip's CA bundle, when it names one
 
-if "$BIN/python" -m pip install --quiet uv 2>/dev/null; then
+if [ "${JUMPSTART_INSTALLER:-uv}" = pip ]; then
+  pip_install
+elif "$BIN/python" -m pip install --quiet uv 2>/dev/null; then
   # pip reads every index it is given and takes the best match: so does uv with this strategy
   if ! env "${uv_env[@]}" "$BIN/uv" pip install --quiet --python "$BIN/python" --index-strategy unsafe-best-match \
       --compile-bytecode \
