@@ -253,32 +253,15 @@ def build_env(doc: dict[str, Any], domain: str, render_mode: str | None = None) 
     """
     import gymnasium as gym
 
+    from jumpstart_zoo.env_packages import drop_maze_model_file
+
     clean = sanitize_spec(doc, doc.get("id", ""), domain, source="the env spec to build")
     kwargs = dict(clean["kwargs"])
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
     env = gym.make(clean["id"], max_episode_steps=clean["max_episode_steps"], **kwargs)
-    _drop_maze_xml(env)
+    drop_maze_model_file(env)  # gymnasium-robotics leaves it in the temp folder
     for wrapper in clean["additional_wrappers"]:
         env = WRAPPERS[wrapper["name"]][2]()(env, **wrapper["kwargs"])
     return env
 
-
-def _drop_maze_xml(env: Any) -> None:
-    """Delete the MJCF file a gymnasium-robotics maze env left in the temp folder.
-
-    Its maze envs (1.3.1) write their model to ``<temp dir>/ant_maze<time>.xml`` and never
-    delete it (every PointMaze or AntMaze env built leaves one); MuJoCo has loaded the model from
-    it by the time ``gym.make`` returns, and nothing reads it again.
-    """
-    import os
-    import tempfile
-
-    inner = env.unwrapped
-    path = getattr(inner, "tmp_xml_file_path", None)
-    if (isinstance(path, str) and os.path.dirname(path) == tempfile.gettempdir()
-            and os.path.basename(path).startswith("ant_maze") and path.endswith(".xml")):
-        try:
-            os.unlink(path)
-        except FileNotFoundError:
-            pass

@@ -13,7 +13,7 @@ from __future__ import annotations
 import contextlib
 import io
 
-__all__ = ["register_env_packages", "quiet_banners"]
+__all__ = ["register_env_packages", "quiet_banners", "drop_maze_model_file"]
 
 _QUIETED = False
 
@@ -46,4 +46,23 @@ def register_env_packages() -> None:
         try:
             gym.register_envs(__import__(module))
         except ImportError:  # pragma: no cover - both are pinned dependencies
+            pass
+
+
+def drop_maze_model_file(env: object) -> None:
+    """Delete the MJCF file a gymnasium-robotics maze env left in the temp folder.
+
+    Its maze envs (1.3.1) write their model to ``<temp dir>/ant_maze<time>.xml`` and never
+    delete it (every PointMaze or AntMaze env made leaves one); MuJoCo has loaded the model from
+    it by the time ``gym.make`` returns, and nothing reads it again. Other envs: nothing happens.
+    """
+    import os
+    import tempfile
+
+    path = getattr(getattr(env, "unwrapped", None), "tmp_xml_file_path", None)
+    if (isinstance(path, str) and os.path.dirname(path) == tempfile.gettempdir()
+            and os.path.basename(path).startswith("ant_maze") and path.endswith(".xml")):
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
             pass

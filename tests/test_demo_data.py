@@ -48,8 +48,14 @@ def test_unknown_and_missing(tmp_path, monkeypatch):
 
 
 def test_pointmaze_planner_data_is_expert(tmp_path, monkeypatch):
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    import tempfile
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
     ds = demo.generate("demo-pointmaze-umaze", n_episodes=3, seed=0)
+    assert not list(scratch.glob("ant_maze*.xml"))  # gymnasium-robotics' model files deleted
     meta = ds.storage.metadata
     spec = json.loads(meta["env_spec"])
     assert spec["id"] == "PointMaze_UMaze-v3" and spec["max_episode_steps"] == 300

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from .. import catalog
-from ..env_packages import register_env_packages
+from ..env_packages import drop_maze_model_file, register_env_packages
 from ..errors import DatasetNotFound
 from ..versions import code_commit, package_version
 from .minari_io import content_sha256, minari_home
@@ -211,6 +211,13 @@ def _requirements() -> list[str]:
     return out
 
 
+def _spec_of(env: Any) -> Any:
+    """A freshly made env's spec; the env's maze model file (if any) deleted, the env closed."""
+    drop_maze_model_file(env)
+    env.close()
+    return env.spec
+
+
 def generate(name: str, *, n_episodes: int | None = None, seed: int = 0,
              max_episode_steps: int | None = None, overwrite: bool = False) -> Any:
     """Generate one demo dataset (or open it if it already exists with the same content).
@@ -251,8 +258,9 @@ def generate(name: str, *, n_episodes: int | None = None, seed: int = 0,
             kwargs["max_episode_steps"] = int(max_episode_steps)
         # Minari 0.5.4 JPEG-encodes image observations by default (lossy): stored frames would
         # then differ from the frames the live env produces. Record them losslessly.
-        env = DataCollector(gym.make(spec.env_id, **kwargs), record_infos=False,
-                            jpeg_encoding=False)
+        made = gym.make(spec.env_id, **kwargs)
+        drop_maze_model_file(made)
+        env = DataCollector(made, record_infos=False, jpeg_encoding=False)
         rng = np.random.default_rng(seed)
         try:
             for ep in range(episodes):
@@ -269,7 +277,7 @@ def generate(name: str, *, n_episodes: int | None = None, seed: int = 0,
             limit = env.spec.max_episode_steps if env.spec and per_step_one else None
             dataset = env.create_dataset(
                 dataset_id=entry.minari_id,
-                eval_env=gym.make(spec.env_id, **kwargs).spec,
+                eval_env=_spec_of(gym.make(spec.env_id, **kwargs)),
                 algorithm_name=spec.algorithm_name,
                 author="JumpStart Zoo",
                 author_email="maintainers@jumpstart-zoo.invalid",
