@@ -148,12 +148,13 @@ def references_for_import(dataset: str) -> dict[str, Any]:
     finally:
         logger.setLevel(level)
     minari_id = catalog.get(dataset).minari_id
-    if minari_id not in STUDY_PROTOCOL.expert_overrides:  # checked before the random episodes run
-        why = horizon_mismatch(info, "dataset_mean")
-        if why:
-            raise ReferencesError(why)
-    refs = with_expert_reference(get_references(info, ds, content_sha256(ds)),
-                                 STUDY_PROTOCOL.expert_overrides, minari_id, dataset, info)
+    overrides = STUDY_PROTOCOL.expert_overrides
+    # known before the random episodes run: an override is never a mismatch, a data mean may be
+    why = horizon_mismatch(info, "override" if minari_id in overrides else "dataset_mean")
+    if why:
+        raise ReferencesError(why)
+    refs = with_expert_reference(get_references(info, ds, content_sha256(ds)), overrides,
+                                 minari_id, dataset)
     return {"r_random": refs.r_random, "r_expert": refs.r_expert,
             "protocol_id": STUDY_PROTOCOL.id, "dataset_sha256": refs.dataset_sha256,
             "env_id": info.env_id, "max_episode_steps": info.max_episode_steps,

@@ -264,4 +264,3 @@ def build_env(doc: dict[str, Any], domain: str, render_mode: str | None = None) 
     for wrapper in clean["additional_wrappers"]:
         env = WRAPPERS[wrapper["name"]][2]()(env, **wrapper["kwargs"])
     return env
-

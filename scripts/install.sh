@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # The virtual environment of `make demo` and `make test`: .venv with the project (editable) and
 # its test extras, installed by uv (one resolve, parallel unpacking; the same versions pip picks;
-# the README's make-demo row has the set-up time), with pip's own configuration passed on (its find-links, index URLs and
-# constraint files, from config files and PIP_* variables, as `pip config list` shows them), so
-# uv takes the same wheels pip would. Like pip, it compiles the bytecode at install: where
-# PYTHONDONTWRITEBYTECODE is set (this machine) nothing would write it later, and every process
-# would compile torch again on import. When uv cannot be
-# installed or fails, pip does the install.
+# figures: benchmarks/install_speed.sh), with pip's own configuration passed on (its find-links,
+# index URLs and constraint files, from config files and PIP_* variables, as `pip config list`
+# shows them), so uv takes the same wheels pip would. Like pip, it compiles the bytecode at
+# install: where PYTHONDONTWRITEBYTECODE is set (this machine) nothing would write it later, and
+# every process would compile torch again on import. When uv cannot be installed or fails, pip
+# does the install.
 #
 #   bash scripts/install.sh [PYTHON]     PYTHON: the interpreter to make the venv with (python3)
 #   JUMPSTART_INSTALLER=pip               install with pip only (default: uv)

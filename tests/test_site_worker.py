@@ -385,14 +385,13 @@ def test_a_job_whose_worker_was_killed_is_requeued_and_finished_by_another(env, 
     # window a loaded machine's polling can miss: this job runs one env over many episodes instead
     # (seconds), so the worker is always caught mid-evaluation.
     slow = dataclasses.replace(load_protocol("demo"), episodes=400, num_envs=1, name="slow-demo")
-    slow = save_protocol(slow, tmp_path / "slow.json")
-    slow_id = load_protocol(slow).id
+    slow_file = save_protocol(slow, tmp_path / "slow.json")
     engine = create_engine(env["db"])
     with engine.begin() as c:
-        c.execute(update(Job).where(Job.id == sub["job_id"]).values(protocol_id=slow_id))
+        c.execute(update(Job).where(Job.id == sub["job_id"]).values(protocol_id=slow.id))
     engine.dispose()
     proc = subprocess.Popen([EXE, "worker", "--zoo", str(env["zoo"]), "--db", env["db"], "--data",
-                             str(env["data"]), "--protocol", str(slow), "--heartbeat", "0.5", "--start", start],
+                             str(env["data"]), "--protocol", str(slow_file), "--heartbeat", "0.5", "--start", start],
                             env=env["env_vars"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
     want = 2 if start == "fork" else 1  # worker → template → evaluation, or worker → evaluation
@@ -419,7 +418,7 @@ def test_a_job_whose_worker_was_killed_is_requeued_and_finished_by_another(env, 
     assert not any(_running(c) for c in below), "the template or the evaluation outlived its worker"
     assert _job(env, sub["job_id"]).state == "RUNNING"  # nobody knows yet
     assert list((env["data"] / "jobs").glob(f"{sub['job_id']}-1-*")), "the dead attempt's folder"
-    rescuer = _worker(env, stale_s=1.0, start_method=start, protocol=load_protocol(slow))
+    rescuer = _worker(env, stale_s=1.0, start_method=start, protocol=slow)
     time.sleep(1.2)
     assert rescuer.run_once() == sub["job_id"]
     job = _job(env, sub["job_id"])
