@@ -470,7 +470,8 @@ def test_unknown_result_keys_and_mistyped_result_fields_are_refused(logged, tmp_
 
 @pytest.mark.parametrize("field,value", [("r_random", "abc"), ("r_expert", [1]),
                                          ("random_returns", ["x"]), ("minari_ref_min", {}),
-                                         ("random_seeds", [1.5]), ("method", 3)])
+                                         ("random_seeds", [1.5]), ("method", 3),
+                                         ("expert_not_comparable", 7)])
 def test_mistyped_references_fields_are_format_errors(logged, tmp_path, field, value):
     _, path, _ = logged
     bad = tmp_path / "refs.mcap"
